@@ -1,0 +1,10 @@
+# General outdoor/hand-held bags. GICP against a local voxel map holds where KISS-ICP's
+# constant-velocity point-to-point ICP loses track (2 Hz hand-held swings, narrow-FOV Livox):
+# measured in docs/benchmarks.md.
+odometry:
+  backend: gicp
+  max_range: 60.0
+  voxel_size: 0.25
+keyframes:
+  distance: 1.0
+  place_length: 20.0

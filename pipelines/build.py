@@ -1,0 +1,276 @@
+"""`map build`: a bag in, a corrected map, trajectories, loops and a summary out.
+
+The steps run in a fixed order, each visible in ``BuildPipeline.run``:
+read + odometry + keyframes + loop detection (one streaming pass over the scans), pose-graph
+optimization, trajectory correction, map assembly, writing the outputs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from collections import defaultdict
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+
+from slam.config import LoopmapConfig
+from slam.errors import InputError
+from slam.geometry import rotation_angle
+from slam.types import SourceInfo
+
+LOOP_COLUMNS = (
+    "query_id", "match_id", "query_stamp", "match_stamp", "distance", "yaw",
+    "fitness", "rmse", "accepted", "reason",
+)
+
+
+def default_output_dir(input_path: Path) -> Path:
+    """``<input>_loopmap`` beside the input (a bag folder, a bag file or a scan folder)."""
+    input_path = Path(input_path).absolute()
+    stem = input_path.stem if input_path.is_file() else input_path.name
+    return input_path.parent / f"{stem}_loopmap"
+
+
+class StageTimer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    @contextmanager
+    def __call__(self, stage: str):
+        start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] += time.perf_counter() - start
+
+
+class BuildPipeline:
+    def __init__(
+        self,
+        input_path: Path,
+        config: LoopmapConfig,
+        out_dir: Path,
+        ground_truth: Path | None = None,
+        force: bool = False,
+        progress: bool = True,
+    ) -> None:
+        from descriptors import make_recognizer
+        from pipelines.output import check_output_dir
+        from slam.io import open_source
+        from slam.trajectory import read_tum
+
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.force = force
+        self.progress = progress
+        check_output_dir(self.out_dir, force)
+        self.ground_truth = read_tum(ground_truth) if ground_truth is not None else None
+        self.source = open_source(input_path, topic=config.input.topic)
+        try:
+            self.recognizer = make_recognizer(config.recognizer.name, config.recognizer.options)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"recognizer: {exc}".replace("\n", " ")) from None
+        self.timer = StageTimer()
+        self.scan_stamps: list[int] = []
+        self.scan_indices: list[int] = []
+        self.scan_poses: list[np.ndarray] = []
+        self.skipped_scans = 0
+        self.loops = []
+
+    # -- the steps, in order -------------------------------------------------------------
+    def run(self) -> dict:
+        start = time.perf_counter()
+        self._track()
+        self._optimize()
+        self._correct_trajectory()
+        self._assemble_map()
+        self.wall_time = time.perf_counter() - start
+        self._write_outputs()
+        return self.summary
+
+    def _track(self) -> None:
+        """One pass over the scans: odometry, keyframes, places, loop candidates."""
+        from slam.keyframes import KeyframeTracker
+        from slam.loops import LoopDetector
+        from slam.odometry import make_odometry
+
+        odometry = make_odometry(self.config.odometry)
+        self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
+        detector = LoopDetector(self.config.loops, self.recognizer)
+        with self._progress_bar() as advance:
+            scans = iter(self.source)
+            while True:
+                with self.timer("read"):
+                    scan = next(scans, None)
+                if scan is None:
+                    break
+                advance()
+                if len(scan.points) < self.config.input.min_points:
+                    self.skipped_scans += 1
+                    continue
+                with self.timer("odometry"):
+                    step = odometry.register(scan)
+                self.scan_stamps.append(scan.stamp_ns)
+                self.scan_indices.append(scan.index)
+                self.scan_poses.append(step.pose)
+                with self.timer("keyframes"):
+                    keyframe = self.tracker.add_scan(
+                        scan.index, scan.stamp_ns, step.pose, step.points, step.intensity
+                    )
+                if keyframe is None:
+                    continue
+                with self.timer("recognition"):
+                    keyframe.descriptor = self.recognizer.describe(keyframe.place)
+                with self.timer("loops"):
+                    self.loops.extend(detector.add(keyframe))
+        with self.timer("keyframes"):
+            self.tracker.finish()
+        if not self.scan_poses:
+            raise InputError(
+                f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
+            )
+
+    def _optimize(self) -> None:
+        from slam.graph import optimize
+
+        self.keyframe_odometry = np.stack([kf.pose for kf in self.tracker.keyframes])
+        with self.timer("optimization"):
+            self.graph = optimize(
+                self.keyframe_odometry, self.loops, self.config.graph, self.config.loops.verification
+            )
+
+    def _correct_trajectory(self) -> None:
+        from slam.mapping import correct_scan_poses
+
+        self.odometry_poses = np.stack(self.scan_poses)
+        keyframe_stamps = np.array([kf.stamp_ns for kf in self.tracker.keyframes])
+        with self.timer("mapping"):
+            self.optimized_poses = correct_scan_poses(
+                np.array(self.scan_stamps), self.odometry_poses, keyframe_stamps,
+                self.keyframe_odometry, self.graph.poses,
+            )
+
+    def _assemble_map(self) -> None:
+        from slam.mapping import assemble_map
+
+        with self.timer("mapping"):
+            self.map_points, self.map_intensity = assemble_map(
+                self.tracker.segments, self.graph.poses, self.config.mapping.voxel_size
+            )
+
+    def _write_outputs(self) -> None:
+        from pipelines.output import staged_output_dir
+        from slam.graph import write_g2o
+        from slam.mapping import write_ply
+        from slam.trajectory import write_tum
+
+        stamps = np.array(self.scan_stamps)
+        keyframes = self.tracker.keyframes
+        with staged_output_dir(self.out_dir, self.force) as staging, self.timer("writing"):
+            write_ply(staging / "map.ply", self.map_points, self.map_intensity)
+            write_tum(staging / "trajectory.tum", stamps, self.optimized_poses)
+            write_tum(staging / "odometry.tum", stamps, self.odometry_poses)
+            write_tum(staging / "keyframes.tum", np.array([kf.stamp_ns for kf in keyframes]), self.graph.poses)
+            self._write_loops(staging / "loops.csv")
+            write_g2o(
+                staging / "graph.g2o", self.graph.poses, self.keyframe_odometry, self.loops,
+                self.config.graph, self.config.loops.verification,
+            )
+            (staging / "config.yaml").write_text(self.config.to_yaml())
+            self.summary = self._summary()
+            (staging / "summary.json").write_text(json.dumps(self.summary, indent=2) + "\n")
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _write_loops(self, path: Path) -> None:
+        with open(path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(LOOP_COLUMNS)
+            for edge in self.loops:
+                writer.writerow([
+                    edge.query_id, edge.match_id, f"{edge.query_stamp_ns * 1e-9:.9f}",
+                    f"{edge.match_stamp_ns * 1e-9:.9f}", f"{edge.distance:.5f}",
+                    "" if edge.yaw is None else f"{edge.yaw:.5f}",
+                    "" if np.isnan(edge.fitness) else f"{edge.fitness:.4f}",
+                    "" if np.isnan(edge.rmse) else f"{edge.rmse:.4f}",
+                    int(edge.accepted), edge.reason,
+                ])
+
+    def _summary(self) -> dict:
+        info: SourceInfo = self.source.info
+        final_correction = self.graph.poses[-1] @ np.linalg.inv(self.keyframe_odometry[-1])
+        scans = len(self.scan_poses)
+        summary = {
+            "input": info.path,
+            "input_kind": info.kind,
+            "topic": info.topic,
+            "fields": list(info.fields),
+            "warnings": list(info.warnings),
+            "scans": scans,
+            "skipped_scans": self.skipped_scans,
+            "keyframes": len(self.tracker.keyframes),
+            "travel_m": round(self.tracker.travel, 3),
+            "recognizer": self.recognizer.name,
+            "candidates": len(self.loops),
+            "verified": sum(1 for e in self.loops if not np.isnan(e.fitness)),
+            "accepted_loops": sum(1 for e in self.loops if e.accepted),
+            "total_correction_m": round(float(np.linalg.norm(final_correction[:3, 3])), 4),
+            "total_correction_deg": round(float(np.degrees(rotation_angle(final_correction))), 4),
+            "graph": {
+                "initial_error": self.graph.initial_error,
+                "final_error": self.graph.final_error,
+                "iterations": self.graph.iterations,
+            },
+            "map_points": int(len(self.map_points)),
+            "stage_seconds": {k: round(v, 3) for k, v in self.timer.seconds.items()},
+            "wall_seconds": round(self.wall_time, 3),
+            "scans_per_second": round(scans / self.wall_time, 3) if self.wall_time > 0 else None,
+            "config_digest": self.config.digest(),
+        }
+        if self.ground_truth is not None:
+            summary["ground_truth"] = self._ground_truth_errors()
+        return summary
+
+    def _ground_truth_errors(self) -> dict:
+        from slam.evaluation import absolute_trajectory_error
+
+        stamps = np.array(self.scan_stamps)
+        result = {}
+        for name, poses in (("odometry", self.odometry_poses), ("optimized", self.optimized_poses)):
+            error = absolute_trajectory_error((stamps, poses), self.ground_truth)
+            result[f"{name}_ate_rmse_m"] = round(error.rmse, 4)
+            result[f"{name}_ate_max_m"] = round(error.max, 4)
+        result["false_loops"] = self._false_loops()
+        return result
+
+    def _false_loops(self, threshold_m: float = 3.0) -> int:
+        """Accepted loops whose two keyframes are more than ``threshold_m`` apart in truth."""
+        from slam.geometry import interpolate_poses
+
+        gt_stamps, gt_poses = self.ground_truth
+        origin = gt_stamps[0]
+        count = 0
+        for edge in self.loops:
+            if not edge.accepted:
+                continue
+            a, b = interpolate_poses(
+                (gt_stamps - origin) * 1e-9, gt_poses,
+                (np.array([edge.query_stamp_ns, edge.match_stamp_ns]) - origin) * 1e-9,
+            )
+            count += int(np.linalg.norm(a[:3, 3] - b[:3, 3]) > threshold_m)
+        return count
+
+    @contextmanager
+    def _progress_bar(self):
+        if not self.progress:
+            yield lambda: None
+            return
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+        columns = (TextColumn("map build"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+        with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
+            task = bar.add_task("scans", total=len(self.source) or None)
+            yield lambda: bar.advance(task)

@@ -1,0 +1,248 @@
+"""Configuration: one pydantic model per stage under one root, loaded from YAML presets.
+
+Presets live in ``configs/<name>.yaml`` and override the defaults below; a user file
+overrides nothing implicitly (it is the whole override). Values left ``None`` are derived
+at load time from the others (see ``LoopmapConfig.resolve``), and the resolved config is
+written beside every output so a run can be repeated exactly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from slam.errors import LoopmapError
+
+
+class _Section(BaseModel):
+    # Unknown keys are typos in a user's YAML: reject them with the key named.
+    model_config = ConfigDict(extra="forbid")
+
+
+class InputConfig(_Section):
+    topic: str | None = None
+    min_points: int = Field(50, ge=1, description="scans with fewer valid points are skipped")
+
+
+class GicpConfig(_Section):
+    map_voxel_size: float = Field(1.0, gt=0, description="Gaussian voxel map resolution (m)")
+    map_horizon: int = Field(100, ge=1, description="scans a voxel survives without being seen")
+    correspondence_schedule: list[float] = Field(
+        default_factory=lambda: [3.0, 1.0], min_length=1, description="max correspondence (m) per stage"
+    )
+    max_iterations: int = Field(20, ge=1)
+    hypothesis_inlier_ratio: float = Field(
+        0.8, ge=0, le=1, description="below this inlier share, try the yaw hypotheses too"
+    )
+    yaw_hypotheses_deg: list[float] = Field(default_factory=lambda: [-24.0, -12.0, 12.0, 24.0])
+
+
+class OdometryConfig(_Section):
+    backend: Literal["kiss-icp", "gicp"] = "kiss-icp"
+    max_range: float = Field(100.0, gt=0)
+    min_range: float = Field(0.5, ge=0)
+    voxel_size: float | None = Field(None, gt=0, description="default: max_range / 100")
+    max_points_per_voxel: int = Field(20, ge=1)
+    deskew: bool = True
+    initial_threshold: float = Field(2.0, gt=0)
+    min_motion_threshold: float = Field(0.1, ge=0)
+    max_iterations: int = Field(500, ge=1)
+    convergence_criterion: float = Field(1e-4, gt=0)
+    max_threads: int = Field(0, ge=0, description="0 = all cores")
+    gicp: GicpConfig = Field(default_factory=GicpConfig)
+
+    @model_validator(mode="after")
+    def _derive(self) -> "OdometryConfig":
+        if self.min_range >= self.max_range:
+            raise ValueError("odometry.min_range must be below odometry.max_range")
+        if self.voxel_size is None:
+            self.voxel_size = self.max_range / 100.0
+        return self
+
+
+class KeyframeConfig(_Section):
+    distance: float = Field(1.0, gt=0, description="new keyframe after this much travel (m)")
+    rotation_deg: float = Field(15.0, gt=0, description="... or this much rotation")
+    place_length: float = Field(20.0, gt=0, description="travel (m) of the scans a place holds")
+    place_voxel_size: float | None = Field(
+        None, gt=0, description="default: the odometry voxel, within [0.2, 0.5]"
+    )
+    place_max_range: float | None = Field(None, gt=0, description="default: odometry max_range")
+
+
+class RecognizerConfig(_Section):
+    name: str = "scan-context"
+    options: dict = Field(default_factory=dict, description="method-specific parameters")
+
+
+class VerificationConfig(_Section):
+    method: Literal["gicp", "point-to-plane"] = "point-to-plane"
+    voxel_size: float | None = Field(
+        None, gt=0, description="default: 2 x place voxel, at least 0.3 m"
+    )
+    max_range: float = Field(40.0, gt=0, description="only place points this close take part (m)")
+    max_correspondence: float = Field(
+        2.0, gt=0, description="first (coarsest) ICP stage (m); later stages halve it"
+    )
+    inlier_distance: float | None = Field(None, gt=0, description="default: the voxel size")
+    min_fitness: float = Field(
+        0.3, ge=0, le=1, description="share of query points within the inlier distance after ICP"
+    )
+    max_rmse: float | None = Field(None, gt=0, description="default: 0.6 x inlier distance")
+    max_odometry_disagreement: float = Field(
+        0.5, ge=0, description="allowed loop-vs-odometry offset (m) on top of the drift term"
+    )
+    drift_fraction: float = Field(
+        0.05, ge=0, description="expected odometry drift per metre travelled between the two places"
+    )
+    candidates: int = Field(3, ge=1, description="feasible candidates verified per query, best first")
+    max_separation: float = Field(
+        2.8, gt=0, description="a loop joins keyframes at most this far apart (m), by its ICP pose"
+    )
+    max_rotation_disagreement_deg: float = Field(30.0, gt=0)
+    effective_points: int = Field(
+        50, ge=1, description="independent correspondences assumed when scaling ICP information"
+    )
+
+
+class LoopConfig(_Section):
+    exclude_recent: float | None = Field(
+        None, ge=0, description="travel (m) before a keyframe can be matched; default: place length"
+    )
+    top_k: int = Field(10, ge=1)
+    max_descriptor_distance: float = Field(0.35, gt=0)
+    descriptor_tie_margin: float = Field(
+        0.03, ge=0, description="candidates this close to the best distance count as ties"
+    )
+    temporal_consistency: int = Field(
+        3, ge=1, description="consecutive queries that must agree on a match sequence"
+    )
+    consistency_tolerance: int = Field(2, ge=0, description="keyframes of slack in that sequence")
+    min_loop_spacing: int = Field(
+        3, ge=0, description="skip a candidate this many keyframes from an accepted loop on both ends"
+    )
+    verification: VerificationConfig = Field(default_factory=VerificationConfig)
+
+
+class GraphConfig(_Section):
+    odometry_sigma_translation: float = Field(
+        0.02, gt=0, description="odometry std dev per metre travelled (m/m)"
+    )
+    odometry_sigma_rotation_deg: float = Field(0.2, gt=0, description="deg per metre travelled")
+    odometry_sigma_floor: float = Field(0.01, gt=0, description="minimum std dev (m, rad)")
+    robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    robust_kernel_width: float = Field(1.0, gt=0)
+    max_iterations: int = Field(100, ge=1)
+
+
+class MappingConfig(_Section):
+    voxel_size: float | None = Field(
+        None, gt=0, description="default: odometry voxel / 2, within [0.1, 0.25]"
+    )
+    max_range: float | None = Field(None, gt=0, description="default: odometry max_range")
+
+
+class LoopmapConfig(_Section):
+    input: InputConfig = Field(default_factory=InputConfig)
+    odometry: OdometryConfig = Field(default_factory=OdometryConfig)
+    keyframes: KeyframeConfig = Field(default_factory=KeyframeConfig)
+    recognizer: RecognizerConfig = Field(default_factory=RecognizerConfig)
+    loops: LoopConfig = Field(default_factory=LoopConfig)
+    graph: GraphConfig = Field(default_factory=GraphConfig)
+    mapping: MappingConfig = Field(default_factory=MappingConfig)
+
+    @model_validator(mode="after")
+    def _resolve_derived(self) -> "LoopmapConfig":
+        odo = self.odometry
+        kf = self.keyframes
+        if kf.place_voxel_size is None:
+            kf.place_voxel_size = float(min(max(odo.voxel_size, 0.2), 0.5))
+        if kf.place_max_range is None:
+            kf.place_max_range = odo.max_range
+        if self.loops.exclude_recent is None:
+            self.loops.exclude_recent = kf.place_length
+        ver = self.loops.verification
+        if ver.voxel_size is None:
+            ver.voxel_size = max(2.0 * kf.place_voxel_size, 0.3)
+        if ver.inlier_distance is None:
+            ver.inlier_distance = ver.voxel_size
+        if ver.max_rmse is None:
+            ver.max_rmse = 0.6 * ver.inlier_distance
+        if self.mapping.voxel_size is None:
+            self.mapping.voxel_size = float(min(max(odo.voxel_size / 2.0, 0.1), 0.25))
+        if self.mapping.max_range is None:
+            self.mapping.max_range = odo.max_range
+        return self
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+    def digest(self) -> str:
+        """Short hash of the resolved config, to tell runs apart in reports."""
+        return hashlib.sha256(self.to_yaml().encode()).hexdigest()[:12]
+
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _deep_merge(base: dict, override: dict) -> dict:
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def _read_yaml(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise LoopmapError(f"config {path} is not valid YAML: {exc}".replace("\n", " ")) from None
+    if not isinstance(data, dict):
+        raise LoopmapError(f"config {path} must be a mapping of sections")
+    return data
+
+
+def _config_data(name_or_path: str | Path) -> dict:
+    """The raw override mapping of a preset name or YAML file (derived values not filled)."""
+    candidate = Path(name_or_path)
+    if str(name_or_path) in preset_names() and not candidate.exists():
+        return _read_yaml(PRESET_DIR / f"{name_or_path}.yaml")
+    if candidate.suffix not in (".yaml", ".yml") and not candidate.exists():
+        raise LoopmapError(
+            f"unknown config '{name_or_path}': give a YAML file or one of {', '.join(preset_names())}"
+        )
+    if not candidate.is_file():
+        raise LoopmapError(f"config file not found: {candidate}")
+    data = _read_yaml(candidate)
+    preset = data.pop("preset", None)
+    if preset is not None:
+        data = _deep_merge(_config_data(str(preset)), data)
+    return data
+
+
+def load_config(name_or_path: str | Path | None = None, overrides: dict | None = None) -> LoopmapConfig:
+    """Resolve a preset name (``default``, ``orchard``, ``indoor``) or a YAML file into a config.
+
+    A user file may start from a preset with a top-level ``preset: NAME`` key; ``overrides``
+    (nested dict, e.g. from CLI flags) apply last.
+    """
+    data = _config_data(name_or_path) if name_or_path is not None else {}
+    if overrides:
+        data = _deep_merge(data, overrides)
+    try:
+        return LoopmapConfig(**data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        key = ".".join(str(part) for part in first["loc"]) or "config"
+        raise LoopmapError(f"invalid config value for '{key}': {first['msg']}") from None

@@ -1,0 +1,92 @@
+"""Rigid-body and point-cloud helpers (conventions in ``slam.types``)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+
+def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4,4) pose to (N,3) points."""
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    """(4,4) rotation about z by ``yaw`` radians."""
+    pose = np.eye(4)
+    c, s = np.cos(yaw), np.sin(yaw)
+    pose[:2, :2] = [[c, -s], [s, c]]
+    return pose
+
+
+def rotation_angle(pose: np.ndarray) -> float:
+    """Angle (rad) of the rotation part of a pose."""
+    cos = (np.trace(pose[:3, :3]) - 1.0) / 2.0
+    return float(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def relative_motion_at(delta: np.ndarray, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations (K,3,3) and translations (K,3) of a constant-velocity motion ``delta``
+    scaled to each fraction of its duration (first-order in translation: exact enough for
+    the few centimetres a sweep covers)."""
+    rotvec = Rotation.from_matrix(delta[:3, :3]).as_rotvec()
+    rotations = Rotation.from_rotvec(np.outer(fractions, rotvec)).as_matrix()
+    translations = np.outer(fractions, delta[:3, 3])
+    return rotations, translations
+
+
+def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: float) -> np.ndarray:
+    """Move each point to the sensor frame at time 0 (the header stamp).
+
+    ``delta`` is the pose of the sensor at ``period`` seconds after the stamp expressed in
+    the frame at the stamp (constant-velocity model); a point taken at time ``t`` was seen
+    from ``delta^(t / period)``.
+    """
+    if period <= 0 or len(points) == 0:
+        return points
+    fractions = np.asarray(times, dtype=np.float64) / period
+    rotations, translations = relative_motion_at(delta, fractions)
+    return np.einsum("nij,nj->ni", rotations, points) + translations
+
+
+def interpolate_poses(
+    stamps: np.ndarray, poses: np.ndarray, query_stamps: np.ndarray
+) -> np.ndarray:
+    """Poses at ``query_stamps`` by slerp/lerp between the given ones (clamped at the ends)."""
+    stamps = np.asarray(stamps, dtype=np.float64)
+    query = np.clip(np.asarray(query_stamps, dtype=np.float64), stamps[0], stamps[-1])
+    out = np.tile(np.eye(4), (len(query), 1, 1))
+    if len(stamps) == 1:
+        out[:] = poses[0]
+        return out
+    slerp = Slerp(stamps, Rotation.from_matrix(poses[:, :3, :3]))
+    out[:, :3, :3] = slerp(query).as_matrix()
+    for axis in range(3):
+        out[:, axis, 3] = np.interp(query, stamps, poses[:, axis, 3])
+    return out
+
+
+def voxel_downsample(
+    points: np.ndarray, voxel_size: float, *attributes: np.ndarray | None
+) -> tuple[np.ndarray, ...]:
+    """Keep the first point of each voxel (as KISS-ICP does), with its attributes.
+
+    Returns ``(points, *attributes)``; ``None`` attributes stay ``None``.
+    """
+    if len(points) == 0:
+        return (points, *attributes)
+    cells = np.floor(points / voxel_size).astype(np.int64) + (1 << 20)
+    # Pack three 21-bit cell indices into one int64 so np.unique runs on a flat array.
+    keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+    _, first = np.unique(keys, return_index=True)
+    first.sort()
+    return (points[first], *(None if a is None else a[first] for a in attributes))
+
+
+def crop_range(
+    points: np.ndarray, max_range: float, *attributes: np.ndarray | None, min_range: float = 0.0
+) -> tuple[np.ndarray, ...]:
+    """Keep the points whose distance to the origin lies in [min_range, max_range]."""
+    distance = np.linalg.norm(points, axis=1)
+    keep = (distance <= max_range) & (distance >= min_range)
+    return (points[keep], *(None if a is None else a[keep] for a in attributes))

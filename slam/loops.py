@@ -1,0 +1,204 @@
+"""Loop closure: retrieve candidates, check temporal consistency, verify by ICP.
+
+Every candidate the recognizer proposes becomes a ``LoopEdge`` with its decision and the
+reason, so reports can show what was rejected and why.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from descriptors.base import Recognizer
+from descriptors.retrieval import KeyIndex
+from slam.config import LoopConfig
+from slam.geometry import rotation_angle, yaw_rotation
+from slam.registration import align_places
+from slam.types import Place
+
+
+@dataclass
+class Keyframe:
+    """A keyframe: its scan, odometry pose, travelled distance and place cloud."""
+
+    id: int
+    scan_index: int
+    stamp_ns: int
+    pose: np.ndarray
+    travel: float
+    place: Place
+    descriptor: np.ndarray | None = None
+
+
+@dataclass
+class LoopEdge:
+    """A loop candidate between a query keyframe and an earlier match keyframe.
+
+    ``transform`` maps the query place frame into the match place frame (the measured
+    ``inv(pose_match) @ pose_query``); ``information`` is in GTSAM's Pose3 tangent order.
+    """
+
+    query_id: int
+    match_id: int
+    query_stamp_ns: int
+    match_stamp_ns: int
+    distance: float
+    yaw: float | None
+    accepted: bool = False
+    reason: str = ""
+    fitness: float = float("nan")
+    rmse: float = float("nan")
+    transform: np.ndarray = field(default_factory=lambda: np.eye(4))
+    information: np.ndarray = field(default_factory=lambda: np.eye(6))
+
+
+class LoopDetector:
+    """Feeds keyframes in order; returns the candidates each one raises, decided."""
+
+    def __init__(self, config: LoopConfig, recognizer: Recognizer) -> None:
+        self.config = config
+        self.recognizer = recognizer
+        self.keyframes: list[Keyframe] = []
+        self._index: KeyIndex | None = None
+        self._indexed = 0
+        # Per query keyframe: the match ids of its candidates under the distance threshold.
+        self._history: dict[int, list[int]] = {}
+        self._accepted: list[LoopEdge] = []
+
+    def _index_old_keyframes(self, travel: float) -> None:
+        # A keyframe becomes searchable once the robot has travelled far enough from it:
+        # recent places overlap trivially and are not loops.
+        while self._indexed < len(self.keyframes) and (
+            travel - self.keyframes[self._indexed].travel > self.config.exclude_recent
+        ):
+            old = self.keyframes[self._indexed]
+            key = self.recognizer.retrieval_key(old.descriptor)
+            if self._index is None:
+                self._index = KeyIndex(len(key))
+            self._index.add(old.id, key)
+            self._indexed += 1
+
+    def _ranked_candidates(self, keyframe: Keyframe) -> list[tuple[int, float, float | None]]:
+        if self._index is None:
+            return []
+        key = self.recognizer.retrieval_key(keyframe.descriptor)
+        ranked = []
+        for match_id, _ in self._index.search(key, self.config.top_k):
+            distance, yaw = self.recognizer.compare(keyframe.descriptor, self.keyframes[match_id].descriptor)
+            ranked.append((match_id, distance, yaw))
+        ranked.sort(key=lambda item: item[1])
+        return ranked
+
+    def _temporally_consistent(self, query_id: int, match_id: int) -> bool:
+        """True when the previous k-1 queries matched along a sequence through ``match_id``
+        (same direction: match ids decreasing with them; opposite direction: increasing)."""
+        k = self.config.temporal_consistency
+        if k <= 1:
+            return True
+        tolerance = self.config.consistency_tolerance
+        for direction in (1, -1):
+            if all(
+                any(
+                    abs(previous - (match_id - direction * step)) <= tolerance + step // 2
+                    for previous in self._history.get(query_id - step, [])
+                )
+                for step in range(1, k)
+            ):
+                return True
+        return False
+
+    def add(self, keyframe: Keyframe) -> list[LoopEdge]:
+        self.keyframes.append(keyframe)
+        self._index_old_keyframes(keyframe.travel)
+        ranked = self._ranked_candidates(keyframe)
+        close = [c for c in ranked if c[1] <= self.config.max_descriptor_distance]
+        self._history[keyframe.id] = [match_id for match_id, _, _ in close]
+        if not close:
+            return []
+        # The gates below accept a loop only within `reach` of where odometry puts the match,
+        # so the best candidate worth verifying is the best one inside that reach.
+        feasible = [c for c in close if self._odometry_separation(keyframe, c[0]) <= self._reach(keyframe, c[0])]
+        if not feasible:
+            return [self._edge(keyframe, close[0], "too far apart by odometry")]
+        if not self._temporally_consistent(keyframe.id, feasible[0][0]):
+            return [self._edge(keyframe, feasible[0], "temporally inconsistent")]
+        # Neighbouring places look alike to any descriptor (they share most of their scans):
+        # among the near-ties, verify the one odometry puts closest first.
+        margin = feasible[0][1] + self.config.descriptor_tie_margin
+        ties = sorted((c for c in feasible if c[1] <= margin), key=lambda c: self._odometry_separation(keyframe, c[0]))
+        feasible = ties + [c for c in feasible if c[1] > margin]
+        edges = []
+        for candidate in feasible[: self.config.verification.candidates]:
+            edge = self._edge(keyframe, candidate, "")
+            edges.append(edge)
+            neighbour = self._accepted_neighbour(keyframe.id, candidate[0])
+            if neighbour is not None:
+                edge.reason = f"next to accepted loop {neighbour.query_id}-{neighbour.match_id}"
+                break
+            self.verify(edge, keyframe, self.keyframes[candidate[0]])
+            if edge.accepted:
+                self._accepted.append(edge)
+                break
+        return edges
+
+    def _edge(self, query: Keyframe, candidate: tuple[int, float, float | None], reason: str) -> LoopEdge:
+        match_id, distance, yaw = candidate
+        return LoopEdge(
+            query_id=query.id, match_id=match_id, query_stamp_ns=query.stamp_ns,
+            match_stamp_ns=self.keyframes[match_id].stamp_ns, distance=distance, yaw=yaw, reason=reason,
+        )
+
+    def _accepted_neighbour(self, query_id: int, match_id: int) -> LoopEdge | None:
+        spacing = self.config.min_loop_spacing
+        for accepted in reversed(self._accepted):
+            if abs(accepted.query_id - query_id) <= spacing and abs(accepted.match_id - match_id) <= spacing:
+                return accepted
+        return None
+
+    def _allowed_disagreement(self, query: Keyframe, match: Keyframe) -> float:
+        ver = self.config.verification
+        return ver.max_odometry_disagreement + ver.drift_fraction * abs(query.travel - match.travel)
+
+    def _reach(self, query: Keyframe, match_id: int) -> float:
+        return self._allowed_disagreement(query, self.keyframes[match_id]) + self.config.verification.max_separation
+
+    def _odometry_separation(self, query: Keyframe, match_id: int) -> float:
+        return float(np.linalg.norm(query.pose[:3, 3] - self.keyframes[match_id].pose[:3, 3]))
+
+    def verify(self, edge: LoopEdge, query: Keyframe, match: Keyframe) -> None:
+        """ICP between the two places, from the descriptor's yaw and from the odometry's
+        relative pose (the better fit wins); then gate on fit and on agreement with odometry.
+
+        Odometry drifts slowly, so a loop that moves a place further than the drift allows
+        is an alias (the next orchard row, the twin corridor), however well ICP fits it.
+        """
+        ver = self.config.verification
+        odometry_relative = np.linalg.inv(match.pose) @ query.pose
+        allowed = self._allowed_disagreement(query, match)
+        initials = [odometry_relative]
+        if edge.yaw is not None:
+            initials.insert(0, yaw_rotation(edge.yaw))
+        alignment = max(
+            (align_places(query.place.points, match.place.points, initial, ver) for initial in initials),
+            key=lambda result: result.fitness,
+        )
+        edge.fitness, edge.rmse = alignment.fitness, alignment.rmse
+        edge.transform, edge.information = alignment.transform, alignment.information
+        disagreement = np.linalg.inv(odometry_relative) @ alignment.transform
+        offset = float(np.linalg.norm(disagreement[:3, 3]))
+        turn = float(np.degrees(rotation_angle(disagreement)))
+        separation = float(np.linalg.norm(alignment.transform[:3, 3]))
+        if separation > ver.max_separation:
+            edge.reason = f"places {separation:.1f} m apart > {ver.max_separation:.1f} m"
+        elif alignment.fitness < ver.min_fitness:
+            edge.reason = f"fitness {alignment.fitness:.2f} < {ver.min_fitness:.2f}"
+        elif alignment.rmse > ver.max_rmse:
+            edge.reason = f"rmse {alignment.rmse:.3f} > {ver.max_rmse:.3f}"
+        elif offset > allowed:
+            edge.reason = f"odometry disagrees by {offset:.2f} m > {allowed:.2f} m"
+        elif turn > ver.max_rotation_disagreement_deg:
+            edge.reason = f"odometry disagrees by {turn:.0f} deg"
+        else:
+            edge.accepted = True
+            edge.reason = "accepted"

@@ -1,0 +1,52 @@
+"""The corrected outputs: per-scan trajectory and the map cloud."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from slam.geometry import interpolate_poses, transform_points, voxel_downsample
+from slam.keyframes import Segment
+
+
+def correct_scan_poses(
+    scan_stamps_ns: np.ndarray,
+    scan_poses: np.ndarray,
+    keyframe_stamps_ns: np.ndarray,
+    keyframe_odometry: np.ndarray,
+    keyframe_optimized: np.ndarray,
+) -> np.ndarray:
+    """Apply to every scan the correction of its keyframes, interpolated in time.
+
+    The correction of keyframe k is ``optimized_k @ inv(odometry_k)`` (a map-frame transform);
+    a scan between two keyframes gets the slerp/lerp of their corrections.
+    """
+    corrections = keyframe_optimized @ np.linalg.inv(keyframe_odometry)
+    relative_time = (np.asarray(keyframe_stamps_ns) - keyframe_stamps_ns[0]) * 1e-9
+    scan_time = (np.asarray(scan_stamps_ns) - keyframe_stamps_ns[0]) * 1e-9
+    return interpolate_poses(relative_time, corrections, scan_time) @ scan_poses
+
+
+def assemble_map(
+    segments: Sequence[Segment], keyframe_poses: np.ndarray, voxel_size: float
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """All segments moved by their keyframes' poses, merged at ``voxel_size``."""
+    points = [transform_points(keyframe_poses[s.keyframe_id], s.points.astype(np.float64)) for s in segments]
+    has_intensity = all(s.intensity is not None for s in segments)
+    intensity = np.concatenate([s.intensity for s in segments]) if has_intensity and segments else None
+    if not points:
+        return np.empty((0, 3)), None
+    return voxel_downsample(np.concatenate(points), voxel_size, intensity)
+
+
+def write_ply(path: str | Path, points: np.ndarray, intensity: np.ndarray | None) -> None:
+    """Binary PLY with float x y z and, when known, a float ``intensity`` property."""
+    import open3d as o3d
+
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+    if intensity is not None:
+        cloud.point["intensity"] = o3d.core.Tensor(np.asarray(intensity, dtype=np.float32).reshape(-1, 1))
+    if not o3d.t.io.write_point_cloud(str(path), cloud, write_ascii=False):
+        raise OSError(f"could not write {path}")

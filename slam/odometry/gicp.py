@@ -1,0 +1,85 @@
+"""GICP odometry against a local Gaussian voxel map (small_gicp).
+
+Each deskewed scan is registered to a sliding voxel map of the recent scans (least recently
+seen voxels are dropped), coarse to fine. The initial guess is the constant-velocity
+prediction *and* the no-motion one; when neither explains the scan well (hand-held sensors
+swinging 20-30 degrees between 2 Hz sweeps, sharp turns), yaw-offset hypotheses are tried too
+and the one with the most inliers wins. The registration Hessian is kept per scan: it tells
+which directions the scene constrains (the corridor problem) and feeds the pose graph.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam.config import OdometryConfig
+from slam.geometry import crop_range, deskew, yaw_rotation
+from slam.odometry import OdometryStep
+from slam.types import Scan
+
+
+class GicpOdometry:
+    def __init__(self, config: OdometryConfig) -> None:
+        import small_gicp
+
+        self._small_gicp = small_gicp
+        self.config = config
+        gicp = config.gicp
+        self.local_map = small_gicp.GaussianVoxelMap(gicp.map_voxel_size)
+        self.local_map.set_lru(horizon=gicp.map_horizon, clear_cycle=10)
+        self.threads = config.max_threads or 2
+        self.pose = np.eye(4)
+        self.delta = np.eye(4)
+        self._last_stamp_ns: int | None = None
+        self._last_period = 0.0
+        self._started = False
+        self.hypotheses_tried = 0
+
+    def _align(self, source, initial: np.ndarray):
+        result = None
+        transform = initial
+        for distance in self.config.gicp.correspondence_schedule:
+            result = self._small_gicp.align(
+                self.local_map, source, transform,
+                max_correspondence_distance=distance, num_threads=self.threads,
+                max_iterations=self.config.gicp.max_iterations,
+            )
+            transform = result.T_target_source
+        return result
+
+    def _best_of(self, source, initials: list[np.ndarray]):
+        """(inlier share, result) of the initial guess that registers best."""
+        scored = []
+        for initial in initials:
+            result = self._align(source, initial)
+            scored.append((result.num_inliers / max(source.size(), 1), result))
+        return max(scored, key=lambda item: item[0])
+
+    def register(self, scan: Scan) -> OdometryStep:
+        cfg = self.config
+        points, intensity, times = crop_range(
+            scan.points, cfg.max_range, scan.intensity, scan.time, min_range=cfg.min_range
+        )
+        if self._last_stamp_ns is not None:
+            self._last_period = (scan.stamp_ns - self._last_stamp_ns) * 1e-9
+        self._last_stamp_ns = scan.stamp_ns
+        if cfg.deskew and times is not None and self._last_period > 0:
+            points = deskew(points, times, self.delta, self._last_period)
+        source, _ = self._small_gicp.preprocess_points(
+            points, downsampling_resolution=cfg.voxel_size, num_neighbors=10, num_threads=self.threads
+        )
+        information = None
+        if self._started and source.size() > 0:
+            best = self._best_of(source, [self.pose @ self.delta, self.pose])
+            if best[0] < cfg.gicp.hypothesis_inlier_ratio:
+                # Neither guess explains the scan: widen the search around the last pose.
+                self.hypotheses_tried += 1
+                wider = [self.pose @ yaw_rotation(np.radians(a)) for a in cfg.gicp.yaw_hypotheses_deg]
+                best = max(best, self._best_of(source, wider), key=lambda item: item[0])
+            new_pose = best[1].T_target_source
+            information = np.asarray(best[1].H)
+            self.delta = np.linalg.inv(self.pose) @ new_pose
+            self.pose = new_pose
+        self._started = True
+        self.local_map.insert(source, self.pose)
+        return OdometryStep(pose=self.pose.copy(), points=points, intensity=intensity, information=information)

@@ -7,4 +7,4 @@ odometry:
   voxel_size: 0.25
 keyframes:
   distance: 1.0
-  place_length: 20.0
+  place_length: 10.0

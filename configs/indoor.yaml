@@ -1,7 +1,8 @@
-# Office floors: short ranges, featureless corridors.
+# Office floors: short ranges, long featureless corridors where point-to-point ICP stalls.
 odometry:
+  backend: gicp
   max_range: 40.0
-  voxel_size: 0.25
+  voxel_size: 0.2
 keyframes:
   distance: 1.0
   place_length: 15.0

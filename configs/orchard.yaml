@@ -2,7 +2,9 @@
 # perfect to ICP, so loops must agree with odometry (which drifts little there) and with
 # several consecutive queries.
 odometry:
+  backend: gicp
   max_range: 60.0
+  voxel_size: 0.25
 keyframes:
   distance: 1.0
   place_length: 20.0

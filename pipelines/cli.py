@@ -189,5 +189,7 @@ def version() -> None:
     typer.echo(slam.__version__)
 
 
-def main() -> None:  # pragma: no cover - console entry point alias
+
+
+if __name__ == "__main__":
     app()

@@ -36,7 +36,8 @@ class GicpConfig(_Section):
     )
     max_iterations: int = Field(20, ge=1)
     hypothesis_inlier_ratio: float = Field(
-        0.8, ge=0, le=1, description="below this inlier share, try the yaw hypotheses too"
+        0.8, ge=0, le=1,
+        description="below this share of the recent inlier share, try the yaw hypotheses too",
     )
     yaw_hypotheses_deg: list[float] = Field(default_factory=lambda: [-24.0, -12.0, 12.0, 24.0])
 
@@ -67,7 +68,7 @@ class OdometryConfig(_Section):
 class KeyframeConfig(_Section):
     distance: float = Field(1.0, gt=0, description="new keyframe after this much travel (m)")
     rotation_deg: float = Field(15.0, gt=0, description="... or this much rotation")
-    place_length: float = Field(20.0, gt=0, description="travel (m) of the scans a place holds")
+    place_length: float = Field(10.0, gt=0, description="travel (m) of the scans a place holds")
     place_voxel_size: float | None = Field(
         None, gt=0, description="default: the odometry voxel, within [0.2, 0.5]"
     )
@@ -111,7 +112,7 @@ class VerificationConfig(_Section):
 
 class LoopConfig(_Section):
     exclude_recent: float | None = Field(
-        None, ge=0, description="travel (m) before a keyframe can be matched; default: place length"
+        None, ge=0, description="travel (m) before a keyframe can be matched; default: place length / 2"
     )
     top_k: int = Field(10, ge=1)
     max_descriptor_distance: float = Field(0.35, gt=0)
@@ -164,7 +165,7 @@ class LoopmapConfig(_Section):
         if kf.place_max_range is None:
             kf.place_max_range = odo.max_range
         if self.loops.exclude_recent is None:
-            self.loops.exclude_recent = kf.place_length
+            self.loops.exclude_recent = kf.place_length / 2.0
         ver = self.loops.verification
         if ver.voxel_size is None:
             ver.voxel_size = max(2.0 * kf.place_voxel_size, 0.3)

@@ -49,6 +49,47 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: flo
     return np.einsum("nij,nj->ni", rotations, points) + translations
 
 
+def scaled_motion(motion: np.ndarray, fraction: float) -> np.ndarray:
+    """The (4,4) pose ``motion^fraction`` (first-order in translation, as ``relative_motion_at``)."""
+    rotations, translations = relative_motion_at(motion, np.array([fraction]))
+    scaled = np.eye(4)
+    scaled[:3, :3], scaled[:3, 3] = rotations[0], translations[0]
+    return scaled
+
+
+class MotionModel:
+    """Per-sweep motion for deskewing, averaged over the last few scans.
+
+    Deskewing with the last scan-to-scan delta alone feeds registration errors straight
+    back into the next deskew: an error of the delta shifts the deskewed cloud by half of it,
+    registration answers with the opposite shift, and the loop oscillates with growing
+    amplitude along weakly constrained directions (orchard rows). Averaging the velocity over
+    ``window`` scans damps that loop.
+    """
+
+    def __init__(self, window: int = 4) -> None:
+        self.window = window
+        self._stamps: list[int] = []
+        self._poses: list[np.ndarray] = []
+
+    def update(self, stamp_ns: int, pose: np.ndarray) -> None:
+        self._stamps.append(stamp_ns)
+        self._poses.append(pose.copy())
+        if len(self._poses) > self.window + 1:
+            self._stamps.pop(0)
+            self._poses.pop(0)
+
+    def delta(self, period: float) -> np.ndarray | None:
+        """Motion over ``period`` seconds at the recent average velocity (None before 2 scans)."""
+        if len(self._poses) < 2:
+            return None
+        span = (self._stamps[-1] - self._stamps[0]) * 1e-9
+        if span <= 0:
+            return None
+        motion = np.linalg.inv(self._poses[0]) @ self._poses[-1]
+        return scaled_motion(motion, period / span)
+
+
 def interpolate_poses(
     stamps: np.ndarray, poses: np.ndarray, query_stamps: np.ndarray
 ) -> np.ndarray:

@@ -4,16 +4,19 @@ Each deskewed scan is registered to a sliding voxel map of the recent scans (lea
 seen voxels are dropped), coarse to fine. The initial guess is the constant-velocity
 prediction *and* the no-motion one; when neither explains the scan well (hand-held sensors
 swinging 20-30 degrees between 2 Hz sweeps, sharp turns), yaw-offset hypotheses are tried too
-and the one with the most inliers wins. The registration Hessian is kept per scan: it tells
+and the one with the most inliers wins. "Well" is relative to the inlier share of the
+last scans, since open or narrow-FOV scenes never reach a fixed one. The registration Hessian is kept per scan: it tells
 which directions the scene constrains (the corridor problem) and feeds the pose graph.
 """
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.geometry import crop_range, deskew, yaw_rotation
+from slam.geometry import MotionModel, crop_range, deskew, yaw_rotation
 from slam.odometry import OdometryStep
 from slam.types import Scan
 
@@ -32,8 +35,11 @@ class GicpOdometry:
         self.delta = np.eye(4)
         self._last_stamp_ns: int | None = None
         self._last_period = 0.0
+        self.motion = MotionModel()
         self._started = False
         self.hypotheses_tried = 0
+        # Inlier shares of the last scans: what "explains the scan well" means in this scene.
+        self._recent_inliers: deque[float] = deque(maxlen=20)
 
     def _align(self, source, initial: np.ndarray):
         result = None
@@ -63,23 +69,30 @@ class GicpOdometry:
         if self._last_stamp_ns is not None:
             self._last_period = (scan.stamp_ns - self._last_stamp_ns) * 1e-9
         self._last_stamp_ns = scan.stamp_ns
-        if cfg.deskew and times is not None and self._last_period > 0:
-            points = deskew(points, times, self.delta, self._last_period)
+        motion = self.motion.delta(self._last_period)
+        if cfg.deskew and times is not None and motion is not None:
+            points = deskew(points, times, motion, self._last_period)
         source, _ = self._small_gicp.preprocess_points(
             points, downsampling_resolution=cfg.voxel_size, num_neighbors=10, num_threads=self.threads
         )
         information = None
         if self._started and source.size() > 0:
-            best = self._best_of(source, [self.pose @ self.delta, self.pose])
-            if best[0] < cfg.gicp.hypothesis_inlier_ratio:
-                # Neither guess explains the scan: widen the search around the last pose.
+            typical = float(np.median(self._recent_inliers)) if self._recent_inliers else 1.0
+            good_enough = cfg.gicp.hypothesis_inlier_ratio * typical
+            # Cheapest first: constant velocity; then standing still; then turned in yaw.
+            best = self._best_of(source, [self.pose @ self.delta])
+            if best[0] < good_enough:
+                best = max(best, self._best_of(source, [self.pose]), key=lambda item: item[0])
+            if best[0] < good_enough:
                 self.hypotheses_tried += 1
                 wider = [self.pose @ yaw_rotation(np.radians(a)) for a in cfg.gicp.yaw_hypotheses_deg]
                 best = max(best, self._best_of(source, wider), key=lambda item: item[0])
+            self._recent_inliers.append(best[0])
             new_pose = best[1].T_target_source
             information = np.asarray(best[1].H)
             self.delta = np.linalg.inv(self.pose) @ new_pose
             self.pose = new_pose
         self._started = True
         self.local_map.insert(source, self.pose)
+        self.motion.update(scan.stamp_ns, self.pose)
         return OdometryStep(pose=self.pose.copy(), points=points, intensity=intensity, information=information)

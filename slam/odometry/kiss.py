@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.geometry import crop_range, deskew
+from slam.geometry import MotionModel, crop_range, deskew
 from slam.odometry import OdometryStep
 from slam.types import Scan
 
@@ -42,6 +42,7 @@ class KissOdometry:
         self.kiss = KissICP(kiss_config(config))
         self._last_stamp_ns: int | None = None
         self._last_period = 0.0
+        self.motion = MotionModel()
 
     def register(self, scan: Scan) -> OdometryStep:
         points, intensity, times = crop_range(
@@ -51,8 +52,9 @@ class KissOdometry:
         if self._last_stamp_ns is not None:
             self._last_period = (scan.stamp_ns - self._last_stamp_ns) * 1e-9
         self._last_stamp_ns = scan.stamp_ns
-        if self.config.deskew and times is not None and self._last_period > 0:
-            # last_delta is the motion over the previous period; assume it continues.
-            points = deskew(points, times, self.kiss.last_delta, self._last_period)
+        motion = self.motion.delta(self._last_period)
+        if self.config.deskew and times is not None and motion is not None:
+            points = deskew(points, times, motion, self._last_period)
         self.kiss.register_frame(points, np.empty(0))
+        self.motion.update(scan.stamp_ns, self.kiss.last_pose)
         return OdometryStep(pose=self.kiss.last_pose.copy(), points=points, intensity=intensity)

@@ -1,0 +1,182 @@
+"""`map build` end to end on real bags and on a simulated orchard, through the CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam.evaluation import absolute_trajectory_error
+from slam.trajectory import read_tum
+
+OUTPUTS = (
+    "map.ply", "trajectory.tum", "odometry.tum", "keyframes.tum", "loops.csv",
+    "graph.g2o", "config.yaml", "summary.json",
+)
+LOOP_HEADER = "query_id,match_id,query_stamp,match_stamp,distance,yaw,fitness,rmse,accepted,reason"
+
+
+def run_map(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900
+    )
+
+
+def _loops(out: Path) -> list[dict]:
+    with open(out / "loops.csv") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def balm_build(real_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("balm") / "out"
+    result = run_map("build", str(real_data / "balm_ouster" / "bag"), "--out", str(out), "--quiet")
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_balm_outputs_are_complete(balm_build: Path) -> None:
+    for name in OUTPUTS:
+        assert (balm_build / name).stat().st_size > 0, name
+    assert (balm_build / "loops.csv").read_text().splitlines()[0] == LOOP_HEADER
+    summary = json.loads((balm_build / "summary.json").read_text())
+    assert summary["scans"] == 177
+    assert summary["keyframes"] > 20
+    assert set(summary["stage_seconds"]) >= {"odometry", "keyframes", "loops", "optimization", "mapping"}
+    stamps, poses = read_tum(balm_build / "trajectory.tum")
+    assert len(stamps) == 177 and np.allclose(poses[0], np.eye(4), atol=1e-6)
+    import open3d as o3d
+
+    cloud = o3d.t.io.read_point_cloud(str(balm_build / "map.ply"))
+    assert len(cloud.point.positions) == summary["map_points"] > 10_000
+    assert "intensity" in cloud.point
+
+
+def test_balm_closes_the_revisit(balm_build: Path, real_data: Path) -> None:
+    """Scans ~114 and ~176 are 2.2 m apart: the end of the walk must be tied back to it."""
+    reference = read_tum(real_data / "balm_ouster" / "reference_lio_tum.txt")
+    scan_stamps = reference[0] * 1e-9
+    accepted = [row for row in _loops(balm_build) if row["accepted"] == "1"]
+    assert accepted, "no loop accepted"
+    revisit = [
+        row for row in accepted
+        if float(row["query_stamp"]) >= scan_stamps[160] and scan_stamps[100] <= float(row["match_stamp"]) <= scan_stamps[125]
+    ]
+    assert revisit, f"no accepted loop at the revisit: {accepted}"
+
+
+def test_balm_trajectory_matches_the_reference(balm_build: Path, real_data: Path) -> None:
+    # The reference is the authors' lidar-inertial odometry; consecutive poses agree to
+    # 5-8 cm, so 0.25 m RMSE (measured: 0.06 m) is far below any tracking failure
+    # (KISS-ICP with its defaults ends at 6.8 m on this bag).
+    reference = read_tum(real_data / "balm_ouster" / "reference_lio_tum.txt")
+    optimized = absolute_trajectory_error(read_tum(balm_build / "trajectory.tum"), reference)
+    odometry = absolute_trajectory_error(read_tum(balm_build / "odometry.tum"), reference)
+    assert optimized.rmse < 0.25
+    assert optimized.rmse <= odometry.rmse + 0.02
+
+
+def test_hku_livox_lands_near_the_optimized_reference(real_data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "hku"
+    result = run_map("build", str(real_data / "hku_mb_livox" / "bag"), "--out", str(out), "--quiet")
+    assert result.returncode == 0, result.stderr
+    reference = read_tum(real_data / "hku_mb_livox" / "optimized_poses_tum.txt")
+    error = absolute_trajectory_error(read_tum(out / "trajectory.tum"), reference)
+    assert error.rmse < 0.5  # KISS-ICP alone: 1.5 m; measured here: 0.09 m
+
+
+@pytest.fixture(scope="module")
+def orchard_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    from pipelines.simulate import run_simulate
+
+    root = tmp_path_factory.mktemp("orchard")
+    run_simulate("orchard", root / "sim", seed=3, rows=3, row_length=20.0, cruises=2, progress=False)
+    out = root / "build"
+    result = run_map(
+        "build", str(root / "sim" / "bag"), "--config", "orchard", "--gt",
+        str(root / "sim" / "ground_truth.tum"), "--out", str(out), "--quiet",
+    )
+    assert result.returncode == 0, result.stderr
+    return root / "sim", out
+
+
+def test_orchard_build_accepts_no_false_loop_and_never_worsens_odometry(orchard_build) -> None:
+    sim, out = orchard_build
+    summary = json.loads((out / "summary.json").read_text())
+    gt = summary["ground_truth"]
+    assert gt["false_loops"] == 0
+    assert gt["optimized_ate_rmse_m"] <= gt["odometry_ate_rmse_m"] + 0.02
+    assert gt["optimized_ate_rmse_m"] < 0.5
+    # Every accepted loop joins places within 3 m in ground truth.
+    truth = read_tum(sim / "ground_truth.tum")
+    for row in _loops(out):
+        if row["accepted"] != "1":
+            continue
+        ids = np.searchsorted(truth[0], [float(row["query_stamp"]) * 1e9 - 1e3, float(row["match_stamp"]) * 1e9 - 1e3])
+        a, b = truth[1][ids[0], :3, 3], truth[1][ids[1], :3, 3]
+        assert np.linalg.norm(a - b) <= 3.0
+
+
+# -- bad input: one line on stderr, exit code 2, nothing written --------------------------
+
+def _assert_clean_failure(result: subprocess.CompletedProcess, *fragments: str) -> None:
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0]
+
+
+def test_missing_path(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    _assert_clean_failure(run_map("build", str(tmp_path / "nope.mcap"), "--out", str(out)), "nope.mcap")
+    assert not out.exists()
+
+
+def test_unknown_format(tmp_path: Path) -> None:
+    bogus = tmp_path / "scan.txt"
+    bogus.write_text("not a bag\n")
+    _assert_clean_failure(run_map("build", str(bogus), "--out", str(tmp_path / "out")))
+    assert not (tmp_path / "out").exists()
+
+
+def test_empty_folder(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    _assert_clean_failure(run_map("build", str(tmp_path / "empty"), "--out", str(tmp_path / "out")))
+
+
+def test_unknown_config_names_the_choices(real_data: Path, tmp_path: Path) -> None:
+    result = run_map("build", str(real_data / "balm_ouster" / "bag"), "--config", "nosuch", "--out", str(tmp_path / "o"))
+    _assert_clean_failure(result, "nosuch", "orchard")
+
+
+def test_invalid_config_value_names_the_key(real_data: Path, tmp_path: Path) -> None:
+    config = tmp_path / "bad.yaml"
+    config.write_text("loops:\n  verification:\n    min_fitness: 2.0\n")
+    result = run_map("build", str(real_data / "balm_ouster" / "bag"), "--config", str(config), "--out", str(tmp_path / "o"))
+    _assert_clean_failure(result, "loops.verification.min_fitness")
+
+
+def test_existing_output_is_kept_without_force(real_data: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep me")
+    result = run_map("build", str(real_data / "balm_ouster" / "bag"), "--out", str(out))
+    _assert_clean_failure(result, "--force")
+    assert [p.name for p in out.iterdir()] == ["precious.txt"]
+
+
+def test_dump_config_resolves_derived_values() -> None:
+    result = run_map("dump-config", "orchard")
+    assert result.returncode == 0, result.stderr
+    import yaml
+
+    config = yaml.safe_load(result.stdout)
+    assert config["odometry"]["voxel_size"] > 0
+    assert config["loops"]["exclude_recent"] == config["keyframes"]["place_length"] / 2

@@ -135,7 +135,7 @@ class GraphConfig(_Section):
     )
     odometry_sigma_rotation_deg: float = Field(0.2, gt=0, description="deg per metre travelled")
     odometry_sigma_floor: float = Field(0.01, gt=0, description="minimum std dev (m, rad)")
-    robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
+    robust_kernel: Literal["gnc", "cauchy", "huber", "none"] = "gnc"
     robust_kernel_width: float = Field(1.0, gt=0)
     max_iterations: int = Field(100, ge=1)
 

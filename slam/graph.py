@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
@@ -18,6 +18,7 @@ class GraphResult:
     initial_error: float
     final_error: float
     iterations: int
+    loop_weights: list[float] = field(default_factory=list)  # per accepted loop; GNC: 0 = rejected
 
 
 def loop_covariance(edge: LoopEdge, config: VerificationConfig) -> np.ndarray:
@@ -73,8 +74,8 @@ def build_graph(
         if not edge.accepted:
             continue
         noise = gtsam.noiseModel.Gaussian.Covariance(loop_covariance(edge, verification))
-        if not robust:
-            pass
+        if not robust or config.robust_kernel in ("gnc", "none"):
+            pass  # GNC weighs Gaussian factors itself
         elif config.robust_kernel == "cauchy":
             noise = gtsam.noiseModel.Robust.Create(
                 gtsam.noiseModel.mEstimator.Cauchy.Create(config.robust_kernel_width), noise
@@ -98,14 +99,29 @@ def optimize(
 
     graph, values = build_graph(odometry_poses, loops, config, verification)
     initial_error = graph.error(values)
-    if not any(edge.accepted for edge in loops):
+    accepted = sum(1 for edge in loops if edge.accepted)
+    if not accepted:
         return GraphResult(np.array(odometry_poses, copy=True), initial_error, initial_error, 0)
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(config.max_iterations)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = optimizer.optimize()
+    lm = gtsam.LevenbergMarquardtParams()
+    lm.setMaxIterations(config.max_iterations)
+    weights = [1.0] * accepted
+    if config.robust_kernel == "gnc":
+        # Graduated non-convexity: starts convex and tightens towards truncated least squares,
+        # so a large but true drift correction is not mistaken for an outlier the way a fixed
+        # Cauchy/Huber width mistakes it; prior and odometry factors are known inliers.
+        params = gtsam.GncLMParams(lm)
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setKnownInliers(list(range(len(odometry_poses))))
+        optimizer = gtsam.GncLMOptimizer(graph, values, params)
+        result = optimizer.optimize()
+        weights = [float(w) for w in np.asarray(optimizer.getWeights())[len(odometry_poses):]]
+        iterations = -1
+    else:
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, lm)
+        result = optimizer.optimize()
+        iterations = optimizer.iterations()
     poses = np.stack([result.atPose3(i).matrix() for i in range(len(odometry_poses))])
-    return GraphResult(poses, initial_error, graph.error(result), optimizer.iterations())
+    return GraphResult(poses, initial_error, graph.error(result), iterations, weights)
 
 
 def write_g2o(

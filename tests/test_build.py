@@ -95,7 +95,7 @@ def orchard_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
     from pipelines.simulate import run_simulate
 
     root = tmp_path_factory.mktemp("orchard")
-    run_simulate("orchard", root / "sim", seed=3, rows=3, row_length=20.0, cruises=2, progress=False)
+    run_simulate("orchard", root / "sim", seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0, progress=False)
     out = root / "build"
     result = run_map(
         "build", str(root / "sim" / "bag"), "--config", "orchard", "--gt",

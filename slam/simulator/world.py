@@ -595,7 +595,7 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
     # Leaf clusters: the first k potential clusters of each tree, size set by the season.
     leaf_count = np.where(removed, 0, np.round(n_leaf * canopy.leaf_fraction * np.minimum(vigor, 1.0 / canopy.leaf_fraction)))
     leaf_count = np.where(pruned, np.round(leaf_count * 0.6), leaf_count).astype(np.int64)
-    # Height in the canopy with density ~ cross-section: zeta = 1 - u^(1/(2p+1)).
+    # Relative height in the canopy, denser where the canopy is wider (inverse CDF per tree).
     zeta = _sample_canopy_heights(leaf_u, canopy_shape)
     leaf_z = stub_height[:, None] + 0.1 + zeta * (span[:, None] - 0.1)
     radius_at = canopy_radius[:, None] * _canopy_profile(zeta, canopy_shape[:, None]) * leaf_radial

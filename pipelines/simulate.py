@@ -1,0 +1,188 @@
+"""``map simulate``: write a simulated LiDAR session (bag + ground truth + world description).
+
+Output folder ``OUT``::
+
+    OUT/bag/               rosbag2 (mcap): sensor_msgs/msg/PointCloud2 on ``topic`` (x y z
+                           intensity ring time), nav_msgs/msg/Odometry ground truth on ``gt_topic``
+    OUT/ground_truth.tum   sensor pose at every header stamp, map frame = first scan's sensor frame
+    OUT/world.json         every parameter, the seed, and the world-frame pose of the first scan
+
+Everything is written into a hidden temporary folder next to ``OUT`` and renamed into place at
+the end, so an interrupted run never leaves a half-written session behind.  The heavy modules
+(Open3D, rosbags) are imported only when a simulation runs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import Any
+
+from slam.errors import LoopmapError
+
+BAG_DIR = "bag"
+GROUND_TRUTH_FILE = "ground_truth.tum"
+WORLD_FILE = "world.json"
+
+
+def simulation_options(world: str) -> dict[str, dict[str, Any]]:
+    """Layout, vehicle and route options ``run_simulate(**layout)`` accepts for ``world``.
+
+    ``{name: {"default": ..., "description": ..., "group": "layout" | "vehicle" | "route"}}``:
+    what a CLI needs to offer them as flags.
+    """
+    from slam.simulator.session import SimulationConfig
+    from slam.simulator.trajectory import VehicleConfig
+    from slam.simulator.world import layout_model
+
+    options: dict[str, dict[str, Any]] = {}
+    for name, info in layout_model(world).model_fields.items():
+        options[name] = {"default": info.default, "description": info.description, "group": "layout"}
+    vehicle = VehicleConfig.default_for(world)
+    for name, info in VehicleConfig.model_fields.items():
+        options[name] = {"default": getattr(vehicle, name), "description": info.description, "group": "vehicle"}
+    config = SimulationConfig(world=world)
+    options["opposite_cruise"] = {
+        "default": config.resolved_opposite_cruise, "group": "route",
+        "description": "drive the last cruise (orchard) / lap (indoor) the other way round"}
+    options["cruise_offset"] = {
+        "default": config.resolved_cruise_offset, "group": "route",
+        "description": "sideways offset step between successive cruises / laps (m)"}
+    return options
+
+
+def _check_output(out: Path, force: bool) -> None:
+    if out.is_symlink() or (out.exists() and not out.is_dir()):
+        raise LoopmapError(f"output {out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise LoopmapError(f"output folder {out} is not empty (pass --force to replace it)")
+
+
+def _with_progress(scans: Iterable[Any], total: int, enabled: bool) -> Iterator[Any]:
+    if not enabled:
+        yield from scans
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    columns = (TextColumn("simulating"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("scans", total=total)
+        for scan in scans:
+            yield scan
+            bar.advance(task)
+
+
+def run_simulate(
+    world: str,
+    out: Path,
+    *,
+    season: str = "summer",
+    seed: int = 7,
+    sensor: str = "vlp16",
+    scans: int | None = None,
+    cruises: int = 2,
+    reverse: bool = False,
+    route_offset: tuple[float, float] = (0.0, 0.0),
+    topic: str = "/points",
+    gt_topic: str | None = "/ground_truth",
+    force: bool = False,
+    progress: bool = True,
+    **layout: Any,
+) -> dict[str, Any]:
+    """Simulate ``world`` ("orchard" | "indoor") and write ``out/{bag,ground_truth.tum,world.json}``.
+
+    ``layout`` takes the world's layout options (orchard: rows, row_length, row_spacing, ...;
+    indoor: ring_length, ring_width, corridor_width, ...), vehicle options (max_speed,
+    mount_height, ...) and route options (opposite_cruise, cruise_offset); see
+    :func:`simulation_options`.  Same arguments -> byte-identical bag and ground truth.
+    Returns a summary: scans, duration_s, path_length_m, points, paths, elapsed time.
+    """
+    from slam.simulator.session import Simulation, SimulationConfig
+
+    started = time.perf_counter()
+    out = Path(out)
+    if not topic.startswith("/"):
+        raise LoopmapError(f"topic {topic!r} must start with '/'")
+    if gt_topic is not None and (not gt_topic.startswith("/") or gt_topic == topic):
+        raise LoopmapError(f"ground-truth topic {gt_topic!r} must start with '/' and differ from {topic!r}")
+    config = SimulationConfig.from_options(
+        world, season=season, seed=seed, sensor=sensor, scans=scans, cruises=cruises, reverse=reverse,
+        route_offset=tuple(route_offset), **layout,
+    )
+    _check_output(out, force)
+    simulation = Simulation(config)
+    stamps_ns, poses = simulation.ground_truth()
+
+    from slam.io.writer import write_bag
+    from slam.trajectory import write_tum
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    staging.chmod(0o777 & ~umask)  # mkdtemp makes it private; the result is an ordinary folder
+    points = 0
+
+    def counted(stream: Iterable[Any]) -> Iterator[Any]:
+        nonlocal points
+        for scan in stream:
+            points += len(scan.points)
+            yield scan
+
+    try:
+        odometry = list(zip(stamps_ns.tolist(), poses)) if gt_topic else None
+        write_bag(
+            staging / BAG_DIR,
+            _with_progress(counted(simulation.scans()), simulation.n_scans, progress),
+            storage="mcap",
+            topic=topic,
+            frame_id="lidar",
+            odometry=odometry,
+            odometry_topic=gt_topic or "/ground_truth",
+        )
+        write_tum(staging / GROUND_TRUTH_FILE, stamps_ns, poses)
+        metadata = simulation.metadata(topics={"points": topic, "ground_truth": gt_topic})
+        (staging / WORLD_FILE).write_text(json.dumps(metadata, indent=2) + "\n")
+        _replace(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    elapsed = time.perf_counter() - started
+    summary = {
+        "out": str(out),
+        "world": config.world,
+        "season": config.season if config.world == "orchard" else None,
+        "sensor": config.sensor,
+        "scans": simulation.n_scans,
+        "duration_s": round(simulation.duration, 3),
+        "path_length_m": round(simulation.driven_length(), 3),
+        "points": points,
+        "bag": str(out / BAG_DIR),
+        "ground_truth": str(out / GROUND_TRUTH_FILE),
+        "world_json": str(out / WORLD_FILE),
+        "elapsed_s": round(elapsed, 3),
+        "scans_per_s": round(simulation.n_scans / elapsed, 2) if elapsed > 0 else None,
+    }
+    return summary
+
+
+def _replace(staging: Path, out: Path) -> None:
+    """Move the finished ``staging`` folder to ``out``, replacing an empty or forced ``out``."""
+    if out.exists():
+        retired = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+        retired.rmdir()
+        out.rename(retired)
+        try:
+            staging.rename(out)
+        except BaseException:
+            retired.rename(out)
+            raise
+        shutil.rmtree(retired, ignore_errors=True)
+    else:
+        staging.rename(out)

@@ -1,0 +1,215 @@
+"""The pieces under `map build`: config, pose graph, trajectory correction, staged outputs,
+odometry on real scans, place verification, ATE."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam.config import LoopmapConfig, load_config
+from slam.errors import LoopmapError
+from slam.evaluation import absolute_trajectory_error
+from slam.geometry import deskew, interpolate_poses, transform_points, voxel_downsample, yaw_rotation
+from slam.loops import LoopEdge
+
+
+def _pose(x: float, y: float = 0.0, yaw: float = 0.0) -> np.ndarray:
+    pose = yaw_rotation(yaw)
+    pose[:2, 3] = [x, y]
+    return pose
+
+
+# -- config ------------------------------------------------------------------------------
+
+def test_presets_resolve_and_derive_defaults() -> None:
+    for name in ("default", "orchard", "indoor"):
+        config = load_config(name)
+        assert config.odometry.voxel_size > 0
+        assert config.loops.verification.inlier_distance == config.loops.verification.voxel_size
+        assert config.loops.exclude_recent == config.keyframes.place_length / 2
+
+
+def test_user_file_starts_from_a_preset_and_errors_name_the_key(tmp_path: Path) -> None:
+    good = tmp_path / "mine.yaml"
+    good.write_text("preset: orchard\nkeyframes:\n  place_length: 12\n")
+    config = load_config(good)
+    assert config.keyframes.place_length == 12 and config.odometry.backend == "gicp"
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("keyframes:\n  plce_length: 12\n")
+    with pytest.raises(LoopmapError, match="keyframes.plce_length"):
+        load_config(typo)
+
+
+def test_config_yaml_round_trips(tmp_path: Path) -> None:
+    config = load_config("indoor")
+    path = tmp_path / "resolved.yaml"
+    path.write_text(config.to_yaml())
+    assert load_config(path) == config
+
+
+# -- geometry ----------------------------------------------------------------------------
+
+def test_deskew_moves_points_to_the_stamp_frame() -> None:
+    rng = np.random.default_rng(0)
+    world = rng.uniform(-10, 10, (500, 3))
+    delta = _pose(1.0, 0.2, 0.1)  # motion over one 0.1 s sweep
+    times = rng.uniform(0, 0.1, 500)
+    # Each point observed from the pose at its own time (first order, as deskew assumes).
+    from slam.geometry import relative_motion_at
+
+    rotations, translations = relative_motion_at(delta, times / 0.1)
+    observed = np.einsum("nji,nj->ni", rotations, world - translations)
+    assert np.allclose(deskew(observed, times, delta, 0.1), world, atol=1e-9)
+
+
+def test_voxel_downsample_keeps_one_point_per_cell_with_its_attribute() -> None:
+    points = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [1.5, 0, 0]])
+    kept, intensity = voxel_downsample(points, 1.0, np.array([1.0, 2.0, 3.0]))
+    assert len(kept) == 2 and list(intensity) == [1.0, 3.0]
+
+
+def test_interpolate_poses_is_exact_at_the_ends_and_halfway() -> None:
+    poses = np.stack([_pose(0.0), _pose(2.0, yaw=np.pi / 2)])
+    out = interpolate_poses(np.array([0.0, 1.0]), poses, np.array([0.0, 0.5, 1.0, 2.0]))
+    assert np.allclose(out[0], poses[0]) and np.allclose(out[2], poses[1]) and np.allclose(out[3], poses[1])
+    assert np.allclose(out[1], _pose(1.0, yaw=np.pi / 4))
+
+
+# -- pose graph --------------------------------------------------------------------------
+
+def _drifting_square(n: int = 40, drift_per_step: float = 0.01):
+    """Truth: a closed square loop; odometry: every step rotated by a small extra yaw."""
+    truth, odometry = [np.eye(4)], [np.eye(4)]
+    step = 4 * 10.0 / n
+    for i in range(1, n + 1):
+        turn = np.pi / 2 if i % (n // 4) == 0 else 0.0
+        relative = _pose(step, yaw=turn)
+        truth.append(truth[-1] @ relative)
+        odometry.append(odometry[-1] @ relative @ yaw_rotation(drift_per_step))
+    return np.stack(truth), np.stack(odometry)
+
+
+def test_a_true_loop_pulls_the_drifted_end_back_and_a_false_one_is_resisted() -> None:
+    from slam.graph import optimize
+
+    truth, odometry = _drifting_square()
+    config = LoopmapConfig()
+    last = len(truth) - 1
+    true_loop = LoopEdge(
+        query_id=last, match_id=0, query_stamp_ns=0, match_stamp_ns=0, distance=0.1, yaw=0.0,
+        accepted=True, fitness=0.9, rmse=0.05,
+        transform=np.linalg.inv(truth[0]) @ truth[last], information=np.eye(6),
+    )
+    before = np.linalg.norm(odometry[last, :3, 3] - truth[last, :3, 3])
+    result = optimize(odometry, [true_loop], config.graph, config.loops.verification)
+    after = np.linalg.norm(result.poses[last, :3, 3] - truth[last, :3, 3])
+    assert before > 1.0 and after < 0.2 * before
+    assert np.allclose(result.poses[0], np.eye(4), atol=1e-6)
+
+    # A wrong loop (claims keyframe 20 sits on keyframe 0) next to the true one: the robust
+    # kernel keeps the true geometry instead of folding the square.
+    false_loop = LoopEdge(
+        query_id=20, match_id=0, query_stamp_ns=0, match_stamp_ns=0, distance=0.1, yaw=0.0,
+        accepted=True, fitness=0.9, rmse=0.05, transform=np.eye(4), information=np.eye(6),
+    )
+    result = optimize(odometry, [true_loop, false_loop], config.graph, config.loops.verification)
+    assert np.linalg.norm(result.poses[20, :3, 3] - result.poses[0, :3, 3]) > 10.0
+
+
+def test_without_loops_the_odometry_comes_back_unchanged() -> None:
+    from slam.graph import optimize
+
+    _, odometry = _drifting_square()
+    config = LoopmapConfig()
+    result = optimize(odometry, [], config.graph, config.loops.verification)
+    assert np.allclose(result.poses, odometry)
+
+
+def test_scan_poses_follow_their_keyframes_corrections() -> None:
+    from slam.mapping import correct_scan_poses
+
+    scan_stamps = np.arange(5) * 100
+    scans = np.stack([_pose(float(i)) for i in range(5)])
+    keyframe_stamps = np.array([0, 400])
+    keyframes_odometry = scans[[0, 4]]
+    keyframes_optimized = np.stack([scans[0], _pose(4.0, 2.0)])  # end moved 2 m sideways
+    corrected = correct_scan_poses(scan_stamps, scans, keyframe_stamps, keyframes_odometry, keyframes_optimized)
+    assert np.allclose(corrected[:, 1, 3], [0.0, 0.5, 1.0, 1.5, 2.0])
+
+
+# -- outputs -----------------------------------------------------------------------------
+
+def test_staged_output_leaves_nothing_when_the_job_fails(tmp_path: Path) -> None:
+    from pipelines.output import staged_output_dir
+
+    out = tmp_path / "out"
+    with pytest.raises(RuntimeError):
+        with staged_output_dir(out) as staging:
+            (staging / "map.ply").write_text("half")
+            raise RuntimeError("crash mid-write")
+    assert list(tmp_path.iterdir()) == []
+    with staged_output_dir(out) as staging:
+        (staging / "map.ply").write_text("whole")
+    assert (out / "map.ply").read_text() == "whole"
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+# -- odometry and verification on real scans ---------------------------------------------
+
+@pytest.fixture(scope="module")
+def short_orchard(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from pipelines.simulate import run_simulate
+
+    out = tmp_path_factory.mktemp("odometry") / "sim"
+    run_simulate("orchard", out, seed=5, scans=150, rows=3, row_length=20.0, progress=False)
+    return out
+
+
+@pytest.mark.parametrize("backend", ["kiss-icp", "gicp"])
+def test_odometry_with_deskew_tracks_a_simulated_orchard(short_orchard: Path, backend: str) -> None:
+    """Deskewed VLP-16 sweeps along tree rows; the deskew feedback must not oscillate."""
+    from slam.io import open_source
+    from slam.odometry import make_odometry
+    from slam.trajectory import read_tum
+
+    odometry = make_odometry(load_config("orchard", {"odometry": {"backend": backend}}).odometry)
+    stamps, poses = [], []
+    for scan in open_source(short_orchard / "bag"):
+        assert scan.time is not None
+        poses.append(odometry.register(scan).pose)
+        stamps.append(scan.stamp_ns)
+    truth = read_tum(short_orchard / "ground_truth.tum")
+    error = absolute_trajectory_error((np.array(stamps), np.stack(poses)), truth)
+    travelled = np.linalg.norm(np.diff(truth[1][:, :3, 3], axis=0), axis=1).sum()
+    assert travelled > 10.0
+    assert error.rmse < 0.02 * travelled
+
+
+def test_place_alignment_recovers_the_real_registration_pair(real_data: Path) -> None:
+    import open3d as o3d
+
+    from slam.registration import align_places
+
+    pair = real_data / "registration_pair"
+    target = np.asarray(o3d.io.read_point_cloud(str(pair / "target.ply")).points)
+    source = np.asarray(o3d.io.read_point_cloud(str(pair / "source.ply")).points)
+    truth = np.loadtxt(pair / "T_target_source.txt")
+    ver = load_config("default").loops.verification
+    start = truth.copy()
+    start[:3, 3] += [0.8, -0.5, 0.0]  # a revisit a metre off
+    result = align_places(source, target, start, ver)
+    assert np.linalg.norm(result.transform[:3, 3] - truth[:3, 3]) < 0.15
+    assert result.fitness > 0.5
+    assert np.allclose(result.information, result.information.T)
+
+
+def test_ate_of_a_known_perturbation() -> None:
+    stamps = np.arange(50) * 100_000_000
+    truth = np.stack([_pose(0.5 * i) for i in range(50)])
+    offset = np.stack([_pose(0.5 * i, y=0.3) for i in range(50)])
+    moved = np.stack([_pose(5.0, 3.0, 0.7) @ p for p in truth])
+    assert absolute_trajectory_error((stamps, offset), (stamps, truth), align="none").rmse == pytest.approx(0.3)
+    assert absolute_trajectory_error((stamps, moved), (stamps, truth)).rmse == pytest.approx(0.0, abs=1e-9)
+    assert transform_points(np.eye(4), np.zeros((1, 3))).shape == (1, 3)

@@ -1,0 +1,328 @@
+"""The simulator: determinism, bag contents, ground-truth consistency, seasons, routes, errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation, Slerp
+
+from pipelines.simulate import run_simulate
+from slam.errors import LoopmapError
+from slam.simulator.session import Simulation, SimulationConfig
+from slam.simulator.world import (
+    CANOPY_MATERIALS,
+    FRUIT,
+    LEAF,
+    MATERIAL_IDS,
+    POST,
+    TRUNK,
+    WIRE,
+    build_world,
+)
+from slam.trajectory import read_tum
+
+SMALL_ORCHARD = {"rows": 3, "row_length": 20.0}
+PERIOD = 0.1
+
+
+@pytest.fixture(scope="module")
+def small_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict]:
+    """The same small orchard session written twice."""
+    root = tmp_path_factory.mktemp("sim")
+    summaries = [
+        run_simulate("orchard", root / name, seed=11, scans=40, progress=False, **SMALL_ORCHARD) for name in "ab"
+    ]
+    return root / "a", root / "b", summaries[0]
+
+
+def _deskewed_in_map(points: np.ndarray, times: np.ndarray, poses: np.ndarray, k: int) -> np.ndarray:
+    """Points of scan k into the map frame, each at its own time (GT interpolated k -> k+1)."""
+    fraction = np.asarray(times, dtype=np.float64) / PERIOD
+    rotations = Slerp([0.0, 1.0], Rotation.from_matrix(poses[k : k + 2, :3, :3]))(fraction).as_matrix()
+    positions = poses[k, :3, 3] * (1 - fraction[:, None]) + poses[k + 1, :3, 3] * fraction[:, None]
+    return np.einsum("nij,nj->ni", rotations, points) + positions
+
+
+def test_same_arguments_give_identical_output(small_runs: tuple[Path, Path, dict]) -> None:
+    a, b, summary = small_runs
+    assert summary["scans"] == 40
+    for name in ("bag/bag.mcap", "bag/metadata.yaml", "ground_truth.tum", "world.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    assert not [p for p in a.parent.iterdir() if p.name.startswith(".")], "staging folders left behind"
+
+
+def test_output_layout_and_world_json(small_runs: tuple[Path, Path, dict]) -> None:
+    a, _, summary = small_runs
+    world = json.loads((a / "world.json").read_text())
+    assert world["seed"] == 11 and world["world"] == "orchard" and world["season"] == "summer"
+    assert world["layout"]["rows"] == 3 and world["sensor"]["name"] == "vlp16"
+    assert world["scans"] == 40 and world["topics"] == {"points": "/points", "ground_truth": "/ground_truth"}
+    first = np.array(world["first_scan_world_pose"])
+    assert first.shape == (4, 4) and np.allclose(first[:3, :3] @ first[:3, :3].T, np.eye(3))
+    assert 0.9 < first[2, 3] - world_height(world, first) < 1.1  # sensor ~1 m above the ground
+    stamps, poses = read_tum(a / "ground_truth.tum")
+    assert len(stamps) == 40 and np.allclose(poses[0], np.eye(4))
+    assert np.allclose(np.diff(stamps), 1e8, atol=1e3)
+    assert summary["path_length_m"] > 1.0
+
+
+def world_height(world: dict, pose: np.ndarray) -> float:
+    terrain = world["terrain"]
+    x, y = pose[0, 3], pose[1, 3]
+    z = terrain["slope"][0] * x + terrain["slope"][1] * y
+    for a, (kx, ky), phi in zip(terrain["amplitudes"], terrain["wavevectors"], terrain["phases"]):
+        z += a * np.sin(kx * x + ky * y + phi)
+    return z
+
+
+def test_bag_reads_back_with_all_fields(small_runs: tuple[Path, Path, dict]) -> None:
+    from slam.io import open_source
+
+    a, _, _ = small_runs
+    source = open_source(a / "bag")
+    assert source.info.topic == "/points"
+    assert set(source.info.fields) >= {"x", "y", "z", "intensity", "ring", "time"}
+    scans = list(source)
+    assert len(scans) == 40
+    stamps, _ = read_tum(a / "ground_truth.tum")
+    simulation = Simulation(SimulationConfig.from_options("orchard", seed=11, scans=40, **SMALL_ORCHARD))
+    for k in (0, 25):
+        scan, expected = scans[k], simulation.scan(k)
+        assert abs(scan.stamp_ns - stamps[k]) < 1000 and scan.stamp_ns == expected.stamp_ns
+        assert len(scan.points) == len(expected.points) > 10_000
+        assert np.allclose(scan.points, expected.points, atol=1e-5)
+        assert np.array_equal(scan.ring, expected.ring) and scan.ring.max() == 15
+        assert np.allclose(scan.time, expected.time, atol=1e-7)
+        assert 0.0 <= scan.time.min() and scan.time.max() < PERIOD
+        assert np.all(np.diff(scan.time) >= 0)  # Velodyne order: column by column
+        assert np.array_equal(scan.intensity, expected.intensity) and scan.intensity.max() > 20
+
+
+def test_truncated_run_is_a_prefix_of_the_longer_one(small_runs: tuple[Path, Path, dict], tmp_path: Path) -> None:
+    a, _, _ = small_runs
+    run_simulate("orchard", tmp_path / "short", seed=11, scans=15, progress=False, gt_topic=None, **SMALL_ORCHARD)
+    short_text = (tmp_path / "short" / "ground_truth.tum").read_text().splitlines()
+    assert short_text == (a / "ground_truth.tum").read_text().splitlines()[:16]
+
+
+@pytest.mark.parametrize("stretch", ["straight", "turn"])  # down the first aisle; a headland U-turn
+def test_ground_truth_agrees_with_the_scans_icp(stretch: str) -> None:
+    """Scan k+1 placed by GT onto scans k-2..k placed by GT: point-to-plane ICP barely moves it.
+
+    Points are deskewed with GT interpolated to each point's time, as a real pipeline would: the
+    simulated sweeps carry the motion distortion of a driver.  The dense OS1-64 keeps ICP's own
+    bias (sparse 16-beam ground rings give poor normals) below what this test must resolve; GT
+    timing and frames are the same for every sensor, and the VLP-16 geometry is checked exactly
+    against the mesh in the next test.
+    """
+    import open3d as o3d
+
+    simulation = Simulation(SimulationConfig.from_options("orchard", seed=11, scans=400, sensor="os1-64", **SMALL_ORCHARD))
+    _, poses = simulation.ground_truth()
+    steps = np.linalg.inv(poses[:-1]) @ poses[1:]
+    speed = np.linalg.norm(steps[:, :3, 3], axis=1) / PERIOD
+    yaw_rate = Rotation.from_matrix(steps[:, :3, :3]).magnitude() / PERIOD
+    wanted = (yaw_rate > 0.4) if stretch == "turn" else (yaw_rate < 0.05) & (speed > 1.1)
+    k = int(np.flatnonzero(wanted[3:])[0]) + 3 + (2 if stretch == "turn" else 0)
+    assert speed[k] > 0.7 and (yaw_rate[k] > 0.4 if stretch == "turn" else yaw_rate[k] < 0.05)
+
+    def cloud(j: int) -> np.ndarray:
+        scan = simulation.scan(j)
+        return _deskewed_in_map(scan.points, scan.time, poses, j)
+
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.concatenate([cloud(j) for j in (k - 2, k - 1, k)])))
+    target = target.voxel_down_sample(0.05)
+    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.4, max_nn=30))
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud(k + 1)))
+    result = o3d.pipelines.registration.registration_icp(
+        source, target, 0.2, np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=50),
+    )
+    correction = result.transformation
+    assert result.fitness > 0.7, result
+    assert np.linalg.norm(correction[:3, 3]) < 0.02, correction
+    assert np.degrees(Rotation.from_matrix(correction[:3, :3]).magnitude()) < 0.2
+
+
+def test_deskewed_points_lie_on_the_world_mesh(small_runs: tuple[Path, Path, dict]) -> None:
+    """GT file + world.json first pose + per-point time put every return onto the surface it hit."""
+    import open3d as o3d
+
+    a, _, _ = small_runs
+    _, poses = read_tum(a / "ground_truth.tum")
+    first = np.array(json.loads((a / "world.json").read_text())["first_scan_world_pose"])
+    simulation = Simulation(SimulationConfig.from_options("orchard", seed=11, scans=40, **SMALL_ORCHARD))
+    scene = simulation.world.raycasting_scene()
+    k = 32
+    scan = simulation.scan(k)
+    in_world = _deskewed_in_map(scan.points, scan.time, poses, k) @ first[:3, :3].T + first[:3, 3]
+    distance = scene.compute_distance(o3d.core.Tensor(in_world.astype(np.float32))).numpy()
+    assert np.median(distance) < 0.01 and np.percentile(distance, 95) < 0.04
+    # The same in a headland turn (GT straight from the session: it is what the file holds).
+    turning = Simulation(SimulationConfig.from_options("orchard", seed=11, scans=300, **SMALL_ORCHARD))
+    _, turn_poses = turning.ground_truth()
+    steps = np.linalg.inv(turn_poses[:-1]) @ turn_poses[1:]
+    j = int(np.argmax(Rotation.from_matrix(steps[:, :3, :3]).magnitude()))
+    turn_scan = turning.scan(j)
+    turn_world = _deskewed_in_map(turn_scan.points, turn_scan.time, turn_poses, j) @ first[:3, :3].T + first[:3, 3]
+    turn_distance = scene.compute_distance(o3d.core.Tensor(turn_world.astype(np.float32))).numpy()
+    assert np.median(turn_distance) < 0.01 and np.percentile(turn_distance, 95) < 0.04
+    # Ignoring the motion (every point at the header pose) is visibly worse: the distortion is real.
+    at_header = scan.points @ poses[k, :3, :3].T + poses[k, :3, 3]
+    raw_world = at_header @ first[:3, :3].T + first[:3, 3]
+    raw = scene.compute_distance(o3d.core.Tensor(raw_world.astype(np.float32))).numpy()
+    assert np.percentile(raw, 95) > 2 * np.percentile(distance, 95)
+
+
+def test_seasons_change_the_canopy_not_the_layout() -> None:
+    worlds = {season: build_world("orchard", season=season, seed=3, layout=SMALL_ORCHARD)
+              for season in ("spring", "summer", "autumn")}
+    structure = {season: w.submesh(CANOPY_MATERIALS, exclude=True) for season, w in worlds.items()}
+    assert np.array_equal(structure["spring"], structure["summer"])
+    assert np.array_equal(structure["summer"], structure["autumn"])
+    for material in (TRUNK, POST, WIRE, MATERIAL_IDS["sheet_metal"], MATERIAL_IDS["retroreflector"]):
+        assert len(worlds["summer"].submesh([material])) > 0
+    leaves = {season: len(w.submesh([LEAF])) for season, w in worlds.items()}
+    assert leaves["spring"] < 0.5 * leaves["summer"] and leaves["spring"] < leaves["autumn"] < leaves["summer"]
+    assert len(worlds["autumn"].submesh([FRUIT])) > 0 and len(worlds["summer"].submesh([FRUIT])) == 0
+    # Another seed moves the trees.
+    other = build_world("orchard", season="summer", seed=4, layout=SMALL_ORCHARD).submesh([TRUNK])
+    assert not np.array_equal(other, worlds["summer"].submesh([TRUNK]))
+
+    # Horizontal rays from the aisle through row 1's canopy at 1.8 m: more pass in spring.
+    y = np.linspace(1.0, 19.0, 400)
+    passed = {}
+    for season, world in worlds.items():
+        ground = world.terrain.height(np.full_like(y, 1.75), y)
+        rays = np.column_stack([np.full_like(y, 1.75), y, ground + 1.8, np.full_like(y, 1.0), np.zeros_like(y), np.zeros_like(y)])
+        import open3d as o3d
+
+        hits = world.raycasting_scene().cast_rays(o3d.core.Tensor(rays.astype(np.float32)))
+        t_hit = hits["t_hit"].numpy()
+        passed[season] = float(np.mean(t_hit > 2.5))  # beyond row 1 (at x = 3.5)
+    assert passed["spring"] > passed["autumn"] > passed["summer"] * 0.9
+    assert passed["spring"] > 2 * passed["summer"] and 0.0 < passed["summer"] < 0.6
+
+
+def test_route_is_smooth_and_respects_the_vehicle_limits() -> None:
+    """Curvature eases in and out of turns (clothoids), so yaw rate never jumps."""
+    simulation = Simulation(SimulationConfig.from_options("orchard", seed=5, cruises=2, opposite_cruise=True, **SMALL_ORCHARD))
+    limits = simulation.vehicle_config
+    t = np.arange(0.0, simulation.route.duration, 0.01)
+    x, y, heading = simulation.route.planar_pose_at(t)
+    speed = np.hypot(np.diff(x), np.diff(y)) / 0.01
+    yaw_rate = np.diff(np.unwrap(heading)) / 0.01
+    assert speed.max() <= limits.max_speed + 1e-3 and np.abs(yaw_rate).max() <= limits.max_turn_rate + 1e-2
+    assert np.abs(np.diff(yaw_rate)).max() / 0.01 < 2.0  # bounded yaw acceleration (rad/s^2)
+    assert np.abs(np.diff(speed)).max() / 0.01 <= limits.max_accel + 0.05
+    poses = simulation.world_poses
+    assert np.all(np.abs(poses[:, 2, 2]) > np.cos(np.radians(12)))  # roll/pitch from gentle terrain
+    tilt = np.degrees(np.arccos(np.clip(poses[:, 2, 2], -1, 1)))
+    assert tilt.max() > 0.3  # ... but the ground is not flat
+
+
+def test_two_cruises_revisit_the_same_aisles() -> None:
+    simulation = Simulation(SimulationConfig.from_options("orchard", seed=5, cruises=2, **SMALL_ORCHARD))
+    parts = simulation.parts()
+    assert [p["label"] for p in parts] == ["cruise 1", "cruise 2"]
+    second_start = parts[1]["first_scan"]
+    xy = simulation.world_poses[:, :2, 3]
+    first, second = xy[:second_start], xy[second_start:]
+    in_rows = (second[:, 1] > 0) & (second[:, 1] < SMALL_ORCHARD["row_length"])
+    gaps = np.min(np.linalg.norm(second[in_rows, None, :] - first[None, :, :], axis=2), axis=1)
+    assert np.all(gaps < 0.5) and np.median(gaps) > 0.15  # same aisles, small lateral offset
+    aisles = np.unique(np.round(second[in_rows, 0] / 3.5 + 0.5))
+    assert len(aisles) == 4  # 3 rows -> 4 aisles, all driven in both cruises
+
+
+def test_opposite_cruise_and_reverse_route() -> None:
+    forward = Simulation(SimulationConfig.from_options("orchard", seed=5, cruises=2, opposite_cruise=True, **SMALL_ORCHARD))
+    t = np.linspace(0, forward.route.duration, 4000)
+    x, y, heading = forward.route.planar_pose_at(t)
+    second = t > forward.parts()[1]["first_scan"] * PERIOD
+    aisle0 = np.abs(x + 1.75) < 0.6
+    up = np.cos(heading - np.pi / 2) > 0.9
+    assert np.any(aisle0 & ~second & up) and np.any(aisle0 & second & ~up) and not np.any(aisle0 & second & up & (y > 2) & (y < 18))
+
+    backwards = Simulation(SimulationConfig.from_options("orchard", seed=5, cruises=2, reverse=True,
+                                                         route_offset=(0.2, 0.0), **SMALL_ORCHARD))
+    plain = Simulation(SimulationConfig.from_options("orchard", seed=5, cruises=2, **SMALL_ORCHARD))
+    assert np.allclose(backwards.path.start[:2], np.array(plain.path.end[:2]) + [0.2, 0.0])
+    assert backwards.path.length == pytest.approx(plain.path.length)
+    with pytest.raises(LoopmapError, match="obstacle"):
+        Simulation(SimulationConfig.from_options("orchard", seed=5, route_offset=(1.6, 0.0), **SMALL_ORCHARD))
+
+
+def test_indoor_route_laps_with_one_reversed() -> None:
+    simulation = Simulation(SimulationConfig.from_options("indoor", seed=2))
+    assert [p["label"] for p in simulation.parts()] == ["lap 1", "lap 2 (reversed)"]
+    t = np.linspace(0, simulation.route.duration, 20000)
+    x, y, _ = simulation.route.planar_pose_at(t)
+    winding = np.unwrap(np.arctan2(y, x))
+    turn = np.argmax(winding)
+    assert winding[turn] - winding[0] > 2 * np.pi * 0.95  # a full lap counter-clockwise ...
+    assert winding[turn] - winding[-1] > 2 * np.pi * 0.95  # ... then a full lap clockwise
+    scan = simulation.scan(100)
+    materials = simulation.measure(100).material
+    assert len(scan.points) > 20_000 and len(np.unique(materials)) >= 4
+    assert simulation.preset.name == "vlp16" and scan.points[:, 2].max() < 2.3  # under the ceiling
+
+
+def test_sensor_presets() -> None:
+    simulation = Simulation(SimulationConfig.from_options("indoor", seed=2, sensor="os1-64", scans=5))
+    scan = simulation.scan(3)
+    assert scan.ring.max() == 63 and len(scan.points) > 40_000
+    assert np.all(np.diff(scan.ring.astype(int)) >= 0)  # Ouster order: ring by ring
+    top = scan.points[scan.ring == 0]
+    assert np.all(np.arctan2(top[:, 2], np.linalg.norm(top[:, :2], axis=1)) > np.radians(21.0))
+    hdl = Simulation(SimulationConfig.from_options("indoor", seed=2, sensor="hdl32", scans=5)).scan(1)
+    assert hdl.ring.max() == 31 and 0.0 <= hdl.time.min() < PERIOD / 2170 and (2169 / 2170) * PERIOD <= hdl.time.max() < PERIOD
+
+
+def test_bad_arguments_are_one_line_errors(tmp_path: Path) -> None:
+    for kwargs, match in [
+        ({"world": "forest"}, "unknown world"),
+        ({"world": "orchard", "sensor": "hdl64"}, "unknown sensor"),
+        ({"world": "orchard", "season": "winter"}, "unknown season"),
+        ({"world": "orchard", "rowz": 3}, "unknown orchard simulation option 'rowz'"),
+        ({"world": "orchard", "rows": 0}, "rows"),
+        ({"world": "indoor", "scans": 0}, "scans"),
+    ]:
+        with pytest.raises(LoopmapError, match=match):
+            run_simulate(out=tmp_path / "x", progress=False, **kwargs)
+    assert not (tmp_path / "x").exists()
+
+    occupied = tmp_path / "occupied"
+    occupied.mkdir()
+    (occupied / "keep.txt").write_text("mine")
+    with pytest.raises(LoopmapError, match="not empty"):
+        run_simulate("indoor", occupied, scans=2, progress=False)
+    assert (occupied / "keep.txt").exists()
+    summary = run_simulate("indoor", occupied, scans=2, force=True, progress=False, topic="/velodyne_points")
+    assert summary["scans"] == 2 and not (occupied / "keep.txt").exists()
+    assert (occupied / "bag" / "metadata.yaml").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["occupied"]
+
+
+def test_simulation_options_describe_every_keyword() -> None:
+    from pipelines.simulate import simulation_options
+
+    orchard = simulation_options("orchard")
+    assert {"rows", "row_length", "row_spacing", "max_speed", "mount_height", "opposite_cruise"} <= set(orchard)
+    assert orchard["rows"]["default"] == 6 and orchard["rows"]["group"] == "layout"
+    indoor = simulation_options("indoor")
+    assert indoor["ring_length"]["default"] == 60.0 and indoor["mount_height"]["default"] < 1.0
+    for name in indoor:  # every advertised option is accepted
+        assert name in SimulationConfig.model_fields or SimulationConfig.from_options("indoor", **{name: indoor[name]["default"]})
+
+
+def test_importing_the_pipeline_is_cheap() -> None:
+    code = "import sys, pipelines.simulate; print(sorted(m for m in ('open3d', 'rosbags') if m in sys.modules))"
+    output = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert output.strip() == "[]"

@@ -1,4 +1,6 @@
 # Office floors: short ranges, long featureless corridors where point-to-point ICP stalls.
+# A corridor lets ICP slide a place along it with a perfect fit, so a loop must also agree
+# with the odometry, which drifts about 0.3 % of distance here (docs/benchmarks.md).
 odometry:
   backend: gicp
   max_range: 40.0
@@ -8,3 +10,5 @@ keyframes:
   place_length: 15.0
 loops:
   temporal_consistency: 3
+  verification:
+    drift_fraction: 0.02

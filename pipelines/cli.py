@@ -112,6 +112,19 @@ def simulate(
     rows: Optional[int] = typer.Option(None, help="orchard: number of tree rows"),
     row_length: Optional[float] = typer.Option(None, help="orchard: row length (m)"),
     row_spacing: Optional[float] = typer.Option(None, help="orchard: distance between rows (m)"),
+    tree_spacing: Optional[float] = typer.Option(None, help="orchard: distance between trees (m)"),
+    headland: Optional[float] = typer.Option(None, help="orchard: headland depth (m)"),
+    terrain_relief: Optional[float] = typer.Option(None, help="orchard: terrain relief scale"),
+    grass_density: Optional[float] = typer.Option(None, help="orchard: grass tufts per m^2"),
+    ring_length: Optional[float] = typer.Option(None, help="indoor: corridor ring length (m)"),
+    ring_width: Optional[float] = typer.Option(None, help="indoor: corridor ring width (m)"),
+    corridor_width: Optional[float] = typer.Option(None, help="indoor: corridor width (m)"),
+    max_speed: Optional[float] = typer.Option(None, help="vehicle cruise speed (m/s)"),
+    mount_height: Optional[float] = typer.Option(None, help="sensor height above ground (m)"),
+    opposite_cruise: Optional[bool] = typer.Option(
+        None, "--opposite-cruise/--no-opposite-cruise", help="drive the last cruise/lap the other way"
+    ),
+    cruise_offset: Optional[float] = typer.Option(None, help="lateral offset between cruises (m)"),
     topic: str = typer.Option("/points", help="PointCloud2 topic"),
     gt_topic: str = typer.Option("/ground_truth", help="nav_msgs/Odometry ground-truth topic ('' for none)"),
     force: bool = typer.Option(False, "--force", help="replace a non-empty output folder"),
@@ -121,11 +134,14 @@ def simulate(
     with _user_errors():
         from pipelines.simulate import run_simulate
 
-        layout = {
-            key: value
-            for key, value in (("rows", rows), ("row_length", row_length), ("row_spacing", row_spacing))
-            if value is not None
+        options = {
+            "rows": rows, "row_length": row_length, "row_spacing": row_spacing,
+            "tree_spacing": tree_spacing, "headland": headland, "terrain_relief": terrain_relief,
+            "grass_density": grass_density, "ring_length": ring_length, "ring_width": ring_width,
+            "corridor_width": corridor_width, "max_speed": max_speed, "mount_height": mount_height,
+            "opposite_cruise": opposite_cruise, "cruise_offset": cruise_offset,
         }
+        layout = {key: value for key, value in options.items() if value is not None}
         summary = run_simulate(
             world.value, out, season=season, seed=seed, sensor=sensor, scans=scans, cruises=cruises,
             reverse=reverse, route_offset=route_offset, topic=topic, gt_topic=gt_topic or None,

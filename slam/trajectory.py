@@ -22,8 +22,10 @@ def write_tum(path: str | Path, stamps_ns: np.ndarray, poses: np.ndarray) -> Non
     rows = poses_to_tum_rows(stamps_ns, poses)
     with open(path, "w") as f:
         f.write("# timestamp x y z qx qy qz qw\n")
-        for row in rows:
-            f.write(f"{row[0]:.9f} " + " ".join(f"{v:.9f}" for v in row[1:]) + "\n")
+        for stamp_ns, row in zip(np.asarray(stamps_ns, dtype=np.int64), rows):
+            # Seconds written from the integer nanoseconds: a float64 of ~1.7e9 s keeps
+            # only ~0.2 us.
+            f.write(f"{stamp_ns // 10**9}.{stamp_ns % 10**9:09d} " + " ".join(f"{v:.9f}" for v in row[1:]) + "\n")
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:

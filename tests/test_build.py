@@ -88,6 +88,8 @@ def test_hku_livox_lands_near_the_optimized_reference(real_data: Path, tmp_path:
     reference = read_tum(real_data / "hku_mb_livox" / "optimized_poses_tum.txt")
     error = absolute_trajectory_error(read_tum(out / "trajectory.tum"), reference)
     assert error.rmse < 0.5  # KISS-ICP alone: 1.5 m; measured here: 0.09 m
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["accepted_loops"] >= 1  # the walk turns back on itself several times
 
 
 @pytest.fixture(scope="module")

@@ -22,8 +22,11 @@ from slam.types import Place
 @dataclass
 class Segment:
     keyframe_id: int
-    points: np.ndarray  # (M,3) float32, keyframe frame
+    points: np.ndarray  # (M,3) float32, keyframe frame, map voxel size
     intensity: np.ndarray | None  # (M,) float32
+    # The same thinned to the place voxel: places are rebuilt from these at every keyframe.
+    place_points: np.ndarray
+    place_intensity: np.ndarray | None
 
 
 def _merge(parts: list[tuple[np.ndarray, np.ndarray | None]], voxel: float):
@@ -61,11 +64,14 @@ class KeyframeTracker:
         if not self._pending:
             return
         points, intensity = _merge(self._pending, self.map_voxel_size)
+        place_points, place_intensity = voxel_downsample(points, self.config.place_voxel_size, intensity)
         self.segments.append(
             Segment(
                 self.keyframes[-1].id,
                 points.astype(np.float32),
                 None if intensity is None else intensity.astype(np.float32),
+                place_points,
+                place_intensity,
             )
         )
         self._pending = []
@@ -79,7 +85,7 @@ class KeyframeTracker:
             if self.travel - owner.travel > self.config.place_length:
                 break
             relative = inverse @ owner.pose
-            parts.append((transform_points(relative, segment.points.astype(np.float64)), segment.intensity))
+            parts.append((transform_points(relative, segment.place_points), segment.place_intensity))
         merged_points, merged_intensity = _merge(parts, self.config.place_voxel_size)
         merged_points, merged_intensity = crop_range(
             merged_points, self.config.place_max_range, merged_intensity

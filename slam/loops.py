@@ -167,8 +167,8 @@ class LoopDetector:
         return float(np.linalg.norm(query.pose[:3, 3] - self.keyframes[match_id].pose[:3, 3]))
 
     def verify(self, edge: LoopEdge, query: Keyframe, match: Keyframe) -> None:
-        """ICP between the two places, from the descriptor's yaw and from the odometry's
-        relative pose (the better fit wins); then gate on fit and on agreement with odometry.
+        """ICP between the two places from the odometry's relative pose and, if that fits
+        badly, from the descriptor's yaw; then gate on fit and on agreement with odometry.
 
         Odometry drifts slowly, so a loop that moves a place further than the drift allows
         is an alias (the next orchard row, the twin corridor), however well ICP fits it.
@@ -176,13 +176,12 @@ class LoopDetector:
         ver = self.config.verification
         odometry_relative = np.linalg.inv(match.pose) @ query.pose
         allowed = self._allowed_disagreement(query, match)
-        initials = [odometry_relative]
-        if edge.yaw is not None:
-            initials.insert(0, yaw_rotation(edge.yaw))
-        alignment = max(
-            (align_places(query.place.points, match.place.points, initial, ver) for initial in initials),
-            key=lambda result: result.fitness,
-        )
+        # Odometry's guess first (cheap: it starts close); the descriptor's yaw only when that
+        # fit is poor, which is when drift or a turned revisit put odometry off.
+        alignment = align_places(query.place.points, match.place.points, odometry_relative, ver)
+        if alignment.fitness < ver.min_fitness and edge.yaw is not None:
+            from_yaw = align_places(query.place.points, match.place.points, yaw_rotation(edge.yaw), ver)
+            alignment = max(alignment, from_yaw, key=lambda result: result.fitness)
         edge.fitness, edge.rmse = alignment.fitness, alignment.rmse
         edge.transform, edge.information = alignment.transform, alignment.information
         disagreement = np.linalg.inv(odometry_relative) @ alignment.transform

@@ -29,7 +29,7 @@ class InputConfig(_Section):
 
 
 class GicpConfig(_Section):
-    map_voxel_size: float = Field(1.0, gt=0, description="Gaussian voxel map resolution (m)")
+    map_voxel_size: float = Field(0.5, gt=0, description="Gaussian voxel map resolution (m)")
     map_horizon: int = Field(100, ge=1, description="scans a voxel survives without being seen")
     correspondence_schedule: list[float] = Field(
         default_factory=lambda: [3.0, 1.0], min_length=1, description="max correspondence (m) per stage"

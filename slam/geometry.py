@@ -110,18 +110,23 @@ def interpolate_poses(
 def voxel_downsample(
     points: np.ndarray, voxel_size: float, *attributes: np.ndarray | None
 ) -> tuple[np.ndarray, ...]:
-    """Keep the first point of each voxel (as KISS-ICP does), with its attributes.
+    """Keep one point of each voxel (as KISS-ICP does), with its attributes, in input order.
 
     Returns ``(points, *attributes)``; ``None`` attributes stay ``None``.
     """
     if len(points) == 0:
         return (points, *attributes)
     cells = np.floor(points / voxel_size).astype(np.int64) + (1 << 20)
-    # Pack three 21-bit cell indices into one int64 so np.unique runs on a flat array.
+    # Pack three 21-bit cell indices into one int64 and sort that flat array; an unstable
+    # sort is enough (any point may represent its voxel) and much faster than np.unique's.
     keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
-    _, first = np.unique(keys, return_index=True)
-    first.sort()
-    return (points[first], *(None if a is None else a[first] for a in attributes))
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    starts = np.empty(len(keys), dtype=bool)
+    starts[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=starts[1:])
+    kept = np.sort(order[starts])
+    return (points[kept], *(None if a is None else a[kept] for a in attributes))
 
 
 def crop_range(

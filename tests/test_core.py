@@ -67,7 +67,12 @@ def test_deskew_moves_points_to_the_stamp_frame() -> None:
 def test_voxel_downsample_keeps_one_point_per_cell_with_its_attribute() -> None:
     points = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [1.5, 0, 0]])
     kept, intensity = voxel_downsample(points, 1.0, np.array([1.0, 2.0, 3.0]))
-    assert len(kept) == 2 and list(intensity) == [1.0, 3.0]
+    assert len(kept) == 2 and intensity[0] in (1.0, 2.0) and intensity[1] == 3.0
+    rng = np.random.default_rng(1)
+    cloud = rng.uniform(-20, 20, (50_000, 3))
+    thinned, _ = voxel_downsample(cloud, 0.5, None)
+    cells = np.floor(thinned / 0.5)
+    assert len(np.unique(cells, axis=0)) == len(thinned) == len(np.unique(np.floor(cloud / 0.5), axis=0))
 
 
 def test_interpolate_poses_is_exact_at_the_ends_and_halfway() -> None:

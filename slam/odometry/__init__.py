@@ -8,6 +8,7 @@ from typing import Protocol
 import numpy as np
 
 from slam.config import OdometryConfig
+from slam.geometry import MotionModel, crop_range, deskew
 from slam.types import Scan
 
 
@@ -19,6 +20,34 @@ class OdometryStep:
     points: np.ndarray
     intensity: np.ndarray | None
     information: np.ndarray | None = None  # 6x6 registration Hessian (rotation, translation)
+
+
+class SweepPreparer:
+    """What every backend does before registering: crop to the odometry's range and deskew
+    the sweep to its header stamp with the recent average velocity (see ``MotionModel``)."""
+
+    def __init__(self, config: OdometryConfig) -> None:
+        self.config = config
+        self.motion = MotionModel()
+        self._last_stamp_ns: int | None = None
+        self._period = 0.0
+
+    def prepare(self, scan: Scan) -> tuple[np.ndarray, np.ndarray | None]:
+        """(points, intensity) of the scan, cropped and deskewed."""
+        points, intensity, times = crop_range(
+            scan.points, self.config.max_range, scan.intensity, scan.time, min_range=self.config.min_range
+        )
+        if self._last_stamp_ns is not None:
+            self._period = (scan.stamp_ns - self._last_stamp_ns) * 1e-9
+        self._last_stamp_ns = scan.stamp_ns
+        motion = self.motion.delta(self._period)
+        if self.config.deskew and times is not None and motion is not None:
+            points = deskew(points, times, motion, self._period)
+        return points, intensity
+
+    def record(self, stamp_ns: int, pose: np.ndarray) -> None:
+        """The pose registration found for the scan just prepared."""
+        self.motion.update(stamp_ns, pose)
 
 
 class Odometry(Protocol):

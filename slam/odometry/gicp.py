@@ -16,8 +16,8 @@ from collections import deque
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.geometry import MotionModel, crop_range, deskew, yaw_rotation
-from slam.odometry import OdometryStep
+from slam.geometry import yaw_rotation
+from slam.odometry import OdometryStep, SweepPreparer
 from slam.types import Scan
 
 
@@ -33,9 +33,7 @@ class GicpOdometry:
         self.threads = config.max_threads or 2
         self.pose = np.eye(4)
         self.delta = np.eye(4)
-        self._last_stamp_ns: int | None = None
-        self._last_period = 0.0
-        self.motion = MotionModel()
+        self.sweeps = SweepPreparer(config)
         self._started = False
         self.hypotheses_tried = 0
         # Inlier shares of the last scans: what "explains the scan well" means in this scene.
@@ -63,15 +61,7 @@ class GicpOdometry:
 
     def register(self, scan: Scan) -> OdometryStep:
         cfg = self.config
-        points, intensity, times = crop_range(
-            scan.points, cfg.max_range, scan.intensity, scan.time, min_range=cfg.min_range
-        )
-        if self._last_stamp_ns is not None:
-            self._last_period = (scan.stamp_ns - self._last_stamp_ns) * 1e-9
-        self._last_stamp_ns = scan.stamp_ns
-        motion = self.motion.delta(self._last_period)
-        if cfg.deskew and times is not None and motion is not None:
-            points = deskew(points, times, motion, self._last_period)
+        points, intensity = self.sweeps.prepare(scan)
         source, _ = self._small_gicp.preprocess_points(
             points, downsampling_resolution=cfg.voxel_size, num_neighbors=10, num_threads=self.threads
         )
@@ -94,5 +84,5 @@ class GicpOdometry:
             self.pose = new_pose
         self._started = True
         self.local_map.insert(source, self.pose)
-        self.motion.update(scan.stamp_ns, self.pose)
+        self.sweeps.record(scan.stamp_ns, self.pose)
         return OdometryStep(pose=self.pose.copy(), points=points, intensity=intensity, information=information)

@@ -11,8 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.geometry import MotionModel, crop_range, deskew
-from slam.odometry import OdometryStep
+from slam.odometry import OdometryStep, SweepPreparer
 from slam.types import Scan
 
 
@@ -40,21 +39,10 @@ class KissOdometry:
 
         self.config = config
         self.kiss = KissICP(kiss_config(config))
-        self._last_stamp_ns: int | None = None
-        self._last_period = 0.0
-        self.motion = MotionModel()
+        self.sweeps = SweepPreparer(config)
 
     def register(self, scan: Scan) -> OdometryStep:
-        points, intensity, times = crop_range(
-            scan.points, self.config.max_range, scan.intensity, scan.time,
-            min_range=self.config.min_range,
-        )
-        if self._last_stamp_ns is not None:
-            self._last_period = (scan.stamp_ns - self._last_stamp_ns) * 1e-9
-        self._last_stamp_ns = scan.stamp_ns
-        motion = self.motion.delta(self._last_period)
-        if self.config.deskew and times is not None and motion is not None:
-            points = deskew(points, times, motion, self._last_period)
+        points, intensity = self.sweeps.prepare(scan)
         self.kiss.register_frame(points, np.empty(0))
-        self.motion.update(scan.stamp_ns, self.kiss.last_pose)
+        self.sweeps.record(scan.stamp_ns, self.kiss.last_pose)
         return OdometryStep(pose=self.kiss.last_pose.copy(), points=points, intensity=intensity)

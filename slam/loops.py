@@ -12,6 +12,7 @@ import numpy as np
 
 from descriptors.base import Recognizer
 from descriptors.retrieval import KeyIndex
+from descriptors.sequence import compare_sequences
 from slam.config import LoopConfig
 from slam.geometry import rotation_angle, yaw_rotation
 from slam.registration import align_places
@@ -65,6 +66,8 @@ class LoopDetector:
         # Per query keyframe: the match ids of its candidates under the distance threshold.
         self._history: dict[int, list[int]] = {}
         self._accepted: list[LoopEdge] = []
+        # Keyframe descriptors by id, for recognizers that match sequences of places.
+        self._descriptors: list[np.ndarray] = []
 
     def _index_old_keyframes(self, travel: float) -> None:
         # A keyframe becomes searchable once the robot has travelled far enough from it:
@@ -85,7 +88,10 @@ class LoopDetector:
         key = self.recognizer.retrieval_key(keyframe.descriptor)
         ranked = []
         for match_id, _ in self._index.search(key, self.config.top_k):
-            distance, yaw = self.recognizer.compare(keyframe.descriptor, self.keyframes[match_id].descriptor)
+            # With sequence_length == 0 this is the recognizer's own compare of the two places.
+            distance, yaw, _ = compare_sequences(
+                self.recognizer, self._descriptors, keyframe.id, self._descriptors, match_id
+            )
             ranked.append((match_id, distance, yaw))
         ranked.sort(key=lambda item: item[1])
         return ranked
@@ -110,6 +116,7 @@ class LoopDetector:
 
     def add(self, keyframe: Keyframe) -> list[LoopEdge]:
         self.keyframes.append(keyframe)
+        self._descriptors.append(keyframe.descriptor)
         self._index_old_keyframes(keyframe.travel)
         ranked = self._ranked_candidates(keyframe)
         close = [c for c in ranked if c[1] <= self.config.max_descriptor_distance]

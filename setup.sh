@@ -1,13 +1,30 @@
 #!/usr/bin/env bash
 # Sets up loopmap in .venv/ at the repository root. Idempotent: a second run only checks.
+#   bash setup.sh           what `map` needs
+#   bash setup.sh --tests   also what the test suite needs (Debian's chromium for the report tests)
 set -euo pipefail
 cd "$(dirname "$0")"
 
+tests=0
+for arg in "$@"; do
+  case "$arg" in
+    --tests) tests=1 ;;
+    *) echo "usage: bash setup.sh [--tests]" >&2; exit 2 ;;
+  esac
+done
+sudo=""; [ "$(id -u)" = 0 ] || sudo="sudo"
+
 # open3d's wheel links against libusb (Debian package libusb-1.0-0).
 if ! dpkg -s libusb-1.0-0 >/dev/null 2>&1; then
-  sudo=""; [ "$(id -u)" = 0 ] || sudo="sudo"
   $sudo apt-get update -qq
   $sudo apt-get install -y -qq libusb-1.0-0 >/dev/null
+fi
+
+# The report tests open report.html in headless Chromium; without it they skip, saying why.
+if [ "$tests" = 1 ] && ! dpkg -s chromium >/dev/null 2>&1; then
+  if ! { $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq chromium >/dev/null 2>&1; }; then
+    echo "warning: could not install chromium: the browser checks of the report will be skipped" >&2
+  fi
 fi
 
 python=$(command -v python3.11 || command -v python3)

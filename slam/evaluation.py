@@ -1,11 +1,23 @@
-"""Trajectory error metrics (ATE after alignment), implemented here rather than taken from
-evo (GPL); results agree with ``evo_ape tum GT EST -a``."""
+"""Trajectory error metrics, implemented here rather than taken from evo (GPL).
+
+- ATE: translation error of every time-associated pose after aligning the estimate to the
+  ground truth (Umeyama 1991: ``se3`` rigid, ``sim3`` with scale, or ``none``); agrees with
+  ``evo_ape tum GT EST -a`` (``-as`` for sim3).
+- RPE: KITTI odometry benchmark style. From every pose, the first pose at least ``L`` metres
+  further along the ground-truth path; the error of the estimate's relative motion against
+  the true one, divided by ``L``: translation in % and rotation in deg/m, averaged over all
+  such pairs, for ``L`` = 10 m and 100 m by default.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Sequence
 
 import numpy as np
+
+ALIGNMENTS = ("se3", "sim3", "none")
+Trajectory = tuple[np.ndarray, np.ndarray]  # (stamps_ns (K,) int64, poses (K,4,4))
 
 
 @dataclass
@@ -14,7 +26,53 @@ class TrajectoryError:
     mean: float
     max: float
     matched: int
-    alignment: np.ndarray  # (4,4) applied to the estimate
+    alignment: np.ndarray  # (4,4) applied to the estimate (scale folded into the rotation for sim3)
+    scale: float = 1.0
+    errors: np.ndarray = field(default_factory=lambda: np.empty(0))  # per matched pose (m)
+    est_indices: np.ndarray = field(default_factory=lambda: np.empty(0, int))
+    gt_indices: np.ndarray = field(default_factory=lambda: np.empty(0, int))
+
+
+@dataclass
+class SegmentError:
+    """RPE over path segments of one length (KITTI style)."""
+
+    length_m: float
+    pairs: int  # 0 when the path is shorter than the segment: the errors are then NaN
+    translation_percent: float
+    rotation_deg_per_m: float
+
+
+@dataclass
+class TrajectoryEvaluation:
+    align: str
+    ate: TrajectoryError
+    rpe: list[SegmentError]
+    gt_length_m: float
+
+    def as_dict(self) -> dict:
+        """Plain numbers (JSON-ready; NaN becomes None)."""
+
+        def number(value: float, digits: int) -> float | None:
+            return None if not np.isfinite(value) else round(float(value), digits)
+
+        return {
+            "align": self.align,
+            "matched": self.ate.matched,
+            "scale": number(self.ate.scale, 6),
+            "gt_length_m": number(self.gt_length_m, 3),
+            "ate_rmse_m": number(self.ate.rmse, 5),
+            "ate_mean_m": number(self.ate.mean, 5),
+            "ate_max_m": number(self.ate.max, 5),
+            "rpe": [
+                {
+                    "length_m": segment.length_m, "pairs": segment.pairs,
+                    "translation_percent": number(segment.translation_percent, 4),
+                    "rotation_deg_per_m": number(segment.rotation_deg_per_m, 6),
+                }
+                for segment in self.rpe
+            ],
+        }
 
 
 def associate(
@@ -51,16 +109,29 @@ def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = False) ->
     return transform
 
 
+def _check_align(align: str) -> None:
+    if align not in ALIGNMENTS:
+        raise ValueError(f"unknown alignment {align!r}: choose one of {', '.join(ALIGNMENTS)}")
+
+
+def _matched(est: Trajectory, gt: Trajectory, tolerance_s: float) -> tuple[np.ndarray, np.ndarray]:
+    est_idx, gt_idx = associate(est[0], gt[0], tolerance_s)
+    if len(est_idx) < 3:
+        raise ValueError(
+            f"only {len(est_idx)} poses match in time within {tolerance_s} s: cannot evaluate"
+        )
+    return est_idx, gt_idx
+
+
 def absolute_trajectory_error(
-    est: tuple[np.ndarray, np.ndarray],
-    gt: tuple[np.ndarray, np.ndarray],
+    est: Trajectory,
+    gt: Trajectory,
     align: str = "se3",
     tolerance_s: float = 0.02,
 ) -> TrajectoryError:
     """ATE of the translation part after ``align`` in {"se3", "sim3", "none"}."""
-    est_idx, gt_idx = associate(est[0], gt[0], tolerance_s)
-    if len(est_idx) < 3:
-        raise ValueError(f"only {len(est_idx)} poses match in time: cannot evaluate")
+    _check_align(align)
+    est_idx, gt_idx = _matched(est, gt, tolerance_s)
     est_xyz = est[1][est_idx, :3, 3]
     gt_xyz = gt[1][gt_idx, :3, 3]
     transform = np.eye(4) if align == "none" else umeyama(est_xyz, gt_xyz, with_scale=align == "sim3")
@@ -68,5 +139,77 @@ def absolute_trajectory_error(
     errors = np.linalg.norm(aligned - gt_xyz, axis=1)
     return TrajectoryError(
         rmse=float(np.sqrt(np.mean(errors**2))), mean=float(errors.mean()), max=float(errors.max()),
-        matched=len(errors), alignment=transform,
+        matched=len(errors), alignment=transform, scale=float(np.cbrt(np.linalg.det(transform[:3, :3]))),
+        errors=errors, est_indices=est_idx, gt_indices=gt_idx,
     )
+
+
+def path_distances(poses: np.ndarray) -> np.ndarray:
+    """(K,) distance travelled along the positions of ``poses`` up to each one (0 at the first)."""
+    steps = np.linalg.norm(np.diff(np.asarray(poses)[:, :3, 3], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def relative_pose_error(
+    est_poses: np.ndarray,
+    gt_poses: np.ndarray,
+    lengths_m: Sequence[float] = (10.0, 100.0),
+    step: int = 1,
+) -> list[SegmentError]:
+    """KITTI-style RPE of pose-to-pose associated trajectories (same length, same order).
+
+    Segments start at every ``step``-th pose and end at the first pose whose ground-truth
+    path distance is at least ``length`` further; the error is divided by the nominal
+    length, as the KITTI devkit does. Rigid alignment cannot change it (it cancels in the
+    relative motion); a sim3 scale must be applied to ``est_poses`` before.
+    """
+    est_poses, gt_poses = np.asarray(est_poses), np.asarray(gt_poses)
+    if est_poses.shape != gt_poses.shape:
+        raise ValueError("relative_pose_error needs associated trajectories of equal length")
+    distances = path_distances(gt_poses)
+    starts = np.arange(0, len(gt_poses), max(int(step), 1))
+    results = []
+    for length in lengths_m:
+        ends = np.searchsorted(distances, distances[starts] + length, side="left")
+        valid = ends < len(gt_poses)
+        first, last = starts[valid], ends[valid]
+        if not len(first):
+            results.append(SegmentError(float(length), 0, float("nan"), float("nan")))
+            continue
+        gt_motion = np.linalg.inv(gt_poses[first]) @ gt_poses[last]
+        est_motion = np.linalg.inv(est_poses[first]) @ est_poses[last]
+        error = np.linalg.inv(gt_motion) @ est_motion
+        translation = np.linalg.norm(error[:, :3, 3], axis=1)
+        cos = (np.trace(error[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0
+        rotation = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        results.append(SegmentError(
+            float(length), int(len(first)),
+            float(translation.mean() / length * 100.0), float(rotation.mean() / length),
+        ))
+    return results
+
+
+def apply_alignment(poses: np.ndarray, alignment: np.ndarray) -> np.ndarray:
+    """Poses moved by an alignment from ``absolute_trajectory_error`` (a sim3 scale scales
+    the positions; rotations stay orthonormal)."""
+    scale = float(np.cbrt(np.linalg.det(alignment[:3, :3])))
+    rotation = alignment[:3, :3] / scale
+    out = np.array(poses, dtype=np.float64, copy=True)
+    out[:, :3, :3] = rotation @ out[:, :3, :3]
+    out[:, :3, 3] = out[:, :3, 3] @ alignment[:3, :3].T + alignment[:3, 3]
+    return out
+
+
+def evaluate_trajectory(
+    est: Trajectory,
+    gt: Trajectory,
+    align: str = "se3",
+    tolerance_s: float = 0.02,
+    lengths_m: Sequence[float] = (10.0, 100.0),
+) -> TrajectoryEvaluation:
+    """ATE and RPE of ``est`` against ``gt``, associated by timestamp within the tolerance."""
+    ate = absolute_trajectory_error(est, gt, align=align, tolerance_s=tolerance_s)
+    aligned = apply_alignment(est[1][ate.est_indices], ate.alignment)
+    truth = gt[1][ate.gt_indices]
+    rpe = relative_pose_error(aligned, truth, lengths_m)
+    return TrajectoryEvaluation(align, ate, rpe, float(path_distances(truth)[-1]))

@@ -39,8 +39,60 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"{path} is not a TUM trajectory (t x y z qx qy qz qw): {exc}") from None
     if rows.size == 0 or rows.shape[1] != 8:
         raise InputError(f"{path} is not a TUM trajectory: expected 8 columns per line")
+    stamps_ns = np.round(rows[:, 0] * 1e9).astype(np.int64)
+    return stamps_ns, tum_rows_to_poses(rows)
+
+
+def tum_rows_to_poses(rows: np.ndarray) -> np.ndarray:
+    """(K,8) rows ``t x y z qx qy qz qw`` -> (K,4,4) poses (the inverse of poses_to_tum_rows)."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
     poses[:, :3, 3] = rows[:, 1:4]
-    stamps_ns = np.round(rows[:, 0] * 1e9).astype(np.int64)
-    return stamps_ns, poses
+    return poses
+
+
+def read_kitti(path: str | Path, times: str | Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Read a KITTI pose file (12 numbers a line: the 3x4 pose row by row) -> (stamps_ns, poses).
+
+    KITTI poses carry no stamps: they come from ``times`` (one second value a line, as in
+    the odometry benchmark's ``times.txt``), from a ``times.txt`` beside the file, or else
+    are the pose index in seconds, so two KITTI files associate pose by pose.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"trajectory file not found: {path}")
+    try:
+        rows = np.loadtxt(path, comments="#", ndmin=2)
+    except ValueError as exc:
+        raise InputError(f"{path} is not a KITTI pose file (12 numbers a line): {exc}") from None
+    if rows.size == 0 or rows.shape[1] != 12:
+        raise InputError(f"{path} is not a KITTI pose file: expected 12 numbers per line")
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    times_path = Path(times) if times is not None else path.with_name("times.txt")
+    if times is not None or times_path.is_file():
+        try:
+            seconds = np.loadtxt(times_path, comments="#", ndmin=1).reshape(-1)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read the KITTI times {times_path}: {exc}") from None
+        if len(seconds) != len(poses):
+            raise InputError(f"{times_path} has {len(seconds)} stamps for {len(poses)} poses in {path}")
+    else:
+        seconds = np.arange(len(poses), dtype=np.float64)
+    return np.round(seconds * 1e9).astype(np.int64), poses
+
+
+def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM (8 columns) or KITTI (12 columns) trajectory, told apart by its column count."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"trajectory file not found: {path}")
+    with open(path) as f:
+        first = next((line for line in f if line.strip() and not line.lstrip().startswith("#")), "")
+    columns = len(first.split())
+    if columns == 12:
+        return read_kitti(path)
+    if columns == 8:
+        return read_tum(path)
+    raise InputError(f"{path}: neither TUM (8 columns) nor KITTI (12 columns), found {columns}")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,3 +24,34 @@ def kitti_scan(real_data: Path) -> np.ndarray:
     """A real HDL-64E scan (KITTI 00, frame 0) as (N,3) float64."""
     raw = np.fromfile(real_data / "kitti00_frames" / "consecutive" / "000000.bin", dtype=np.float32)
     return raw.reshape(-1, 4)[:, :3].astype(np.float64)
+
+
+def _run_map(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900
+    )
+
+
+@pytest.fixture(scope="session")
+def balm_build(real_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`map build` of the real balm bag (default config, report included), built once per session."""
+    out = tmp_path_factory.mktemp("balm") / "out"
+    result = _run_map("build", str(real_data / "balm_ouster" / "bag"), "--out", str(out), "--quiet")
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture(scope="session")
+def orchard_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A small simulated orchard (2 rows of 16 m, 2 cruises) and its `map build --gt`: (sim, out)."""
+    from pipelines.simulate import run_simulate
+
+    root = tmp_path_factory.mktemp("orchard")
+    run_simulate("orchard", root / "sim", seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0, progress=False)
+    out = root / "build"
+    result = _run_map(
+        "build", str(root / "sim" / "bag"), "--config", "orchard", "--gt",
+        str(root / "sim" / "ground_truth.tum"), "--out", str(out), "--quiet",
+    )
+    assert result.returncode == 0, result.stderr
+    return root / "sim", out

@@ -9,7 +9,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from slam.evaluation import absolute_trajectory_error
 from slam.trajectory import read_tum
@@ -32,12 +31,7 @@ def _loops(out: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-@pytest.fixture(scope="module")
-def balm_build(real_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("balm") / "out"
-    result = run_map("build", str(real_data / "balm_ouster" / "bag"), "--out", str(out), "--quiet")
-    assert result.returncode == 0, result.stderr
-    return out
+# balm_build and orchard_build are session fixtures in conftest.py (the report tests share them).
 
 
 def test_balm_outputs_are_complete(balm_build: Path) -> None:
@@ -90,21 +84,6 @@ def test_hku_livox_lands_near_the_optimized_reference(real_data: Path, tmp_path:
     assert error.rmse < 0.5  # KISS-ICP alone: 1.5 m; measured here: 0.09 m
     summary = json.loads((out / "summary.json").read_text())
     assert summary["accepted_loops"] >= 1  # the walk turns back on itself several times
-
-
-@pytest.fixture(scope="module")
-def orchard_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    from pipelines.simulate import run_simulate
-
-    root = tmp_path_factory.mktemp("orchard")
-    run_simulate("orchard", root / "sim", seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0, progress=False)
-    out = root / "build"
-    result = run_map(
-        "build", str(root / "sim" / "bag"), "--config", "orchard", "--gt",
-        str(root / "sim" / "ground_truth.tum"), "--out", str(out), "--quiet",
-    )
-    assert result.returncode == 0, result.stderr
-    return root / "sim", out
 
 
 def test_orchard_build_accepts_no_false_loop_and_never_worsens_odometry(orchard_build) -> None:

@@ -35,11 +35,22 @@ def loop_covariance(edge: LoopEdge, config: VerificationConfig) -> np.ndarray:
     return np.linalg.inv(information)
 
 
-def _odometry_noise(gtsam, distance: float, angle: float, config: GraphConfig):
+def odometry_covariance(
+    distance: float, angle: float, config: GraphConfig, shape: np.ndarray | None = None
+) -> np.ndarray:
+    """6x6 covariance (rotation, translation) of the odometry between two keyframes.
+
+    The configured sigmas grow with the distance (and turn) between them; ``shape`` (from
+    ``slam.odometry.degeneracy.OdometryUncertainty``) inflates the directions the registrations
+    constrained weakly. Without it, or with ``odometry_information: isotropic``, it is diagonal.
+    """
     floor = config.odometry_sigma_floor
     sigma_t = max(config.odometry_sigma_translation * distance, floor)
     sigma_r = max(np.radians(config.odometry_sigma_rotation_deg) * max(distance, angle * 5.0), floor)
-    return gtsam.noiseModel.Diagonal.Sigmas(np.array([sigma_r] * 3 + [sigma_t] * 3))
+    sigmas = np.array([sigma_r] * 3 + [sigma_t] * 3)
+    if shape is None or config.odometry_information == "isotropic":
+        return np.diag(sigmas**2)
+    return sigmas[:, None] * shape * sigmas[None, :]
 
 
 def build_graph(
@@ -48,10 +59,13 @@ def build_graph(
     config: GraphConfig,
     verification: VerificationConfig,
     robust: bool = True,
+    odometry_shapes: Sequence[np.ndarray | None] | None = None,
 ):
     """The factor graph and initial values (keyframe ``i`` is variable ``i``).
 
-    ``robust=False`` leaves the loop factors Gaussian (the g2o format has no robust kernels).
+    ``odometry_shapes[i]`` shapes the covariance of the factor from keyframe ``i - 1`` to ``i``
+    (see ``odometry_covariance``). ``robust=False`` leaves the loop factors Gaussian (the g2o
+    format has no robust kernels).
     """
     import gtsam
 
@@ -66,9 +80,11 @@ def build_graph(
         if i == 0:
             continue
         relative = np.linalg.inv(odometry_poses[i - 1]) @ pose
-        noise = _odometry_noise(
-            gtsam, float(np.linalg.norm(relative[:3, 3])), rotation_angle(relative), config
+        shape = odometry_shapes[i] if odometry_shapes is not None else None
+        covariance = odometry_covariance(
+            float(np.linalg.norm(relative[:3, 3])), rotation_angle(relative), config, shape
         )
+        noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
         graph.add(gtsam.BetweenFactorPose3(i - 1, i, gtsam.Pose3(relative), noise))
     for edge in loops:
         if not edge.accepted:
@@ -93,11 +109,14 @@ def optimize(
     loops: Sequence[LoopEdge],
     config: GraphConfig,
     verification: VerificationConfig,
+    odometry_shapes: Sequence[np.ndarray | None] | None = None,
 ) -> GraphResult:
     """Optimized keyframe poses; without accepted loops the odometry comes back unchanged."""
     import gtsam
 
-    graph, values = build_graph(odometry_poses, loops, config, verification)
+    graph, values = build_graph(
+        odometry_poses, loops, config, verification, odometry_shapes=odometry_shapes
+    )
     initial_error = graph.error(values)
     accepted = sum(1 for edge in loops if edge.accepted)
     if not accepted:
@@ -131,11 +150,14 @@ def write_g2o(
     loops: Sequence[LoopEdge],
     config: GraphConfig,
     verification: VerificationConfig,
+    odometry_shapes: Sequence[np.ndarray | None] | None = None,
 ) -> None:
     """The graph with the optimized poses as vertices (g2o text format, readable by g2o/GTSAM)."""
     import gtsam
 
-    graph, _ = build_graph(odometry_poses, loops, config, verification, robust=False)
+    graph, _ = build_graph(
+        odometry_poses, loops, config, verification, robust=False, odometry_shapes=odometry_shapes
+    )
     values = gtsam.Values()
     for i, pose in enumerate(poses):
         values.insert(i, gtsam.Pose3(pose))

@@ -1,0 +1,125 @@
+"""Odometry backends in a featureless corridor, where point-to-point ICP stalls.
+
+The corridor is a simulated office floor with 120 m long corridors, pillars and doors only every
+15 m and no cabinets: for long stretches the walls, floor and ceiling are all a scan sees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam.config import load_config
+from slam.evaluation import absolute_trajectory_error
+from slam.graph import odometry_covariance
+from slam.io import open_source
+from slam.odometry import make_odometry
+from slam.odometry.degeneracy import OdometryUncertainty, covariance_shape, scan_constraint
+from slam.trajectory import read_tum
+
+
+@dataclass
+class Run:
+    stamps: np.ndarray
+    poses: np.ndarray
+    information: list
+
+
+def _travel(poses: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from pipelines.simulate import run_simulate
+
+    out = tmp_path_factory.mktemp("corridor") / "sim"
+    run_simulate(
+        "indoor", out, scans=250, progress=False,
+        ring_length=120.0, ring_width=12.0, bay=15.0, cabinets_per_10m=0.0,
+    )
+    return out
+
+
+def _odometry(corridor: Path, backend: str) -> Run:
+    config = load_config("indoor", {"odometry": {"backend": backend}})
+    odometry = make_odometry(config.odometry)
+    stamps, poses, information = [], [], []
+    for scan in open_source(corridor / "bag"):
+        step = odometry.register(scan)
+        stamps.append(scan.stamp_ns)
+        poses.append(step.pose)
+        information.append(step.information)
+    return Run(np.array(stamps), np.stack(poses), information)
+
+
+@pytest.fixture(scope="module")
+def gicp_run(corridor: Path) -> Run:
+    return _odometry(corridor, "gicp")
+
+
+def test_kiss_icp_stalls_where_gicp_tracks(corridor: Path, gicp_run: Run) -> None:
+    ground_truth = read_tum(corridor / "ground_truth.tum")
+    true_travel = _travel(ground_truth[1][: len(gicp_run.poses)])
+    assert true_travel > 20.0  # the test needs a long straight stretch
+
+    kiss = _odometry(corridor, "kiss-icp")
+    kiss_error = absolute_trajectory_error((kiss.stamps, kiss.poses), ground_truth)
+    # Point-to-point ICP barely moves along the corridor: the stall this backend exists for.
+    assert _travel(kiss.poses) < 0.8 * true_travel
+    assert kiss_error.rmse > 1.0
+
+    gicp_error = absolute_trajectory_error((gicp_run.stamps, gicp_run.poses), ground_truth)
+    assert abs(_travel(gicp_run.poses) - true_travel) < 0.03 * true_travel
+    assert gicp_error.rmse < 0.25
+
+
+def test_corridor_scans_are_flagged_degenerate_along_the_corridor(corridor: Path, gicp_run: Run) -> None:
+    stamps, truth = read_tum(corridor / "ground_truth.tum")
+    constraints = [
+        scan_constraint(h, pose, degenerate_ratio=0.05)
+        for h, pose in zip(gicp_run.information, gicp_run.poses) if h is not None
+    ]
+    assert np.mean([c.degenerate for c in constraints]) > 0.5
+    # The weakest direction is the direction of travel (the corridor axis), in the map frame.
+    heading = truth[40, :3, 3] - truth[10, :3, 3]
+    heading /= np.linalg.norm(heading)
+    along = [abs(float(c.weak_direction @ heading)) for c in constraints[10:40]]
+    assert np.median(along) > 0.9
+
+
+def test_odometry_covariances_are_larger_along_the_corridor(gicp_run: Run) -> None:
+    config = load_config("indoor")
+    uncertainty = OdometryUncertainty(config.graph.max_odometry_inflation)
+    covariances = []
+    last_keyframe = gicp_run.poses[0]
+    for k, (pose, h) in enumerate(zip(gicp_run.poses, gicp_run.information)):
+        uncertainty.add(pose, h)
+        if k % 10 == 9:  # a keyframe every ~1 m, as the tracker makes them here
+            shape = uncertainty.take(pose)
+            relative = np.linalg.inv(last_keyframe) @ pose
+            covariances.append(odometry_covariance(float(np.linalg.norm(relative[:3, 3])), 0.0, config.graph, shape))
+            last_keyframe = pose
+    for covariance in covariances:
+        assert np.allclose(covariance, covariance.T)
+        assert np.linalg.eigvalsh(covariance).min() > 0
+    # Keyframe frame: x is forward (along the corridor), y across it.
+    along = np.array([c[3, 3] for c in covariances])
+    across = np.array([c[4, 4] for c in covariances])
+    assert np.median(along / across) > 4.0
+    isotropic = load_config("indoor", {"graph": {"odometry_information": "isotropic"}}).graph
+    plain = odometry_covariance(1.0, 0.0, isotropic, covariances[0])
+    assert plain[3, 3] == pytest.approx(plain[4, 4])
+
+
+def test_covariance_shape_of_an_isotropic_hessian_is_the_identity() -> None:
+    assert np.allclose(covariance_shape(np.eye(6) * 5e4, max_inflation=400.0), np.eye(6))
+    weak_x = np.diag([1.0, 1.0, 1.0, 1.0, 100.0, 100.0]) * 1e3
+    shape = covariance_shape(weak_x, max_inflation=400.0)
+    assert shape[3, 3] == pytest.approx(100.0) and shape[4, 4] == pytest.approx(1.0)
+    capped = covariance_shape(np.diag([1.0, 1.0, 1.0, 1e-9, 1.0, 1.0]), max_inflation=400.0)
+    assert capped[3, 3] == pytest.approx(400.0)
+

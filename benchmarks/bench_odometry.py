@@ -5,7 +5,8 @@
 
 Reading and decoding are done before the clock starts, so the figure is the backend's own
 cost per scan (sweep preparation, deskew, registration, map update) — what the issue's
-"<= 30 ms/scan on 2 cores" target is about. With --gt it also prints the ATE, the distance
+"<= 30 ms/scan on 2 cores" target is about. Wall and CPU time are both printed: CPU time of all
+threads bounds the idle wall time from above, so it stays meaningful on a busy machine. With --gt it also prints the ATE, the distance
 travelled against the truth, the end-point drift in % of distance and, for the GICP backend,
 the share of scans flagged degenerate.
 """
@@ -45,11 +46,13 @@ def main() -> None:
         config = load_config(args.config, {"odometry": {"backend": backend}})
         odometry = make_odometry(config.odometry)
         steps = []
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         for scan in scans:
             steps.append(odometry.register(scan))
-        elapsed = time.perf_counter() - start
-        line = f"{backend:9s} {1000 * elapsed / len(scans):6.1f} ms/scan"
+        elapsed, cpu = time.perf_counter() - start, time.process_time() - start_cpu
+        # CPU seconds of this process (all its threads): with the scans in memory nothing waits,
+        # so on an idle machine the wall time per scan is at most this, however busy it is now.
+        line = f"{backend:9s} {1000 * elapsed / len(scans):6.1f} ms/scan wall, {1000 * cpu / len(scans):6.1f} ms CPU"
         if ground_truth is not None:
             stamps = np.array([s.stamp_ns for s in scans])
             poses = np.stack([s.pose for s in steps])

@@ -54,6 +54,10 @@ class OdometryConfig(_Section):
     max_iterations: int = Field(500, ge=1)
     convergence_criterion: float = Field(1e-4, gt=0)
     max_threads: int = Field(0, ge=0, description="0 = all cores")
+    degenerate_ratio: float = Field(
+        0.05, gt=0, lt=1,
+        description="a scan is degenerate when its weakest/strongest translational information is below this",
+    )
     gicp: GicpConfig = Field(default_factory=GicpConfig)
 
     @model_validator(mode="after")
@@ -135,6 +139,13 @@ class GraphConfig(_Section):
     )
     odometry_sigma_rotation_deg: float = Field(0.2, gt=0, description="deg per metre travelled")
     odometry_sigma_floor: float = Field(0.01, gt=0, description="minimum std dev (m, rad)")
+    odometry_information: Literal["registration", "isotropic"] = Field(
+        "registration",
+        description="shape odometry covariances by the registration Hessian (gicp backend) or not",
+    )
+    max_odometry_inflation: float = Field(
+        400.0, ge=1, description="largest variance factor along a weakly constrained direction"
+    )
     robust_kernel: Literal["gnc", "cauchy", "huber", "none"] = "gnc"
     robust_kernel_width: float = Field(1.0, gt=0)
     max_iterations: int = Field(100, ge=1)
@@ -147,6 +158,72 @@ class MappingConfig(_Section):
     max_range: float | None = Field(None, gt=0, description="default: odometry max_range")
 
 
+class DatabaseConfig(_Section):
+    """What `map build` stores in ``map.db`` (format: docs/database.md)."""
+
+    recognizers: list[str] = Field(
+        default_factory=list,
+        description="recognizers stored besides recognizer.name (registry defaults, fitted on the map)",
+    )
+    place_voxel_size: float | None = Field(
+        None, gt=0, description="stored place clouds' voxel (m); default: loops.verification.voxel_size"
+    )
+
+
+class RelocalizationConfig(_Section):
+    """`map relocalize`: global search, ICP verification, tracking, re-verification."""
+
+    recognizer: str | None = Field(None, description="default: the database's mapping recognizer")
+    top_k: int = Field(
+        64, ge=1,
+        description="descriptor neighbours retrieved per global search, re-ranked by the recognizer (the retrieval key ranks the partial places of a session's first metres last)",
+    )
+    max_descriptor_distance: float | None = Field(
+        None, gt=0, description="default: loops.max_descriptor_distance"
+    )
+    candidates: int = Field(3, ge=1, description="retrieved places ICP-verified per global search")
+    min_fitness: float | None = Field(None, ge=0, le=1, description="default: loops.verification.min_fitness")
+    max_rmse: float | None = Field(None, gt=0, description="default: loops.verification.max_rmse")
+    min_structure_fitness: float = Field(
+        0.85, ge=0, le=1,
+        description="share of the query's non-horizontal points (trunks, walls) within the inlier distance of the local map after ICP",
+    )
+    min_fix_structure_fitness: float = Field(
+        0.95, ge=0, le=1, description="the same for a global fix (no tracked pose to agree with)"
+    )
+    min_fine_fitness: float = Field(
+        0.65, ge=0, le=1,
+        description="global fixes only: share of structure points within half the inlier distance",
+    )
+    horizontal_normal_z: float = Field(
+        0.7, gt=0, le=1, description="points whose normal has |z| at least this are ground/ceiling, not structure"
+    )
+    min_structure_points: int = Field(100, ge=1, description="places with fewer structure points are not matched")
+    ambiguity_margin: float = Field(
+        0.1, ge=0,
+        description="a global fix is refused when a candidate this close in fine fitness (and fitting the structure) puts the query elsewhere",
+    )
+    alias_distance: float = Field(2.0, gt=0, description="'elsewhere' for the ambiguity test (m)")
+    confirmations: int = Field(
+        1, ge=1, description="global fixes that must agree by odometry before a lock (a lock is checked at the next place anyway)"
+    )
+    confirmation_tolerance: float = Field(0.5, gt=0, description="their allowed disagreement (m)")
+    reverify_distance: float | None = Field(
+        None, ge=0, description="travel (m) between ICP checks while tracking; default: 2 x keyframe distance"
+    )
+    search_radius: float | None = Field(
+        None, gt=0, description="map keyframes this close to the tracked pose are checked (m); default: loops.verification.max_separation"
+    )
+    max_jump: float = Field(1.0, gt=0, description="a check may move the tracked pose at most this much (m)")
+    local_map_radius: float | None = Field(
+        None, gt=0, description="a query place is verified against the map places this close (m); default: keyframes.place_length"
+    )
+    local_map_places: int = Field(
+        20, ge=1, description="at most this many map places (every other one of the nearest)"
+    )
+    max_failures: int = Field(3, ge=1, description="consecutive failed checks before the lock is dropped")
+
+
 class LoopmapConfig(_Section):
     input: InputConfig = Field(default_factory=InputConfig)
     odometry: OdometryConfig = Field(default_factory=OdometryConfig)
@@ -155,6 +232,8 @@ class LoopmapConfig(_Section):
     loops: LoopConfig = Field(default_factory=LoopConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
     mapping: MappingConfig = Field(default_factory=MappingConfig)
+    database: DatabaseConfig = Field(default_factory=DatabaseConfig)
+    relocalization: RelocalizationConfig = Field(default_factory=RelocalizationConfig)
 
     @model_validator(mode="after")
     def _resolve_derived(self) -> "LoopmapConfig":
@@ -177,6 +256,21 @@ class LoopmapConfig(_Section):
             self.mapping.voxel_size = float(min(max(odo.voxel_size / 2.0, 0.1), 0.25))
         if self.mapping.max_range is None:
             self.mapping.max_range = odo.max_range
+        if self.database.place_voxel_size is None:
+            self.database.place_voxel_size = ver.voxel_size
+        reloc = self.relocalization
+        if reloc.max_descriptor_distance is None:
+            reloc.max_descriptor_distance = self.loops.max_descriptor_distance
+        if reloc.min_fitness is None:
+            reloc.min_fitness = ver.min_fitness
+        if reloc.max_rmse is None:
+            reloc.max_rmse = ver.max_rmse
+        if reloc.reverify_distance is None:
+            reloc.reverify_distance = 2.0 * kf.distance
+        if reloc.search_radius is None:
+            reloc.search_radius = ver.max_separation
+        if reloc.local_map_radius is None:
+            reloc.local_map_radius = kf.place_length
         return self
 
     def to_yaml(self) -> str:
@@ -232,6 +326,30 @@ def _config_data(name_or_path: str | Path) -> dict:
     return data
 
 
+def config_overrides(name_or_path: str | Path) -> dict:
+    """The raw mapping a preset or YAML file sets (derived values not filled), e.g. to take
+    one section of it on top of another configuration."""
+    return _config_data(name_or_path)
+
+
+def _validated(data: dict) -> LoopmapConfig:
+    """The config for ``data``; a validation error names its key in one line."""
+    try:
+        return LoopmapConfig(**data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        key = ".".join(str(part) for part in first["loc"]) or "config"
+        raise LoopmapError(f"invalid config value for '{key}': {first['msg']}") from None
+
+
+def with_section(config: LoopmapConfig | dict, section: str, values: dict) -> LoopmapConfig:
+    """``config`` with one section replaced by ``values`` (defaults and derived values filled
+    again from the rest of ``config``)."""
+    data = config.model_dump(mode="json") if isinstance(config, LoopmapConfig) else dict(config)
+    data[section] = dict(values)
+    return _validated(data)
+
+
 def load_config(name_or_path: str | Path | None = None, overrides: dict | None = None) -> LoopmapConfig:
     """Resolve a preset name (``default``, ``orchard``, ``indoor``) or a YAML file into a config.
 
@@ -241,9 +359,4 @@ def load_config(name_or_path: str | Path | None = None, overrides: dict | None =
     data = _config_data(name_or_path) if name_or_path is not None else {}
     if overrides:
         data = _deep_merge(data, overrides)
-    try:
-        return LoopmapConfig(**data)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        key = ".".join(str(part) for part in first["loc"]) or "config"
-        raise LoopmapError(f"invalid config value for '{key}': {first['msg']}") from None
+    return _validated(data)

@@ -28,17 +28,23 @@ def write_tum(path: str | Path, stamps_ns: np.ndarray, poses: np.ndarray) -> Non
             f.write(f"{stamp_ns // 10**9}.{stamp_ns % 10**9:09d} " + " ".join(f"{v:.9f}" for v in row[1:]) + "\n")
 
 
-def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a TUM trajectory -> (stamps_ns (K,) int64, poses (K,4,4))."""
-    path = Path(path)
+def _numeric_rows(path: Path, columns: int, what: str) -> np.ndarray:
+    """The file's rows of ``columns`` numbers; a one-line InputError naming ``what`` otherwise."""
     if not path.is_file():
         raise InputError(f"trajectory file not found: {path}")
     try:
         rows = np.loadtxt(path, comments="#", ndmin=2)
     except ValueError as exc:
-        raise InputError(f"{path} is not a TUM trajectory (t x y z qx qy qz qw): {exc}") from None
-    if rows.size == 0 or rows.shape[1] != 8:
-        raise InputError(f"{path} is not a TUM trajectory: expected 8 columns per line")
+        raise InputError(f"{path} is not {what}: {exc}") from None
+    if rows.size == 0 or rows.shape[1] != columns:
+        raise InputError(f"{path} is not {what}: expected {columns} columns per line")
+    return rows
+
+
+def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory -> (stamps_ns (K,) int64, poses (K,4,4))."""
+    path = Path(path)
+    rows = _numeric_rows(path, 8, "a TUM trajectory (t x y z qx qy qz qw)")
     stamps_ns = np.round(rows[:, 0] * 1e9).astype(np.int64)
     return stamps_ns, tum_rows_to_poses(rows)
 
@@ -60,14 +66,7 @@ def read_kitti(path: str | Path, times: str | Path | None = None) -> tuple[np.nd
     are the pose index in seconds, so two KITTI files associate pose by pose.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"trajectory file not found: {path}")
-    try:
-        rows = np.loadtxt(path, comments="#", ndmin=2)
-    except ValueError as exc:
-        raise InputError(f"{path} is not a KITTI pose file (12 numbers a line): {exc}") from None
-    if rows.size == 0 or rows.shape[1] != 12:
-        raise InputError(f"{path} is not a KITTI pose file: expected 12 numbers per line")
+    rows = _numeric_rows(path, 12, "a KITTI pose file (12 numbers a line)")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = rows.reshape(-1, 3, 4)
     times_path = Path(times) if times is not None else path.with_name("times.txt")

@@ -39,18 +39,27 @@ def _cloud(points: np.ndarray, voxel: float, normal_radius: float, with_covarian
     return cloud
 
 
+def prepare_cloud(points: np.ndarray, config: VerificationConfig):
+    """An Open3D cloud ready for ``align_clouds``: cropped to ``max_range``, voxelized, with
+    normals (and covariances for GICP). Preparing is most of an alignment's cost, so callers
+    that align one cloud many times (relocalization) prepare it once."""
+    voxel = float(config.voxel_size)
+    return _cloud(crop_range(points, config.max_range)[0], voxel, 3 * voxel, config.method == "gicp")
+
+
 def align_places(
     source: np.ndarray, target: np.ndarray, initial: np.ndarray, config: VerificationConfig
 ) -> Alignment:
     """Coarse-to-fine ICP of ``source`` onto ``target`` from ``initial`` (source -> target)."""
+    return align_clouds(prepare_cloud(source, config), prepare_cloud(target, config), initial, config)
+
+
+def align_clouds(src, tgt, initial: np.ndarray, config: VerificationConfig) -> Alignment:
+    """``align_places`` on clouds made by ``prepare_cloud``."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    voxel = float(config.voxel_size)
-    gicp = config.method == "gicp"
-    src = _cloud(crop_range(source, config.max_range)[0], voxel, 3 * voxel, gicp)
-    tgt = _cloud(crop_range(target, config.max_range)[0], voxel, 3 * voxel, gicp)
-    if gicp:
+    if config.method == "gicp":
         estimation = reg.TransformationEstimationForGeneralizedICP()
         register = reg.registration_generalized_icp
     else:

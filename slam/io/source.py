@@ -76,3 +76,40 @@ class ScanSource(ABC):
         if yielded == 0:
             where = f" on topic {self.info.topic}" if self.info.topic else ""
             raise InputError(f"{self.info.path}: no scan{where} has any valid point")
+
+
+class ScanWindow(ScanSource):
+    """The scans ``start <= index < stop`` (every ``step``-th from ``start``) of another
+    source, keeping its indices: to map or query part of a bag (``map build`` /
+    ``map relocalize`` ``--start/--stop/--step``)."""
+
+    def __init__(
+        self, source: ScanSource, start: int | None = None, stop: int | None = None, step: int | None = None
+    ) -> None:
+        super().__init__(source.info)
+        self.source = source
+        self.start = int(start or 0)
+        self.stop = None if stop is None else int(stop)
+        self.step = int(step or 1)
+        if self.start < 0 or self.step < 1 or (self.stop is not None and self.stop <= self.start):
+            raise InputError(f"scan range [{self.start}, {self.stop}) step {self.step} is empty or negative")
+
+    def __len__(self) -> int:
+        total = len(self.source)
+        span = max(0, min(total, self.stop if self.stop is not None else total) - self.start)
+        return -(-span // self.step)
+
+    def _raw_scans(self) -> Iterator[tuple[str, Scan]]:
+        # Not used: iteration delegates to the wrapped source, which numbers the scans.
+        yield from ()
+
+    def __iter__(self) -> Iterator[Scan]:
+        yielded = 0
+        for scan in self.source:
+            if self.stop is not None and scan.index >= self.stop:
+                break
+            if scan.index >= self.start and (scan.index - self.start) % self.step == 0:
+                yielded += 1
+                yield scan
+        if yielded == 0:
+            raise InputError(f"{self.info.path}: no scan in the range [{self.start}, {self.stop})")

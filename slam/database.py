@@ -1,0 +1,545 @@
+"""The map database (``map.db``): what relocalization and multi-session merging need of a map.
+
+One file, a ZIP archive of ``.npy`` arrays and one ``manifest.json`` (no pickle: arrays are
+read with ``allow_pickle=False``), whose archive comment carries the format version and the
+SHA-256 of every byte before the digest, so a truncated or altered file is refused on open.
+The layout is documented in ``docs/database.md``; ``FORMAT_VERSION`` changes whenever it does.
+
+Per keyframe: id, session, stamp, optimized pose (map frame = sensor frame of the first scan
+of the first session), odometry pose, travel, the place cloud voxelized at the verification
+voxel and quantized to int16, and the descriptor of every stored recognizer. Per recognizer:
+its ``state()`` (JSON values and arrays) and its faiss index. Plus the resolved config, the
+sensor/input info of each session, the accepted loops and the software version.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+import tempfile
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from slam.errors import InputError
+
+FORMAT = "loopmap-map-db"
+FORMAT_VERSION = 1
+# The archive comment: this prefix, then the hex SHA-256 of all bytes before the digest.
+_TRAILER = re.compile(rb"loopmap-map-db/(\d+) sha256:([0-9a-f]{64})\Z")
+_DIGEST_LENGTH = 64
+_INT16_LIMIT = 32767
+_ARRAY_TAG = "$array"
+
+
+def _software_version() -> str:
+    import slam
+
+    return slam.__version__
+
+
+@dataclass
+class RecognizerData:
+    """One recognizer's parameters and the descriptors of every keyframe."""
+
+    name: str
+    state: dict[str, Any]
+    descriptors: np.ndarray  # (K, ...) one per keyframe, in keyframe order
+    index: Any = None  # descriptors.retrieval.KeyIndex over the retrieval keys, ids = keyframe rows
+
+
+    def recognizer(self):
+        """The recognizer rebuilt from its stored parameters."""
+        return restore_recognizer(self.name, self.state)
+
+    def search_index(self):
+        """The faiss ``KeyIndex`` over this recognizer's keys (built when missing)."""
+        if self.index is None:
+            self.index = build_index(self.recognizer(), self.descriptors)
+        return self.index
+
+
+@dataclass
+class MapDatabase:
+    """A map ready for relocalization: keyframes (rows ``0..K-1``) with places and descriptors.
+
+    ``place_points`` holds every place, quantized, concatenated; place ``k`` is rows
+    ``place_offsets[k]:place_offsets[k+1]`` times ``place_quantum`` (metres, keyframe frame).
+    """
+
+    stamps_ns: np.ndarray  # (K,) int64
+    poses: np.ndarray  # (K,4,4) optimized, map frame
+    odometry_poses: np.ndarray  # (K,4,4) odometry, each session's own frame
+    travel: np.ndarray  # (K,) m travelled in its session when the keyframe was taken
+    sessions: np.ndarray  # (K,) int32 session of each keyframe
+    scan_indices: np.ndarray  # (K,) int64 scan of the session that started the keyframe
+    place_points: np.ndarray  # (P,3) int16
+    place_offsets: np.ndarray  # (K+1,) int64
+    place_quantum: float
+    place_voxel_size: float
+    place_intensity: np.ndarray | None  # (P,) float16
+    recognizers: dict[str, RecognizerData]
+    default_recognizer: str
+    config: dict[str, Any]  # the resolved LoopmapConfig of the mapping run, as a dict
+    session_info: list[dict[str, Any]]  # per session: input, kind, topic, fields, scans, ...
+    loops: np.ndarray = field(default_factory=lambda: np.empty((0, 2), np.int64))  # (L,2) match, query rows
+    loop_transforms: np.ndarray = field(default_factory=lambda: np.empty((0, 4, 4)))  # query -> match
+    loop_information: np.ndarray = field(default_factory=lambda: np.empty((0, 6, 6)))
+    loop_rmse: np.ndarray = field(default_factory=lambda: np.empty(0))
+    software_version: str = field(default_factory=_software_version)
+    created_utc: str = ""
+    digest: str = ""  # SHA-256 of the file it was read from (empty before writing)
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    def place(self, row: int) -> np.ndarray:
+        """(M,3) float64 place cloud of keyframe ``row`` in its own frame."""
+        start, end = self.place_offsets[row], self.place_offsets[row + 1]
+        return self.place_points[start:end].astype(np.float64) * self.place_quantum
+
+    def loop_config(self):
+        """The mapping run's configuration as a ``LoopmapConfig``."""
+        from pydantic import ValidationError
+
+        from slam.config import LoopmapConfig
+
+        try:
+            return LoopmapConfig(**self.config)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            key = ".".join(str(part) for part in first["loc"])
+            raise InputError(f"the database's config does not fit this loopmap ('{key}': {first['msg']}): rebuild the map") from None
+
+
+# -- building one from a mapping run ----------------------------------------------------------
+
+def quantize_places(
+    places: Sequence[np.ndarray], voxel_size: float, intensities: Sequence[np.ndarray | None] | None = None
+) -> tuple[np.ndarray, np.ndarray, float, np.ndarray | None]:
+    """Voxelize each place at ``voxel_size`` and quantize all to int16 with one quantum.
+
+    The quantum is the finest multiple of 1 mm that fits the largest coordinate; ICP
+    verification voxelizes at ``voxel_size`` anyway, so this loses nothing it uses.
+    """
+    from slam.geometry import voxel_downsample
+
+    intensities = list(intensities) if intensities is not None else [None] * len(places)
+    kept, kept_intensity = [], []
+    for points, intensity in zip(places, intensities):
+        thinned, thinned_intensity = voxel_downsample(np.asarray(points, np.float64), voxel_size, intensity)
+        kept.append(thinned)
+        kept_intensity.append(thinned_intensity)
+    largest = max((float(np.abs(p).max()) for p in kept if len(p)), default=1.0)
+    quantum = max(np.ceil(largest / _INT16_LIMIT * 1000.0) / 1000.0, 0.001)
+    offsets = np.zeros(len(kept) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(p) for p in kept])
+    points = np.concatenate(kept) if kept else np.empty((0, 3))
+    quantized = np.round(points / quantum).astype(np.int16).reshape(-1, 3)
+    intensity = None
+    if kept and all(i is not None for i in kept_intensity):
+        intensity = np.concatenate(kept_intensity).astype(np.float16)
+    return quantized, offsets, float(quantum), intensity
+
+
+def database_from_keyframes(
+    keyframes: Sequence,
+    poses: np.ndarray,
+    loops: Sequence,
+    config,
+    source_info,
+    recognizers: Sequence[tuple[str, Any]],
+    scans: int,
+) -> MapDatabase:
+    """A one-session database from a mapping run's keyframes (``slam.loops.Keyframe``).
+
+    ``recognizers`` are (registry name, recognizer) pairs; the first is the one the run used
+    (its descriptors are on the keyframes), the others describe every place here with the
+    parameters they come with (a calibrated MSCD is configured with its ``layers_file``).
+    """
+    places = [kf.place for kf in keyframes]
+    entries: dict[str, RecognizerData] = {}
+    for position, (name, recognizer) in enumerate(recognizers):
+        if position == 0 and all(kf.descriptor is not None for kf in keyframes):
+            descriptors = np.stack([kf.descriptor for kf in keyframes])
+        else:
+            descriptors = np.stack([recognizer.describe(place) for place in places])
+        entries[name] = RecognizerData(name, recognizer.state(), descriptors)
+    voxel = float(config.database.place_voxel_size)
+    points, offsets, quantum, intensity = quantize_places(
+        [p.points for p in places], voxel, [p.intensity for p in places]
+    )
+    accepted = [edge for edge in loops if edge.accepted]
+    info = {
+        "input": source_info.path, "input_kind": source_info.kind, "topic": source_info.topic,
+        "fields": list(source_info.fields), "scans": int(scans), "keyframes": len(keyframes),
+        "travel_m": round(float(keyframes[-1].travel), 3) if keyframes else 0.0,
+    }
+    return MapDatabase(
+        stamps_ns=np.array([kf.stamp_ns for kf in keyframes], dtype=np.int64),
+        poses=np.asarray(poses, dtype=np.float64),
+        odometry_poses=np.stack([kf.pose for kf in keyframes]).astype(np.float64),
+        travel=np.array([kf.travel for kf in keyframes], dtype=np.float64),
+        sessions=np.zeros(len(keyframes), dtype=np.int32),
+        scan_indices=np.array([kf.scan_index for kf in keyframes], dtype=np.int64),
+        place_points=points, place_offsets=offsets, place_quantum=quantum, place_voxel_size=voxel,
+        place_intensity=intensity, recognizers=entries, default_recognizer=recognizers[0][0],
+        config=config.model_dump(mode="json"), session_info=[info],
+        loops=np.array([[e.match_id, e.query_id] for e in accepted], dtype=np.int64).reshape(-1, 2),
+        loop_transforms=np.array([e.transform for e in accepted], dtype=np.float64).reshape(-1, 4, 4),
+        loop_information=np.array([e.information for e in accepted], dtype=np.float64).reshape(-1, 6, 6),
+        loop_rmse=np.array([e.rmse for e in accepted], dtype=np.float64),
+    )
+
+
+def restore_recognizer(name: str, state: dict[str, Any]):
+    """A registered recognizer rebuilt from its stored ``state()``."""
+    from descriptors import from_state
+
+    try:
+        return from_state(name, state)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"recognizer {name!r} cannot be rebuilt from the database: {exc}") from None
+
+
+def build_index(recognizer, descriptors: np.ndarray):
+    """A ``descriptors.retrieval.KeyIndex`` over the retrieval keys of ``descriptors`` (ids = rows)."""
+    keys = np.stack([recognizer.retrieval_key(d) for d in descriptors]).astype(np.float32)
+    return _key_index(np.arange(len(keys)), keys)
+
+
+def _key_index(ids: np.ndarray, keys: np.ndarray):
+    from descriptors.retrieval import KeyIndex
+
+    index = KeyIndex(keys.shape[1])
+    for item_id, key in zip(ids, keys):
+        index.add(int(item_id), key)
+    return index
+
+
+def _faiss_bytes(keys: np.ndarray) -> np.ndarray:
+    """The retrieval keys as a serialized exact faiss index (``IndexIDMap2`` over
+    ``IndexFlatL2``, ids = keyframe rows): readable by ``faiss.deserialize_index`` alone."""
+    import faiss
+
+    index = faiss.IndexIDMap2(faiss.IndexFlatL2(keys.shape[1]))
+    index.add_with_ids(np.ascontiguousarray(keys, dtype=np.float32), np.arange(len(keys), dtype=np.int64))
+    return faiss.serialize_index(index)
+
+
+def _faiss_keys(data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ids, keys) held by a serialized ``_faiss_bytes`` index."""
+    import faiss
+
+    index = faiss.deserialize_index(np.ascontiguousarray(data, dtype=np.uint8))
+    if not isinstance(index, faiss.IndexIDMap2):
+        raise ValueError(f"unexpected faiss index type {type(index).__name__}")
+    ids = faiss.vector_to_array(index.id_map).astype(np.int64)
+    keys = faiss.downcast_index(index.index).reconstruct_n(0, index.ntotal)
+    return ids, keys
+
+
+# -- writing ----------------------------------------------------------------------------------
+
+def _split_state(value: Any, prefix: str, arrays: dict[str, np.ndarray]) -> Any:
+    """JSON-able copy of a recognizer state; numpy arrays go to ``arrays`` under a member name."""
+    if isinstance(value, np.ndarray):
+        name = f"{prefix}.npy"
+        arrays[name] = value
+        return {_ARRAY_TAG: name}
+    if isinstance(value, dict):
+        return {str(k): _split_state(v, f"{prefix}/{k}", arrays) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_split_state(v, f"{prefix}/{i}", arrays) for i, v in enumerate(value)]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _join_state(value: Any, arrays: dict[str, np.ndarray]) -> Any:
+    if isinstance(value, dict):
+        if set(value) == {_ARRAY_TAG}:
+            return arrays[value[_ARRAY_TAG]]
+        return {k: _join_state(v, arrays) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_join_state(v, arrays) for v in value]
+    return value
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.lib.format.write_array(buffer, np.ascontiguousarray(array), allow_pickle=False)
+    return buffer.getvalue()
+
+
+def write_database(path: str | Path, database: MapDatabase) -> str:
+    """Write ``database`` to ``path`` atomically (temp file beside it, then rename); returns
+    the SHA-256 recorded in the file."""
+    path = Path(path).absolute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays: dict[str, np.ndarray] = {
+        "keyframes/stamps_ns.npy": database.stamps_ns.astype(np.int64),
+        "keyframes/poses.npy": database.poses.astype(np.float64),
+        "keyframes/odometry_poses.npy": database.odometry_poses.astype(np.float64),
+        "keyframes/travel.npy": database.travel.astype(np.float64),
+        "keyframes/sessions.npy": database.sessions.astype(np.int32),
+        "keyframes/scan_indices.npy": database.scan_indices.astype(np.int64),
+        "places/points.npy": database.place_points.astype(np.int16),
+        "places/offsets.npy": database.place_offsets.astype(np.int64),
+        "loops/pairs.npy": database.loops.astype(np.int64),
+        "loops/transforms.npy": database.loop_transforms.astype(np.float64),
+        "loops/information.npy": database.loop_information.astype(np.float64),
+        "loops/rmse.npy": database.loop_rmse.astype(np.float64),
+    }
+    if database.place_intensity is not None:
+        arrays["places/intensity.npy"] = database.place_intensity.astype(np.float16)
+    recognizers = []
+    for name, entry in database.recognizers.items():
+        if len(entry.descriptors) != len(database):
+            raise ValueError(f"recognizer {name}: {len(entry.descriptors)} descriptors for {len(database)} keyframes")
+        state = _split_state(entry.state, f"recognizers/{name}/state", arrays)
+        arrays[f"recognizers/{name}/descriptors.npy"] = np.asarray(entry.descriptors)
+        recognizer = entry.recognizer()
+        keys = np.stack([recognizer.retrieval_key(d) for d in entry.descriptors]).astype(np.float32)
+        arrays[f"recognizers/{name}/faiss.npy"] = _faiss_bytes(keys)
+        recognizers.append({
+            "name": name, "state": state,
+            "descriptor_shape": list(np.asarray(entry.descriptors).shape[1:]),
+            "descriptor_dtype": str(np.asarray(entry.descriptors).dtype),
+            "faiss": f"recognizers/{name}/faiss.npy",
+        })
+    created = database.created_utc or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    manifest = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "software": "loopmap",
+        "software_version": database.software_version,
+        "created_utc": created,
+        "map_frame": "sensor frame of the first scan of session 0",
+        "keyframes": len(database),
+        "sessions": database.session_info,
+        "place": {
+            "voxel_size": database.place_voxel_size,
+            "quantum_m": database.place_quantum,
+            "points": int(len(database.place_points)),
+            "intensity": database.place_intensity is not None,
+        },
+        "default_recognizer": database.default_recognizer,
+        "recognizers": recognizers,
+        "loops": int(len(database.loops)),
+        "config": database.config,
+        "members": sorted(arrays),
+    }
+    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    os.close(handle)
+    temp = Path(temp_name)
+    # mkstemp makes the file private; the database gets the usual permissions of new files.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(temp, 0o666 & ~umask)
+    try:
+        with zipfile.ZipFile(temp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+            archive.writestr("manifest.json", json.dumps(manifest, indent=1))
+            for name, array in arrays.items():
+                archive.writestr(name, _npy_bytes(array))
+            archive.comment = f"{FORMAT}/{FORMAT_VERSION} sha256:".encode() + b"0" * _DIGEST_LENGTH
+        # The digest covers every byte before it (archive and comment prefix) and is written
+        # over the placeholder at the very end of the file.
+        with open(temp, "r+b") as f:
+            size = f.seek(0, os.SEEK_END)
+            digest = _sha256(f, size - _DIGEST_LENGTH)
+            f.seek(size - _DIGEST_LENGTH)
+            f.write(digest.encode())
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(temp, path)
+    except BaseException:
+        temp.unlink(missing_ok=True)
+        raise
+    database.digest = digest
+    database.created_utc = created
+    return digest
+
+
+def _sha256(f, length: int) -> str:
+    f.seek(0)
+    hasher = hashlib.sha256()
+    remaining = length
+    while remaining > 0:
+        chunk = f.read(min(remaining, 1 << 22))
+        if not chunk:
+            break
+        hasher.update(chunk)
+        remaining -= len(chunk)
+    return hasher.hexdigest()
+
+
+# -- reading ----------------------------------------------------------------------------------
+
+def check_integrity(path: str | Path) -> tuple[int, str]:
+    """(format version, digest) of a database file, or ``InputError`` saying what is wrong."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"map database not found: {path}")
+    if not path.is_file():
+        raise InputError(f"{path} is not a map database file")
+    with open(path, "rb") as f:
+        size = f.seek(0, os.SEEK_END)
+        f.seek(max(size - 128, 0))
+        tail = f.read()
+        f.seek(0)
+        magic = f.read(4)
+        match = _TRAILER.search(tail)
+        if match is None:
+            if magic == b"PK\x03\x04":
+                raise InputError(f"{path} is damaged or truncated: its integrity trailer is missing")
+            raise InputError(f"{path} is not a loopmap map database")
+        version = int(match.group(1))
+        if version != FORMAT_VERSION:
+            raise InputError(
+                f"{path} uses map database format {version}; this loopmap ({_software_version()}) "
+                f"reads format {FORMAT_VERSION}: rebuild it with `map build`"
+            )
+        digest = _sha256(f, size - _DIGEST_LENGTH)
+    if digest != match.group(2).decode():
+        raise InputError(f"{path} is damaged or was modified: its content hash does not match")
+    return version, digest
+
+
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """The manifest of a database whose integrity has been checked."""
+    with zipfile.ZipFile(path) as archive:
+        return json.loads(archive.read("manifest.json"))
+
+
+def open_database(path: str | Path, check_version: bool = True) -> MapDatabase:
+    """Read and verify a database: integrity trailer, content hash, format and software version.
+
+    Every problem is an ``InputError`` with one line saying what is wrong.
+    """
+    path = Path(path)
+    _, digest = check_integrity(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            manifest = json.loads(archive.read("manifest.json"))
+            if manifest.get("format") != FORMAT:
+                raise InputError(f"{path} is not a loopmap map database (format {manifest.get('format')!r})")
+            made_by = manifest.get("software_version")
+            if check_version and made_by != _software_version():
+                raise InputError(
+                    f"{path} was made by loopmap {made_by}; this is loopmap {_software_version()}: "
+                    "rebuild the map with `map build` (descriptors may differ between versions)"
+                )
+            arrays = {
+                name: np.lib.format.read_array(io.BytesIO(archive.read(name)), allow_pickle=False)
+                for name in manifest["members"]
+            }
+        return _from_arrays(manifest, arrays, digest)
+    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, json.JSONDecodeError) as exc:
+        raise InputError(f"{path} is not a readable map database: {exc}".replace("\n", " ")) from None
+
+
+def _from_arrays(manifest: dict[str, Any], arrays: dict[str, np.ndarray], digest: str) -> MapDatabase:
+    recognizers = {}
+    for entry in manifest["recognizers"]:
+        name = entry["name"]
+        descriptors = arrays[f"recognizers/{name}/descriptors.npy"]
+        ids, keys = _faiss_keys(arrays[entry["faiss"]])
+        if len(ids) != len(descriptors):
+            raise InputError(f"recognizer {name}: faiss index holds {len(ids)} keys for {len(descriptors)} keyframes")
+        recognizers[name] = RecognizerData(name, _join_state(entry["state"], arrays), descriptors, _key_index(ids, keys))
+    place = manifest["place"]
+    return MapDatabase(
+        stamps_ns=arrays["keyframes/stamps_ns.npy"],
+        poses=arrays["keyframes/poses.npy"],
+        odometry_poses=arrays["keyframes/odometry_poses.npy"],
+        travel=arrays["keyframes/travel.npy"],
+        sessions=arrays["keyframes/sessions.npy"],
+        scan_indices=arrays["keyframes/scan_indices.npy"],
+        place_points=arrays["places/points.npy"],
+        place_offsets=arrays["places/offsets.npy"],
+        place_quantum=float(place["quantum_m"]),
+        place_voxel_size=float(place["voxel_size"]),
+        place_intensity=arrays.get("places/intensity.npy"),
+        recognizers=recognizers,
+        default_recognizer=manifest["default_recognizer"],
+        config=manifest["config"],
+        session_info=manifest["sessions"],
+        loops=arrays["loops/pairs.npy"],
+        loop_transforms=arrays["loops/transforms.npy"],
+        loop_information=arrays["loops/information.npy"],
+        loop_rmse=arrays["loops/rmse.npy"],
+        software_version=manifest["software_version"],
+        created_utc=manifest["created_utc"],
+        digest=digest,
+    )
+
+
+def database_summary(path: str | Path) -> dict[str, Any]:
+    """What ``map db info`` prints: read and verified like ``open_database``."""
+    path = Path(path)
+    database = open_database(path)
+    positions = database.poses[:, :3, 3]
+    return {
+        "path": str(path),
+        "size_bytes": path.stat().st_size,
+        "format": f"{FORMAT}/{FORMAT_VERSION}",
+        "software_version": database.software_version,
+        "created_utc": database.created_utc,
+        "sha256": database.digest,
+        "keyframes": len(database),
+        "sessions": database.session_info,
+        "loops": int(len(database.loops)),
+        "place_points": int(len(database.place_points)),
+        "place_voxel_size": database.place_voxel_size,
+        "place_quantum_m": database.place_quantum,
+        "extent_m": (positions.max(axis=0) - positions.min(axis=0)).round(2).tolist() if len(database) else [0, 0, 0],
+        "default_recognizer": database.default_recognizer,
+        "recognizers": {
+            name: {"descriptor_shape": list(entry.descriptors.shape[1:]), "state": _brief_state(entry.state)}
+            for name, entry in database.recognizers.items()
+        },
+        "config_digest": database.loop_config().digest(),
+    }
+
+
+def _brief_state(state: Any) -> Any:
+    if isinstance(state, np.ndarray):
+        return f"array{list(state.shape)} {state.dtype}"
+    if isinstance(state, dict):
+        return {k: _brief_state(v) for k, v in state.items()}
+    if isinstance(state, list):
+        return [_brief_state(v) for v in state]
+    return state
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """``database_summary`` as the lines `map db info` prints."""
+    lines = [
+        f"{summary['path']}: {summary['format']}, made by loopmap {summary['software_version']} "
+        f"on {summary['created_utc']}, {summary['size_bytes'] / 1e6:.1f} MB",
+        f"sha256 {summary['sha256']}",
+        f"{summary['keyframes']} keyframes in {len(summary['sessions'])} session(s), "
+        f"{summary['loops']} loops, map extent {' x '.join(f'{v:.1f}' for v in summary['extent_m'])} m",
+        f"places: {summary['place_points']:,} points at {summary['place_voxel_size']:.2f} m voxels, "
+        f"quantum {summary['place_quantum_m'] * 1000:.0f} mm",
+    ]
+    for number, session in enumerate(summary["sessions"]):
+        lines.append(
+            f"session {number}: {session.get('input')} ({session.get('input_kind')}, topic {session.get('topic')}, "
+            f"fields {' '.join(session.get('fields') or [])}), {session.get('scans')} scans, "
+            f"{session.get('keyframes')} keyframes, {session.get('travel_m')} m"
+        )
+    for name, entry in summary["recognizers"].items():
+        default = " (default)" if name == summary["default_recognizer"] else ""
+        shape = "x".join(str(v) for v in entry["descriptor_shape"])
+        lines.append(f"recognizer {name}{default}: descriptor {shape}, parameters {json.dumps(entry['state'])}")
+    lines.append(f"config digest {summary['config_digest']}")
+    return "\n".join(lines)

@@ -21,6 +21,9 @@ from slam.errors import InputError
 from slam.geometry import rotation_angle
 from slam.types import SourceInfo
 
+DEGENERACY_COLUMNS = (
+    "scan_index", "stamp", "eig_min", "eig_max", "weak_x", "weak_y", "weak_z", "degenerate",
+)
 LOOP_COLUMNS = (
     "query_id", "match_id", "query_stamp", "match_stamp", "distance", "yaw",
     "fitness", "rmse", "accepted", "reason",
@@ -56,6 +59,8 @@ class BuildPipeline:
         ground_truth: Path | None = None,
         force: bool = False,
         progress: bool = True,
+        report: bool = True,
+        scan_range: tuple[int | None, int | None, int | None] | tuple[int | None, int | None] | None = None,
     ) -> None:
         from descriptors import make_recognizer
         from pipelines.output import check_output_dir
@@ -66,19 +71,36 @@ class BuildPipeline:
         self.out_dir = Path(out_dir)
         self.force = force
         self.progress = progress
+        self.report = report
         check_output_dir(self.out_dir, force)
+        self.ground_truth_path = Path(ground_truth).absolute() if ground_truth is not None else None
         self.ground_truth = read_tum(ground_truth) if ground_truth is not None else None
         self.source = open_source(input_path, topic=config.input.topic)
+        if scan_range is not None and any(v is not None for v in scan_range):
+            from slam.io.source import ScanWindow
+
+            self.source = ScanWindow(self.source, *scan_range)
         try:
             self.recognizer = make_recognizer(config.recognizer.name, config.recognizer.options)
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"recognizer: {exc}".replace("\n", " ")) from None
+        # (registry name, recognizer) stored in map.db: the mapping one, then the extra ones.
+        self.database_recognizers = [(config.recognizer.name, self.recognizer)]
+        for name in config.database.recognizers:
+            if name in (entry[0] for entry in self.database_recognizers):
+                continue
+            try:
+                self.database_recognizers.append((name, make_recognizer(name)))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise InputError(f"database.recognizers: {exc}".replace("\n", " ")) from None
         self.timer = StageTimer()
         self.scan_stamps: list[int] = []
         self.scan_indices: list[int] = []
         self.scan_poses: list[np.ndarray] = []
         self.skipped_scans = 0
         self.loops = []
+        self.scan_constraints = []  # per scan: slam.odometry.degeneracy.ScanConstraint or None
+        self.odometry_shapes: list[np.ndarray | None] = []  # per keyframe, see OdometryUncertainty
 
     # -- the steps, in order -------------------------------------------------------------
     def run(self) -> dict:
@@ -96,8 +118,10 @@ class BuildPipeline:
         from slam.keyframes import KeyframeTracker
         from slam.loops import LoopDetector
         from slam.odometry import make_odometry
+        from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
 
         odometry = make_odometry(self.config.odometry)
+        uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
         self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
         detector = LoopDetector(self.config.loops, self.recognizer)
         with self._progress_bar() as advance:
@@ -116,12 +140,18 @@ class BuildPipeline:
                 self.scan_stamps.append(scan.stamp_ns)
                 self.scan_indices.append(scan.index)
                 self.scan_poses.append(step.pose)
+                self.scan_constraints.append(
+                    None if step.information is None
+                    else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
+                )
+                uncertainty.add(step.pose, step.information)
                 with self.timer("keyframes"):
                     keyframe = self.tracker.add_scan(
                         scan.index, scan.stamp_ns, step.pose, step.points, step.intensity
                     )
                 if keyframe is None:
                     continue
+                self.odometry_shapes.append(uncertainty.take(keyframe.pose))
                 with self.timer("recognition"):
                     keyframe.descriptor = self.recognizer.describe(keyframe.place)
                 with self.timer("loops"):
@@ -139,7 +169,8 @@ class BuildPipeline:
         self.keyframe_odometry = np.stack([kf.pose for kf in self.tracker.keyframes])
         with self.timer("optimization"):
             self.graph = optimize(
-                self.keyframe_odometry, self.loops, self.config.graph, self.config.loops.verification
+                self.keyframe_odometry, self.loops, self.config.graph, self.config.loops.verification,
+                self.odometry_shapes,
             )
 
     def _correct_trajectory(self) -> None:
@@ -177,13 +208,59 @@ class BuildPipeline:
             self._write_loops(staging / "loops.csv")
             write_g2o(
                 staging / "graph.g2o", self.graph.poses, self.keyframe_odometry, self.loops,
-                self.config.graph, self.config.loops.verification,
+                self.config.graph, self.config.loops.verification, self.odometry_shapes,
             )
+            self._write_degeneracy(staging / "degeneracy.csv")
+            with self.timer("database"):
+                self._write_database(staging / "map.db")
             (staging / "config.yaml").write_text(self.config.to_yaml())
             self.summary = self._summary()
             (staging / "summary.json").write_text(json.dumps(self.summary, indent=2) + "\n")
+            self._write_loop_details(staging / "loops_detail.json")
+            if self.report:
+                self._write_report(staging)
 
     # -- helpers ---------------------------------------------------------------------------
+    def _write_database(self, path: Path) -> None:
+        """``map.db`` for `map relocalize` / `map merge` (docs/database.md): the configured
+        recognizer plus those of ``database.recognizers``."""
+        from slam.database import database_from_keyframes, write_database
+
+        database = database_from_keyframes(
+            self.tracker.keyframes, self.graph.poses, self.loops, self.config, self.source.info,
+            self.database_recognizers, scans=len(self.scan_poses),
+        )
+        write_database(path, database)
+
+    def _write_degeneracy(self, path: Path) -> None:
+        """Per scan, how well its registration constrained translation (GICP backend only)."""
+        if not any(c is not None for c in self.scan_constraints):
+            return
+        with open(path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(DEGENERACY_COLUMNS)
+            for index, stamp, constraint in zip(self.scan_indices, self.scan_stamps, self.scan_constraints):
+                if constraint is None:
+                    continue
+                writer.writerow([
+                    index, f"{stamp * 1e-9:.9f}", f"{constraint.eigenvalues[0]:.6g}",
+                    f"{constraint.eigenvalues[2]:.6g}", *(f"{v:.4f}" for v in constraint.weak_direction),
+                    int(constraint.degenerate),
+                ])
+
+    def _degeneracy_summary(self) -> dict | None:
+        constraints = [c for c in self.scan_constraints if c is not None]
+        if not constraints:
+            return None
+        ratios = np.array([c.ratio for c in constraints])
+        return {
+            "scans_analysed": len(constraints),
+            "degenerate_scans": int(sum(c.degenerate for c in constraints)),
+            "degenerate_share": round(float(np.mean([c.degenerate for c in constraints])), 4),
+            "median_ratio": round(float(np.median(ratios)), 5),
+            "threshold_ratio": self.config.odometry.degenerate_ratio,
+        }
+
     def _write_loops(self, path: Path) -> None:
         with open(path, "w", newline="") as f:
             writer = csv.writer(f)
@@ -198,7 +275,38 @@ class BuildPipeline:
                     int(edge.accepted), edge.reason,
                 ])
 
+    def _write_report(self, staging: Path) -> None:
+        # The report is derived from the other outputs: a failure in it must not throw away
+        # the map (`map report OUT_DIR` can write it again).
+        import sys
+
+        from pipelines.report import write_report
+
+        try:
+            write_report(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path)
+        except Exception as exc:  # noqa: BLE001
+            print(f"warning: report.html not written ({type(exc).__name__}: {exc}); "
+                  f"run `map report {self.out_dir}`", file=sys.stderr)
+
+    def _write_loop_details(self, path: Path) -> None:
+        """What the report needs beyond loops.csv, row for row: the measured relative pose of
+        each verified candidate (match <- query, TUM order ``x y z qx qy qz qw``) and the
+        graph's weight of each accepted loop (GNC: near 0 = overruled by the graph)."""
+        from slam.trajectory import poses_to_tum_rows
+
+        weights = iter(self.graph.loop_weights)
+        rows = []
+        for edge in self.loops:
+            measured = None
+            if not np.isnan(edge.fitness):
+                measured = [round(float(v), 9) for v in poses_to_tum_rows([0], edge.transform[None])[0, 1:]]
+            weight = next(weights, 1.0) if edge.accepted else None
+            rows.append({"query_id": edge.query_id, "match_id": edge.match_id, "measured": measured, "graph_weight": weight})
+        path.write_text(json.dumps({"format": "loopmap-loops-detail-1", "loops": rows}) + "\n")
+
     def _summary(self) -> dict:
+        import slam
+
         info: SourceInfo = self.source.info
         final_correction = self.graph.poses[-1] @ np.linalg.inv(self.keyframe_odometry[-1])
         scans = len(self.scan_poses)
@@ -223,11 +331,13 @@ class BuildPipeline:
                 "final_error": self.graph.final_error,
                 "iterations": self.graph.iterations,
             },
+            "degeneracy": self._degeneracy_summary(),
             "map_points": int(len(self.map_points)),
             "stage_seconds": {k: round(v, 3) for k, v in self.timer.seconds.items()},
             "wall_seconds": round(self.wall_time, 3),
             "scans_per_second": round(scans / self.wall_time, 3) if self.wall_time > 0 else None,
             "config_digest": self.config.digest(),
+            "version": slam.__version__,
         }
         if self.ground_truth is not None:
             summary["ground_truth"] = self._ground_truth_errors()
@@ -243,6 +353,7 @@ class BuildPipeline:
             result[f"{name}_ate_rmse_m"] = round(error.rmse, 4)
             result[f"{name}_ate_max_m"] = round(error.max, 4)
         result["false_loops"] = self._false_loops()
+        result["path"] = str(self.ground_truth_path)
         return result
 
     def _false_loops(self, threshold_m: float = 3.0) -> int:

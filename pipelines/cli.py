@@ -54,6 +54,10 @@ def build(
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth TUM trajectory: adds ATE and false-loop counts"),
     force: bool = typer.Option(False, "--force", help="replace a non-empty output folder"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or summary"),
+    report: bool = typer.Option(True, "--report/--no-report", help="write report.html (see `map report`)"),
+    start: Optional[int] = typer.Option(None, "--start", help="first scan (index in the input) to map"),
+    stop: Optional[int] = typer.Option(None, "--stop", help="map the scans before this index only"),
+    step: Optional[int] = typer.Option(None, "--step", help="map every STEP-th scan from --start"),
 ) -> None:
     """Build a corrected map from a LiDAR bag: odometry, loop closure, pose graph."""
     with _user_errors():
@@ -66,7 +70,10 @@ def build(
             overrides["recognizer"] = {"name": recognizer}
         resolved = _config(config, overrides)
         out_dir = out or default_output_dir(path)
-        summary = BuildPipeline(path, resolved, out_dir, ground_truth=gt, force=force, progress=not quiet).run()
+        summary = BuildPipeline(
+            path, resolved, out_dir, ground_truth=gt, force=force, progress=not quiet, report=report,
+            scan_range=(start, stop, step),
+        ).run()
         if not quiet:
             _print_build_summary(summary, out_dir)
 
@@ -119,6 +126,11 @@ def simulate(
     ring_length: Optional[float] = typer.Option(None, help="indoor: corridor ring length (m)"),
     ring_width: Optional[float] = typer.Option(None, help="indoor: corridor ring width (m)"),
     corridor_width: Optional[float] = typer.Option(None, help="indoor: corridor width (m)"),
+    bay: Optional[float] = typer.Option(None, help="indoor: structural grid of pillars and doors (m)"),
+    room_depth: Optional[float] = typer.Option(None, help="indoor: depth of offices and core rooms (m)"),
+    cabinets_per_10m: Optional[float] = typer.Option(
+        None, "--cabinets-per-10m", help="indoor: cabinets along corridor walls per 10 m"
+    ),
     max_speed: Optional[float] = typer.Option(None, help="vehicle cruise speed (m/s)"),
     mount_height: Optional[float] = typer.Option(None, help="sensor height above ground (m)"),
     opposite_cruise: Optional[bool] = typer.Option(
@@ -138,7 +150,8 @@ def simulate(
             "rows": rows, "row_length": row_length, "row_spacing": row_spacing,
             "tree_spacing": tree_spacing, "headland": headland, "terrain_relief": terrain_relief,
             "grass_density": grass_density, "ring_length": ring_length, "ring_width": ring_width,
-            "corridor_width": corridor_width, "max_speed": max_speed, "mount_height": mount_height,
+            "corridor_width": corridor_width, "bay": bay, "room_depth": room_depth,
+            "cabinets_per_10m": cabinets_per_10m, "max_speed": max_speed, "mount_height": mount_height,
             "opposite_cruise": opposite_cruise, "cruise_offset": cruise_offset,
         }
         layout = {key: value for key, value in options.items() if value is not None}
@@ -195,6 +208,213 @@ def recognizers() -> None:
 
     for name in recognizer_names():
         typer.echo(name)
+
+
+@app.command("eval-recognition")
+def eval_recognition(
+    db: Path = typer.Option(..., "--db", help="database session: bag or scan folder"),
+    db_poses: Path = typer.Option(..., "--db-poses", help="TUM sensor poses of the database session"),
+    query: Path = typer.Option(..., "--query", help="query session (the --db bag again: same-session protocol)"),
+    query_poses: Path = typer.Option(..., "--query-poses", help="TUM sensor poses of the query session"),
+    recognizer: list[str] = typer.Option(
+        ..., "--recognizer", "-r",
+        help="NAME[:key=value,...][,label=LABEL], repeatable (e.g. mscd:variant=effective,layers_file=layers.yaml)",
+    ),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder (recognition.json, pr_curve.png, ...)"),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="preset or YAML: how places are sampled"),
+    topic: Optional[str] = typer.Option(None, help="PointCloud2 topic, when the bags have several"),
+    top_k: int = typer.Option(25, "--top-k", help="candidates retrieved by faiss and re-ranked (>= 20)"),
+    radius: float = typer.Option(1.5, help="a retrieval is correct within this distance (m)"),
+    exclude_window: float = typer.Option(
+        30.0, "--exclude-window", help="same session: ignore database places this close in time (s)"
+    ),
+    force: bool = typer.Option(False, "--force", help="replace a non-empty output folder"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+) -> None:
+    """Recall@1/5/20, precision-recall and timings of place recognizers on a pair of sessions."""
+    with _user_errors():
+        from rich.console import Console
+
+        from pipelines.eval_recognition import (
+            EvaluationSettings, evaluate_recognition, parse_recognizer_spec, results_table,
+        )
+
+        specs = [parse_recognizer_spec(text) for text in recognizer]
+        settings = EvaluationSettings(top_k=top_k, radius=radius, exclude_window_s=exclude_window, topic=topic)
+        results, protocol = evaluate_recognition(
+            db, db_poses, query, query_poses, specs, _config(config, {}), out, settings,
+            force=force, progress=not quiet,
+        )
+        console = Console()
+        if not console.is_terminal:
+            console = Console(width=120)  # a pipe would wrap the names at 80 columns
+        console.print(results_table(results))
+        for warning in protocol["warnings"]:
+            typer.echo(f"warning: {warning}", err=True)
+        if not quiet:
+            typer.echo(f"results in {out}", err=True)
+
+
+@app.command("calibrate-layers")
+def calibrate_layers(
+    bag: Path = typer.Argument(..., help="mapped session: bag or scan folder"),
+    poses: Path = typer.Option(..., "--poses", help="TUM sensor poses of the session (ground truth or mapped)"),
+    out: Path = typer.Option(..., "--out", "-o", help="layers YAML to write (read by mscd's layers_file option)"),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="preset or YAML: how places are sampled"),
+    recognizer: str = typer.Option(
+        "mscd", "--recognizer", "-r", help="multi-layer recognizer NAME[:key=value,...] whose layers to choose"
+    ),
+    layers: Optional[int] = typer.Option(None, "--layers", help="number of height layers (default: the recognizer's)"),
+    triplets: int = typer.Option(3000, help="(query, positive, negative) triplets drawn"),
+    seed: int = typer.Option(0, help="triplet sampling seed"),
+    topic: Optional[str] = typer.Option(None, help="PointCloud2 topic, when the bag has several"),
+    force: bool = typer.Option(False, "--force", help="replace an existing output file"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+) -> None:
+    """Choose the effective height layers of MSCD / multi-layer Scan Context (SSIM of triplets)."""
+    with _user_errors():
+        from rich.console import Console
+
+        from pipelines.calibrate_layers import calibrate_layers as run_calibration, selection_table
+
+        selection, chosen_by = run_calibration(
+            bag, poses, out, _config(config, {}), recognizer=recognizer, layers=layers,
+            triplets=triplets, seed=seed, topic=topic, force=force, progress=not quiet,
+        )
+        Console().print(selection_table(selection, chosen_by))
+        if not quiet:
+            typer.echo(f"layers {selection.layers} written to {out}", err=True)
+
+
+@app.command()
+def report(
+    out_dir: Path = typer.Argument(..., help="a `map build` output folder"),
+    gt: Optional[Path] = typer.Option(
+        None, "--gt", help="ground-truth trajectory (TUM or KITTI; default: the one the build was given)"
+    ),
+) -> None:
+    """Write OUT_DIR/report.html: drift, loops (and errors against ground truth) of a build."""
+    with _user_errors():
+        from pipelines.report import write_report
+
+        typer.echo(str(write_report(out_dir, ground_truth=gt)))
+
+
+class Alignment(str, Enum):
+    se3 = "se3"
+    sim3 = "sim3"
+    none = "none"
+
+
+@app.command("eval-trajectory")
+def eval_trajectory(
+    estimate: Path = typer.Argument(..., help="estimated trajectory (TUM, or KITTI poses)"),
+    ground_truth: Path = typer.Argument(..., help="reference trajectory (TUM, or KITTI poses)"),
+    align: Alignment = typer.Option(Alignment.se3, "--align", help="Umeyama alignment of the estimate first"),
+    tolerance: float = typer.Option(0.02, "--tolerance", help="largest stamp difference of matched poses (s)"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON instead of text"),
+) -> None:
+    """ATE and RPE (10 m / 100 m segments, KITTI style) of a trajectory against a reference."""
+    with _user_errors():
+        import json
+
+        from pipelines.eval_trajectory import evaluate_files, format_evaluation
+
+        result = evaluate_files(estimate, ground_truth, align=align.value, tolerance_s=tolerance)
+        typer.echo(json.dumps(result, indent=2) if as_json else format_evaluation(result))
+
+
+@app.command()
+def relocalize(
+    database: Path = typer.Argument(..., help="map database (map.db written by `map build`)"),
+    query: Path = typer.Argument(..., help="query bag or scan folder"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output folder (default: <query>_relocalized beside it)"),
+    recognizer: Optional[str] = typer.Option(None, help="stored recognizer to search with (default: the map's)"),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="YAML whose `relocalization` section to use (the map's config does the rest)"),
+    topic: Optional[str] = typer.Option(None, help="PointCloud2 topic, when the bag has several"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="query reference (TUM or `map simulate` folder): adds errors"),
+    map_gt: Optional[Path] = typer.Option(None, "--map-gt", help="the map session's reference in the same frame: aligns --gt to the map"),
+    force: bool = typer.Option(False, "--force", help="replace a non-empty output folder"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or summary"),
+    no_report: bool = typer.Option(False, "--no-report", help="skip report.html"),
+    start: Optional[int] = typer.Option(None, "--start", help="first query scan (index in the input)"),
+    stop: Optional[int] = typer.Option(None, "--stop", help="query the scans before this index only"),
+    step: Optional[int] = typer.Option(None, "--step", help="query every STEP-th scan from --start"),
+) -> None:
+    """Localize every scan of a query bag in a saved map: global search, ICP, tracking."""
+    with _user_errors():
+        from pipelines.relocalize import RelocalizePipeline, default_output_dir
+        from slam.config import config_overrides
+
+        section = config_overrides(config).get("relocalization", {}) if config else None
+        out_dir = out or default_output_dir(query)
+        summary = RelocalizePipeline(
+            database, query, out_dir, recognizer=recognizer, relocalization=section, topic=topic,
+            ground_truth=gt, map_ground_truth=map_gt, force=force, progress=not quiet, report=not no_report,
+            scan_range=(start, stop, step),
+        ).run()
+        if not quiet:
+            ms = summary["ms_per_scan"]
+            line = (
+                f"{summary['localized_scans']}/{summary['scans']} scans localized "
+                f"({100 * summary['share_localized']:.1f} %), first fix at scan {summary['first_fix_scan']}, "
+                f"{summary['locks']} locks, {summary['losses']} dropped; {ms['mean']:.1f} ms per scan"
+            )
+            if "ground_truth" in summary:
+                truth = summary["ground_truth"]
+                line += (
+                    f"; within 0.5 m / 2 deg: {100 * truth['share_within_0.5m_2deg']:.1f} %, "
+                    f"> 2 m wrong: {truth['wrong_over_2m']}"
+                )
+            typer.echo(line, err=True)
+            typer.echo(f"outputs in {out_dir}", err=True)
+
+
+@app.command()
+def merge(
+    database: Path = typer.Argument(..., help="first session's map database (its frame is kept)"),
+    second: Path = typer.Argument(..., help="second session: a map database, or a bag to build first"),
+    out: Path = typer.Option(..., "--out", "-o", help="merged database file (e.g. merged.db)"),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="config to build a second bag with (default: the first map's)"),
+    recognizer: Optional[str] = typer.Option(None, help="stored recognizer to find inter-session loops with"),
+    topic: Optional[str] = typer.Option(None, help="PointCloud2 topic of a second bag"),
+    force: bool = typer.Option(False, "--force", help="replace an existing output file"),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Merge two sessions into one map: inter-session loops, one robust pose graph."""
+    with _user_errors():
+        from pipelines.merge import run_merge
+
+        resolved = _config(config, {}) if config else None
+        summary = run_merge(
+            database, second, out, config=resolved, recognizer=recognizer, topic=topic,
+            force=force, progress=not quiet,
+        )
+        if not quiet:
+            typer.echo(
+                f"merged {summary['keyframes']} keyframes ({summary['first_keyframes']} + "
+                f"{summary['second_keyframes']}); {summary['inter_session_loops']} inter-session loops, "
+                f"{summary['inter_session_inliers']} kept by the graph; written to {out}", err=True,
+            )
+
+
+db_app = typer.Typer(help="Inspect map databases (map.db).", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+
+
+@db_app.command("info")
+def db_info(
+    database: Path = typer.Argument(..., help="map database file"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON instead of text"),
+) -> None:
+    """Summary of a map database, after checking its integrity and version."""
+    with _user_errors():
+        import json
+
+        from slam.database import database_summary, format_summary
+
+        summary = database_summary(database)
+        typer.echo(json.dumps(summary, indent=2) if as_json else format_summary(summary))
 
 
 @app.command()

@@ -1,5 +1,6 @@
-"""loopmap against its peers on the same bags, in one run: `map build`, KISS-ICP alone and
-KISS-SLAM (default config and one tuned for short runs).
+"""loopmap against its peers on the same bags, in one run: `map build` (as shipped, and with
+OMP_WAIT_POLICY=PASSIVE), KISS-ICP alone and KISS-SLAM (default config and one tuned for short
+runs).
 
     .venv/bin/python benchmarks/bench_peers.py                    # everything, fresh
     .venv/bin/python benchmarks/bench_peers.py --bags balm,orchard-small --resume
@@ -43,7 +44,7 @@ PEER_PACKAGES = [
 REAL_DATA = ROOT.parent / "shared" / "data" / "real"
 FALSE_LOOP_M = 3.0  # as pipelines/build.py `_false_loops`
 # KISS-SLAM tuned for short orchard/indoor runs: its local maps are cut every 100 m of
-# straight-line distance by default, so a few-hundred-metre run holds 1-3 of them and
+# straight-line distance by default, so these few-hundred-metre runs hold one each and
 # MapClosures has nothing to close. Chosen from a sweep on orchard-summer (docs/benchmarks.md).
 SHORT_SPLITTING_M = 20.0
 
@@ -216,7 +217,8 @@ def run_system(
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
     command = system_command(system, bag, run_dir, map_cli, venv, splitting_m)
-    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH")}
+    # Each system gets the library defaults, whatever the caller's shell has set.
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH", "OMP_WAIT_POLICY")}
     env["MPLBACKEND"] = "Agg"
     if system == "loopmap-passive":
         env["OMP_WAIT_POLICY"] = "PASSIVE"
@@ -228,6 +230,8 @@ def run_system(
         ).returncode
     record = {
         "system": system, "bag": bag.name, "command": command, "cwd": str(run_dir), "rc": rc,
+        "env": {"OMP_WAIT_POLICY": env["OMP_WAIT_POLICY"]} if "OMP_WAIT_POLICY" in env else {},
+        "source_digest": source_digest(),
         "load_before": load_before, "load_after": load_average(), **parse_gnu_time(run_dir / "time.txt"),
     }
     (run_dir / "run.json").write_text(json.dumps(record, indent=2))

@@ -177,7 +177,7 @@ class RelocalizePipeline:
             "scans": len(results),
             "localized_scans": int(localized.sum()),
             "share_localized": round(float(localized.mean()), 4),
-            "first_fix_scan": first,
+            "first_fix_scan": None if first is None else results[first].index,
             "first_fix_after_s": None if first is None else round((results[first].stamp_ns - results[0].stamp_ns) * 1e-9, 3),
             "locks": sum(e.startswith("locked") for e in events),
             "losses": sum(e.startswith("lost") for e in events),

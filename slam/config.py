@@ -163,7 +163,7 @@ class DatabaseConfig(_Section):
 
     recognizers: list[str] = Field(
         default_factory=list,
-        description="recognizers stored besides recognizer.name (registry defaults, fitted on the map)",
+        description="recognizers stored besides recognizer.name, with their registry defaults",
     )
     place_voxel_size: float | None = Field(
         None, gt=0, description="stored place clouds' voxel (m); default: loops.verification.voxel_size"
@@ -176,7 +176,8 @@ class RelocalizationConfig(_Section):
     recognizer: str | None = Field(None, description="default: the database's mapping recognizer")
     top_k: int = Field(
         64, ge=1,
-        description="descriptor neighbours retrieved per global search, re-ranked by the recognizer (the retrieval key ranks the partial places of a session's first metres last)",
+        description="descriptor neighbours retrieved per global search and re-ranked by the recognizer "
+        "(retrieval keys rank the partial places of a session's first metres last)",
     )
     max_descriptor_distance: float | None = Field(
         None, gt=0, description="default: loops.max_descriptor_distance"
@@ -186,7 +187,8 @@ class RelocalizationConfig(_Section):
     max_rmse: float | None = Field(None, gt=0, description="default: loops.verification.max_rmse")
     min_structure_fitness: float = Field(
         0.85, ge=0, le=1,
-        description="share of the query's non-horizontal points (trunks, walls) within the inlier distance of the local map after ICP",
+        description="share of the query's non-horizontal points (trunks, walls) within the inlier "
+        "distance of the local map after ICP",
     )
     min_fix_structure_fitness: float = Field(
         0.95, ge=0, le=1, description="the same for a global fix (no tracked pose to agree with)"
@@ -201,26 +203,28 @@ class RelocalizationConfig(_Section):
     min_structure_points: int = Field(100, ge=1, description="places with fewer structure points are not matched")
     ambiguity_margin: float = Field(
         0.1, ge=0,
-        description="a global fix is refused when a candidate this close in fine fitness (and fitting the structure) puts the query elsewhere",
+        description="a global fix is refused when a candidate this close in fine fitness (and fitting "
+        "the structure) puts the query elsewhere",
     )
     alias_distance: float = Field(2.0, gt=0, description="'elsewhere' for the ambiguity test (m)")
     confirmations: int = Field(
-        1, ge=1, description="global fixes that must agree by odometry before a lock (a lock is checked at the next place anyway)"
+        1, ge=1,
+        description="global fixes that must agree by odometry before a lock (a lock is checked at the next place anyway)",
     )
     confirmation_tolerance: float = Field(0.5, gt=0, description="their allowed disagreement (m)")
     reverify_distance: float | None = Field(
         None, ge=0, description="travel (m) between ICP checks while tracking; default: 2 x keyframe distance"
     )
     search_radius: float | None = Field(
-        None, gt=0, description="map keyframes this close to the tracked pose are checked (m); default: loops.verification.max_separation"
+        None, gt=0,
+        description="map keyframes this close to the tracked pose are checked (m); default: loops.verification.max_separation",
     )
     max_jump: float = Field(1.0, gt=0, description="a check may move the tracked pose at most this much (m)")
     local_map_radius: float | None = Field(
-        None, gt=0, description="a query place is verified against the map places this close (m); default: keyframes.place_length"
+        None, gt=0,
+        description="a query place is verified against the map places this close (m); default: keyframes.place_length",
     )
-    local_map_places: int = Field(
-        20, ge=1, description="at most this many map places (every other one of the nearest)"
-    )
+    local_map_places: int = Field(40, ge=1, description="at most this many (the nearest) map places")
     max_failures: int = Field(3, ge=1, description="consecutive failed checks before the lock is dropped")
 
 

@@ -270,11 +270,8 @@ class MapLocalizer:
             from slam.geometry import transform_points
 
             distances = np.linalg.norm(self.positions - self.positions[row], axis=1)
-            near = np.argsort(distances)[: 2 * self.config.local_map_places]
+            near = np.argsort(distances)[: self.config.local_map_places]
             near = near[distances[near] <= self.config.local_map_radius]
-            # Neighbouring places share most of their points: every other one (by distance,
-            # the centre first) covers the same ground at half the cost of preparing it.
-            near = near[::2]
             inverse = np.linalg.inv(self.database.poses[row])
             points = np.concatenate([
                 transform_points(inverse @ self.database.poses[k], self.database.place(int(k))) for k in near

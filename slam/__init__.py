@@ -1,3 +1,11 @@
 """loopmap core: I/O, odometry, keyframes, loops, pose graph, map, simulator."""
 
+import os
+
+# small_gicp (and faiss, open3d) run OpenMP regions between long stretches of single-threaded
+# Python; libgomp's default spin-wait then burns the second core while numpy waits for it.
+# Measured on the orchard bag: odometry 438 s -> 74 s with identical poses. Must be set before
+# the first OpenMP runtime loads, hence here; a user's own setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 __version__ = "0.1.0"

@@ -51,6 +51,7 @@ def build(
     config: Optional[str] = typer.Option(None, "--config", "-c", help="preset name (default, orchard, indoor) or YAML file"),
     topic: Optional[str] = typer.Option(None, help="PointCloud2 topic, when the bag has several"),
     recognizer: Optional[str] = typer.Option(None, help="place recognizer (see `map recognizers`)"),
+    model: Optional[Path] = typer.Option(None, "--model", help="trained weights of a learned recognizer (`map train`)"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth TUM trajectory: adds ATE and false-loop counts"),
     force: bool = typer.Option(False, "--force", help="replace a non-empty output folder"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or summary"),
@@ -68,6 +69,8 @@ def build(
             overrides["input"] = {"topic": topic}
         if recognizer:
             overrides["recognizer"] = {"name": recognizer}
+        if model:
+            overrides.setdefault("recognizer", {})["options"] = {"model": str(model.absolute())}
         resolved = _config(config, overrides)
         out_dir = out or default_output_dir(path)
         summary = BuildPipeline(
@@ -220,6 +223,9 @@ def eval_recognition(
         ..., "--recognizer", "-r",
         help="NAME[:key=value,...][,label=LABEL], repeatable (e.g. mscd:variant=effective,layers_file=layers.yaml)",
     ),
+    model: Optional[Path] = typer.Option(
+        None, "--model", help="trained weights for the learned recognizers given without model=... (`map train`)"
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="output folder (recognition.json, pr_curve.png, ...)"),
     config: Optional[str] = typer.Option(None, "--config", "-c", help="preset or YAML: how places are sampled"),
     topic: Optional[str] = typer.Option(None, help="PointCloud2 topic, when the bags have several"),
@@ -240,6 +246,12 @@ def eval_recognition(
         )
 
         specs = [parse_recognizer_spec(text) for text in recognizer]
+        if model:
+            from pipelines.train import is_learned
+
+            for spec in specs:
+                if is_learned(spec.name):
+                    spec.options.setdefault("model", str(model.absolute()))
         settings = EvaluationSettings(top_k=top_k, radius=radius, exclude_window_s=exclude_window, topic=topic)
         results, protocol = evaluate_recognition(
             db, db_poses, query, query_poses, specs, _config(config, {}), out, settings,
@@ -253,6 +265,44 @@ def eval_recognition(
             typer.echo(f"warning: {warning}", err=True)
         if not quiet:
             typer.echo(f"results in {out}", err=True)
+
+
+@app.command()
+def train(
+    name: str = typer.Argument(
+        ..., help="learned recognizer NAME[:key=value,...] (triloc-netvlad, iscat, sci-dictionary); options are "
+        "hyper-parameters or training settings, e.g. triloc-netvlad:batch_size=16"
+    ),
+    bag: list[Path] = typer.Option(..., "--bag", help="training session (repeatable, paired with --poses in order)"),
+    poses: list[Path] = typer.Option(..., "--poses", help="TUM sensor poses of the --bag at the same position"),
+    out: Path = typer.Option(..., "--out", "-o", help="weights file to write (.safetensors; a .json goes beside it)"),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help="passes over the training places (default: the method's)"),
+    seed: int = typer.Option(0, "--seed", help="seed of the initial weights and of every sample drawn"),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="preset or YAML: how places are sampled"),
+    topic: Optional[str] = typer.Option(None, help="PointCloud2 topic, when the bags have several"),
+    force: bool = typer.Option(False, "--force", help="replace an existing model file"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+) -> None:
+    """Train a learned place recognizer on bags with poses; use it with --model FILE."""
+    with _user_errors():
+        from pipelines.eval_recognition import parse_recognizer_spec
+        from pipelines.train import train_recognizer
+        from slam.errors import InputError
+
+        if len(bag) != len(poses):
+            raise InputError(f"{len(bag)} --bag but {len(poses)} --poses: give one pose file per bag")
+        spec = parse_recognizer_spec(name)
+        record = train_recognizer(
+            spec.name, list(zip(bag, poses)), out, _config(config, {}), epochs=epochs, seed=seed,
+            options=spec.options, topic=topic, force=force, progress=not quiet,
+        )
+        losses = record.get("epoch_losses", [])
+        typer.echo(
+            f"{spec.name}: {record['places']} places, {len(losses)} epochs, loss "
+            f"{losses[0]:.4f} -> {losses[-1]:.4f}, {record['seconds']:.0f} s; wrote {out}" if losses
+            else f"{spec.name}: {record['places']} places; wrote {out}",
+            err=True,
+        )
 
 
 @app.command("calibrate-layers")

@@ -283,7 +283,8 @@ class BuildPipeline:
         from pipelines.report import write_report
 
         try:
-            write_report(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path)
+            write_report(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path,
+                         map_points=self.map_points)
         except Exception as exc:  # noqa: BLE001
             print(f"warning: report.html not written ({type(exc).__name__}: {exc}); "
                   f"run `map report {self.out_dir}`", file=sys.stderr)

@@ -107,8 +107,9 @@ class ReportFacts:
 
 # -- reading ---------------------------------------------------------------------------
 
-def load_build_output(folder: str | Path) -> BuildOutput:
-    """Read what the report needs from a `map build` output folder."""
+def load_build_output(folder: str | Path, map_points: np.ndarray | None = None) -> BuildOutput:
+    """Read what the report needs from a `map build` output folder (``map_points``: the map
+    the caller still holds, which spares re-reading ``map.ply``)."""
     from slam.trajectory import read_tum
 
     folder = Path(folder)
@@ -132,7 +133,7 @@ def load_build_output(folder: str | Path) -> BuildOutput:
         folder=folder, summary=summary, odometry=read_tum(folder / "odometry.tum"),
         optimized=read_tum(folder / "trajectory.tum"), keyframes=read_tum(folder / "keyframes.tum"),
         loops=loops, loop_details=details, degeneracy=read_degeneracy(folder / "degeneracy.csv"),
-        map_points=_read_map(folder / "map.ply"),
+        map_points=map_points if map_points is not None else _read_map(folder / "map.ply"),
     )
 
 
@@ -679,6 +680,7 @@ def write_report(
     out_dir: str | Path,
     ground_truth: tuple[np.ndarray, np.ndarray] | str | Path | None = None,
     ground_truth_path: str | Path | None = None,
+    map_points: np.ndarray | None = None,
 ) -> Path:
     """Write ``out_dir/report.html`` and its ``report_*.png``; returns the page's path.
 
@@ -691,7 +693,7 @@ def write_report(
 
     start = time.perf_counter()
     out_dir = Path(out_dir)
-    build = load_build_output(out_dir)
+    build = load_build_output(out_dir, map_points)
     truth_source = None
     if ground_truth is None:
         recorded = (build.summary.get("ground_truth") or {}).get("path")

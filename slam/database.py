@@ -513,6 +513,10 @@ def database_summary(path: str | Path) -> dict[str, Any]:
 def _brief_state(state: Any) -> Any:
     if isinstance(state, np.ndarray):
         return f"array{list(state.shape)} {state.dtype}"
+    if isinstance(state, dict) and len(state) > 8 and all(isinstance(v, np.ndarray) for v in state.values()):
+        # A network's weights: their count says what matters, a line per tensor would not.
+        parameters = sum(int(v.size) for v in state.values())
+        return f"{len(state)} arrays, {parameters:,} values"
     if isinstance(state, dict):
         return {k: _brief_state(v) for k, v in state.items()}
     if isinstance(state, list):

@@ -40,13 +40,24 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: flo
 
     ``delta`` is the pose of the sensor at ``period`` seconds after the stamp expressed in
     the frame at the stamp (constant-velocity model); a point taken at time ``t`` was seen
-    from ``delta^(t / period)``.
+    from ``delta^(t / period)`` — the same motion as ``relative_motion_at``, applied with
+    Rodrigues' formula to the points directly: building one 3x3 matrix per point cost a
+    sixth of the odometry's time.
     """
     if period <= 0 or len(points) == 0:
         return points
     fractions = np.asarray(times, dtype=np.float64) / period
-    rotations, translations = relative_motion_at(delta, fractions)
-    return np.einsum("nij,nj->ni", rotations, points) + translations
+    shifted = np.outer(fractions, delta[:3, 3])
+    rotvec = Rotation.from_matrix(delta[:3, :3]).as_rotvec()
+    angle = float(np.linalg.norm(rotvec))
+    if angle < 1e-12:
+        return points + shifted
+    axis = rotvec / angle
+    skew = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    theta = fractions * angle
+    cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    along = np.outer(points @ axis, axis)
+    return points * cos + (points @ skew.T) * sin + along * (1.0 - cos) + shifted
 
 
 def scaled_motion(motion: np.ndarray, fraction: float) -> np.ndarray:

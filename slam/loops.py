@@ -15,7 +15,7 @@ from descriptors.retrieval import KeyIndex
 from descriptors.sequence import compare_sequences
 from slam.config import LoopConfig
 from slam.geometry import rotation_angle, yaw_rotation
-from slam.registration import align_places
+from slam.registration import align_clouds, prepare_cloud
 from slam.types import Place
 
 
@@ -68,6 +68,20 @@ class LoopDetector:
         self._accepted: list[LoopEdge] = []
         # Keyframe descriptors by id, for recognizers that match sequences of places.
         self._descriptors: list[np.ndarray] = []
+        # Open3D clouds of recently verified places: preparing (voxels, normals) costs more
+        # than the ICP itself, and consecutive queries keep verifying against the same few.
+        self._prepared: dict[int, object] = {}
+
+    _PREPARED_KEPT = 64
+
+    def _prepared_cloud(self, keyframe: Keyframe):
+        cloud = self._prepared.pop(keyframe.id, None)
+        if cloud is None:
+            cloud = prepare_cloud(keyframe.place.points, self.config.verification)
+        self._prepared[keyframe.id] = cloud  # re-inserted: most recently used last
+        while len(self._prepared) > self._PREPARED_KEPT:
+            del self._prepared[next(iter(self._prepared))]
+        return cloud
 
     def _index_old_keyframes(self, travel: float) -> None:
         # A keyframe becomes searchable once the robot has travelled far enough from it:
@@ -185,9 +199,10 @@ class LoopDetector:
         allowed = self._allowed_disagreement(query, match)
         # Odometry's guess first (cheap: it starts close); the descriptor's yaw only when that
         # fit is poor, which is when drift or a turned revisit put odometry off.
-        alignment = align_places(query.place.points, match.place.points, odometry_relative, ver)
+        source, target = self._prepared_cloud(query), self._prepared_cloud(match)
+        alignment = align_clouds(source, target, odometry_relative, ver)
         if alignment.fitness < ver.min_fitness and edge.yaw is not None:
-            from_yaw = align_places(query.place.points, match.place.points, yaw_rotation(edge.yaw), ver)
+            from_yaw = align_clouds(source, target, yaw_rotation(edge.yaw), ver)
             alignment = max(alignment, from_yaw, key=lambda result: result.fitness)
         edge.fitness, edge.rmse = alignment.fitness, alignment.rmse
         edge.transform, edge.information = alignment.transform, alignment.information

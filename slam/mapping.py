@@ -30,15 +30,39 @@ def correct_scan_poses(
 
 
 def assemble_map(
-    segments: Sequence[Segment], keyframe_poses: np.ndarray, voxel_size: float
+    segments: Sequence[Segment], keyframe_poses: np.ndarray, voxel_size: float,
+    chunk_points: int = 2_000_000,
 ) -> tuple[np.ndarray, np.ndarray | None]:
-    """All segments moved by their keyframes' poses, merged at ``voxel_size``."""
-    points = [transform_points(keyframe_poses[s.keyframe_id], s.points.astype(np.float64)) for s in segments]
-    has_intensity = all(s.intensity is not None for s in segments)
-    intensity = np.concatenate([s.intensity for s in segments]) if has_intensity and segments else None
-    if not points:
+    """All segments moved by their keyframes' poses, merged at ``voxel_size``.
+
+    Merged a chunk of about ``chunk_points`` at a time into the map so far: concatenating
+    every segment first (8 M float64 points on an orchard bag) was the build's peak memory.
+    Keeping one point per voxel of each chunk and then of the union keeps one per voxel of
+    the whole, so the result is the same.
+    """
+    if not segments:
         return np.empty((0, 3)), None
-    return voxel_downsample(np.concatenate(points), voxel_size, intensity)
+    has_intensity = all(s.intensity is not None for s in segments)
+    merged_points, merged_intensity = np.empty((0, 3)), (np.empty(0, np.float32) if has_intensity else None)
+    batch: list[tuple[np.ndarray, np.ndarray | None]] = []
+    size = 0
+
+    def flush() -> None:
+        nonlocal merged_points, merged_intensity, batch, size
+        points = np.concatenate([merged_points, *(p for p, _ in batch)])
+        intensity = np.concatenate([merged_intensity, *(i for _, i in batch)]) if has_intensity else None
+        merged_points, merged_intensity = voxel_downsample(points, voxel_size, intensity)
+        batch, size = [], 0
+
+    for segment in segments:
+        points = transform_points(keyframe_poses[segment.keyframe_id], segment.points.astype(np.float64))
+        batch.append((points, segment.intensity if has_intensity else None))
+        size += len(points)
+        if size >= chunk_points:
+            flush()
+    if batch:
+        flush()
+    return merged_points, merged_intensity
 
 
 def write_ply(path: str | Path, points: np.ndarray, intensity: np.ndarray | None) -> None:

@@ -218,3 +218,21 @@ def test_ate_of_a_known_perturbation() -> None:
     assert absolute_trajectory_error((stamps, offset), (stamps, truth), align="none").rmse == pytest.approx(0.3)
     assert absolute_trajectory_error((stamps, moved), (stamps, truth)).rmse == pytest.approx(0.0, abs=1e-9)
     assert transform_points(np.eye(4), np.zeros((1, 3))).shape == (1, 3)
+
+
+def test_assemble_map_in_chunks_keeps_one_point_per_voxel_of_the_whole() -> None:
+    from slam.keyframes import Segment
+    from slam.mapping import assemble_map
+
+    rng = np.random.default_rng(3)
+    segments, poses = [], []
+    for k in range(6):  # overlapping segments, so voxels repeat across chunks
+        points = rng.uniform(-5, 5, (3000, 3)).astype(np.float32)
+        segments.append(Segment(k, points, rng.uniform(0, 1, 3000).astype(np.float32), points, None))
+        poses.append(_pose(0.5 * k, 0.0, 0.1 * k))
+    poses = np.stack(poses)
+    whole, whole_intensity = assemble_map(segments, poses, 0.5, chunk_points=10**9)
+    chunked, chunked_intensity = assemble_map(segments, poses, 0.5, chunk_points=4000)
+    cells = lambda p: {tuple(c) for c in np.floor(p / 0.5).astype(int)}  # noqa: E731
+    assert len(chunked) == len(whole) == len(cells(chunked)) and cells(chunked) == cells(whole)
+    assert len(chunked_intensity) == len(chunked)

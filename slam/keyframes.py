@@ -25,8 +25,8 @@ class Segment:
     points: np.ndarray  # (M,3) float32, keyframe frame, map voxel size
     intensity: np.ndarray | None  # (M,) float32
     # The same thinned to the place voxel: places are rebuilt from these at every keyframe.
-    place_points: np.ndarray
-    place_intensity: np.ndarray | None
+    place_points: np.ndarray  # (P,3) float32
+    place_intensity: np.ndarray | None  # (P,) float32
 
 
 def _merge(parts: list[tuple[np.ndarray, np.ndarray | None]], voxel: float):
@@ -65,13 +65,15 @@ class KeyframeTracker:
             return
         points, intensity = _merge(self._pending, self.map_voxel_size)
         place_points, place_intensity = voxel_downsample(points, self.config.place_voxel_size, intensity)
+        # Stored as float32 (millimetres at 100 m): the segments of a long bag are most of the
+        # build's memory, and they are moved back to float64 whenever they are used.
         self.segments.append(
             Segment(
                 self.keyframes[-1].id,
                 points.astype(np.float32),
                 None if intensity is None else intensity.astype(np.float32),
-                place_points,
-                place_intensity,
+                place_points.astype(np.float32),
+                None if place_intensity is None else place_intensity.astype(np.float32),
             )
         )
         self._pending = []
@@ -85,7 +87,7 @@ class KeyframeTracker:
             if self.travel - owner.travel > self.config.place_length:
                 break
             relative = inverse @ owner.pose
-            parts.append((transform_points(relative, segment.place_points), segment.place_intensity))
+            parts.append((transform_points(relative, segment.place_points.astype(np.float64)), segment.place_intensity))
         merged_points, merged_intensity = _merge(parts, self.config.place_voxel_size)
         merged_points, merged_intensity = crop_range(
             merged_points, self.config.place_max_range, merged_intensity

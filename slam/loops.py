@@ -72,7 +72,7 @@ class LoopDetector:
         # than the ICP itself, and consecutive queries keep verifying against the same few.
         self._prepared: dict[int, object] = {}
 
-    _PREPARED_KEPT = 64
+    _PREPARED_KEPT = 16
 
     def _prepared_cloud(self, keyframe: Keyframe):
         cloud = self._prepared.pop(keyframe.id, None)

@@ -31,7 +31,7 @@ def correct_scan_poses(
 
 def assemble_map(
     segments: Sequence[Segment], keyframe_poses: np.ndarray, voxel_size: float,
-    chunk_points: int = 2_000_000,
+    chunk_points: int = 500_000,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """All segments moved by their keyframes' poses, merged at ``voxel_size``.
 

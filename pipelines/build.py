@@ -191,6 +191,9 @@ class BuildPipeline:
             self.map_points, self.map_intensity = assemble_map(
                 self.tracker.segments, self.graph.poses, self.config.mapping.voxel_size
             )
+        # The segments are in the map now; the outputs still to write (map.db, the report)
+        # need the places only, and the segments are the largest thing the build holds.
+        self.tracker.segments.clear()
 
     def _write_outputs(self) -> None:
         from pipelines.output import staged_output_dir

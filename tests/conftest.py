@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import slam  # noqa: F401  first: it sets OMP_WAIT_POLICY before torch or small_gicp load OpenMP
+
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
 

@@ -104,10 +104,17 @@ class LearnedRecognizer:
 
         self.network.eval()
         out = []
-        with torch.inference_mode():
-            for start in range(0, len(inputs), batch_size):
-                batch = torch.from_numpy(np.asarray(inputs[start: start + batch_size], dtype=np.float32))
-                out.append(self.network(batch).numpy())
+        # One place at a time is too little work to share: with a second torch thread a
+        # batch of one took 680 ms instead of 20 ms on a busy 2-core machine.
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with torch.inference_mode():
+                for start in range(0, len(inputs), batch_size):
+                    batch = torch.from_numpy(np.asarray(inputs[start: start + batch_size], dtype=np.float32))
+                    out.append(self.network(batch).numpy())
+        finally:
+            torch.set_num_threads(threads)
         return np.concatenate(out).astype(np.float32)
 
     def describe(self, place: Place) -> np.ndarray:
@@ -117,8 +124,13 @@ class LearnedRecognizer:
         return np.asarray(descriptor, dtype=np.float32).ravel()
 
     def compare(self, query: np.ndarray, candidate: np.ndarray) -> tuple[float, float | None]:
-        """L2 distance of the global descriptors; a global descriptor carries no yaw."""
-        return float(np.linalg.norm(np.asarray(query, np.float64) - np.asarray(candidate, np.float64))), None
+        """Cosine distance ``1 - cos`` of the global descriptors, in [0, 2]: for unit-length
+        descriptors ``|q - c|^2 / 2``, so faiss's L2 order is kept, and on the scale of Scan
+        Context's distance that ``loops.max_descriptor_distance`` is set in. A global
+        descriptor carries no yaw."""
+        q, c = np.asarray(query, np.float64).ravel(), np.asarray(candidate, np.float64).ravel()
+        norms = float(np.linalg.norm(q) * np.linalg.norm(c))
+        return (1.0 - float(q @ c) / norms if norms > 0 else 1.0), None
 
     def state(self) -> dict[str, Any]:
         return {"model": {"method": self.name, "hyper": self.hyper, "weights": self.weights(),

@@ -47,7 +47,9 @@ def save_model(path: str | Path, model: ModelData) -> tuple[Path, Path]:
     if path.suffix != ".safetensors":
         raise InputError(f"{path}: a model file must end in .safetensors")
     path.parent.mkdir(parents=True, exist_ok=True)
-    metadata = {"format": FORMAT, "method": model.method, "hyper": json.dumps(model.hyper, sort_keys=True)}
+    # One metadata entry: safetensors keeps the metadata in a hash map, so with several keys
+    # their order in the header (and the file's bytes) would change from run to run.
+    metadata = {"loopmap": json.dumps({"format": FORMAT, "method": model.method, "hyper": model.hyper}, sort_keys=True)}
     weights = {name: np.ascontiguousarray(value, dtype=np.float32) for name, value in model.weights.items()}
     sidecar = sidecar_path(path)
     record = {"format": FORMAT, "method": model.method, "weights": path.name, "hyper": model.hyper,
@@ -81,7 +83,11 @@ def load_model(path: str | Path) -> ModelData:
         weights = load_file(str(path))
     except (SafetensorError, OSError, ValueError) as exc:
         raise InputError(f"{path}: not a safetensors model file ({exc})") from None
-    if metadata.get("format") != FORMAT or "method" not in metadata:
+    try:
+        header = json.loads(metadata["loopmap"])
+    except (KeyError, ValueError):
+        header = {}
+    if header.get("format") != FORMAT or "method" not in header:
         raise InputError(f"{path}: not a loopmap model (no '{FORMAT}' header)")
     training: dict[str, Any] = {}
     sidecar = sidecar_path(path)
@@ -90,4 +96,4 @@ def load_model(path: str | Path) -> ModelData:
             training = json.loads(sidecar.read_text()).get("training", {})
         except ValueError:
             training = {}
-    return ModelData(metadata["method"], json.loads(metadata["hyper"]), dict(weights), training)
+    return ModelData(header["method"], dict(header.get("hyper", {})), dict(weights), training)

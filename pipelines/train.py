@@ -117,7 +117,7 @@ def train_recognizer(
     sampling_seconds = time.perf_counter() - start
     with _loss_progress(progress, f"training {name}") as report:
         try:
-            result = recognizer.train(data, settings, report)
+            recognizer.train(data, settings, report)
         except ValueError as exc:
             raise InputError(f"{name}: {exc}") from None
     record = {"sessions": counts, "places": len(data), "sampling_seconds": round(sampling_seconds, 1),

@@ -141,8 +141,11 @@ def quantize_places(
     quantum = max(np.ceil(largest / _INT16_LIMIT * 1000.0) / 1000.0, 0.001)
     offsets = np.zeros(len(kept) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum([len(p) for p in kept])
-    points = np.concatenate(kept) if kept else np.empty((0, 3))
-    quantized = np.round(points / quantum).astype(np.int16).reshape(-1, 3)
+    # Place by place: quantizing the concatenation made two float64 copies of every place
+    # point at once, the largest allocation of a long build's last step.
+    for index, thinned in enumerate(kept):
+        kept[index] = np.round(thinned / quantum).astype(np.int16).reshape(-1, 3)
+    quantized = np.concatenate(kept) if kept else np.empty((0, 3), dtype=np.int16)
     intensity = None
     if kept and all(i is not None for i in kept_intensity):
         intensity = np.concatenate(kept_intensity).astype(np.float16)

@@ -20,6 +20,8 @@ for an untrained network: a trained one is exactly what its file says.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -28,6 +30,21 @@ import numpy as np
 from descriptors.learned.model_file import ModelData, load_model, save_model
 from descriptors.learned.training import TrainingProgress, TrainingResult, TrainingSet, TrainingSettings
 from slam.types import Place
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run torch on one thread inside the block. Describing one place is too little work to
+    share: with a second thread a batch of one took 680 ms instead of 20 ms on a busy
+    2-core machine."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 class LearnedRecognizer:
@@ -104,17 +121,10 @@ class LearnedRecognizer:
 
         self.network.eval()
         out = []
-        # One place at a time is too little work to share: with a second torch thread a
-        # batch of one took 680 ms instead of 20 ms on a busy 2-core machine.
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            with torch.inference_mode():
-                for start in range(0, len(inputs), batch_size):
-                    batch = torch.from_numpy(np.asarray(inputs[start: start + batch_size], dtype=np.float32))
-                    out.append(self.network(batch).numpy())
-        finally:
-            torch.set_num_threads(threads)
+        with one_torch_thread(), torch.inference_mode():
+            for start in range(0, len(inputs), batch_size):
+                batch = torch.from_numpy(np.asarray(inputs[start: start + batch_size], dtype=np.float32))
+                out.append(self.network(batch).numpy())
         return np.concatenate(out).astype(np.float32)
 
     def describe(self, place: Place) -> np.ndarray:

@@ -38,12 +38,11 @@ import math
 import time
 from collections import Counter
 from dataclasses import replace
-from contextlib import contextmanager
 from typing import Any, ClassVar
 
 import numpy as np
 
-from descriptors.learned.base import LearnedRecognizer
+from descriptors.learned.base import LearnedRecognizer, one_torch_thread
 from descriptors.learned.training import (
     TrainingProgress,
     TrainingResult,
@@ -60,18 +59,6 @@ from slam.types import Place
 SECTOR_STRIDE = 4
 # Weight of the feature part of the retrieval key: |0.5 df|^2 <= 1 < 2 = one repetition.
 FEATURE_KEY_WEIGHT = 0.5
-
-
-@contextmanager
-def _one_torch_thread():
-    import torch
-
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _network_classes():
@@ -284,7 +271,7 @@ class SCIDictionary(LearnedRecognizer):
         # One image at a time, as `map build` asks: on one thread (as descriptors.retrieval runs
         # faiss), since torch's thread start-up costs more than the work, and far more on a
         # busy machine (measured: 55 ms vs 1.9 s per place at a load of 10 on 2 cores).
-        with _one_torch_thread():
+        with one_torch_thread():
             return self.describe_images(self.prepare(place)[None])[0]
 
     def split(self, descriptor: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -1,6 +1,5 @@
-"""loopmap against its peers on the same bags, in one run: `map build` (as shipped, and with
-OMP_WAIT_POLICY=PASSIVE), KISS-ICP alone and KISS-SLAM (default config and one tuned for short
-runs).
+"""loopmap against its peers on the same bags, in one run: `map build` (as shipped), KISS-ICP
+alone and KISS-SLAM (default config and one tuned for short runs).
 
     .venv/bin/python benchmarks/bench_peers.py                    # everything, fresh
     .venv/bin/python benchmarks/bench_peers.py --bags balm,orchard-small --resume
@@ -93,11 +92,11 @@ def bag_catalogue(work: Path) -> dict[str, Bag]:
 
 
 DEFAULT_BAGS = ["orchard-summer", "orchard-spring", "indoor", "balm", "hku"]
-SYSTEMS = ["loopmap", "kiss-icp", "kiss-slam", "kiss-slam-short", "loopmap-passive"]
+SYSTEMS = ["loopmap", "kiss-icp", "kiss-slam", "kiss-slam-short"]
 PEERS = ["kiss-icp", "kiss-slam", "kiss-slam-short"]
-# `loopmap-passive` is `map build` with OMP_WAIT_POLICY=PASSIVE: small_gicp's OpenMP threads
-# spin while they wait by default, which costs dearly when the cores are shared (see the doc).
-OURS = ["loopmap", "loopmap-passive"]
+# loopmap sets OMP_WAIT_POLICY=PASSIVE itself (slam/__init__.py); the earlier `loopmap-passive`
+# system, which set it from outside, is therefore the same run as `loopmap` and is gone.
+OURS = ["loopmap"]
 
 
 # --- environment ---------------------------------------------------------------------------
@@ -220,8 +219,6 @@ def run_system(
     # Each system gets the library defaults, whatever the caller's shell has set.
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH", "OMP_WAIT_POLICY")}
     env["MPLBACKEND"] = "Agg"
-    if system == "loopmap-passive":
-        env["OMP_WAIT_POLICY"] = "PASSIVE"
     load_before = load_average()
     with open(run_dir / "stdout.txt", "w") as out, open(run_dir / "stderr.txt", "w") as err:
         rc = subprocess.run(
@@ -530,7 +527,7 @@ def main() -> None:
 
         for name in names:
             bag = catalogue[name]
-            runs = [r for r in results if r["bag"] == name and "error" not in r and r["system"] != "loopmap-passive"]
+            runs = [r for r in results if r["bag"] == name and "error" not in r]
             print(plot_bag(bag.name, bag.note, bag.truth, bag.truth_kind, runs, Path(args.plots) / f"peers_{name}.png"))
     print(f"wrote {args.work / 'results.json'} and {args.work / 'results.md'}")
 

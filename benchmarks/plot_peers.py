@@ -74,7 +74,7 @@ def main() -> None:
     args = parser.parse_args()
     data = json.loads(args.results.read_text())
     for name, bag in data["bags"].items():
-        # loopmap-passive draws the same trajectory as loopmap (only the thread wait differs).
+        # Records of the retired `loopmap-passive` system draw the same trajectory as loopmap.
         runs = [r for r in data["results"] if r["bag"] == name and "error" not in r and r["system"] != "loopmap-passive"]
         print(plot_bag(name, bag["note"], Path(bag["truth"]), bag["truth_kind"], runs, args.out / f"peers_{name}.png"))
 

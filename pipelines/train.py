@@ -12,12 +12,14 @@ another: `map eval-recognition ... -r NAME:model=FILE`.
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from descriptors.learned.training import TrainingProgress
 from slam.config import LoopmapConfig
 from slam.errors import InputError
 
@@ -44,7 +46,7 @@ def training_settings(cls, epochs: int | None, seed: int, overrides: dict[str, A
     """The method's training defaults, then the user's choices."""
     from descriptors.learned.training import TrainingSettings
 
-    values = {**getattr(cls, "training_defaults", {}), **(overrides or {}), "seed": seed}
+    values = {**cls.training_defaults, **(overrides or {}), "seed": seed}
     if epochs is not None:
         if epochs < 1:
             raise InputError("--epochs must be at least 1")
@@ -134,29 +136,18 @@ def _training_keys() -> set[str]:
     return {f.name for f in fields(TrainingSettings)} - {"epochs", "seed"}
 
 
-class _loss_progress:
-    """A rich bar over training steps showing the running loss (stderr); ``None`` when quiet."""
+@contextmanager
+def _loss_progress(enabled: bool, title: str) -> Iterator[TrainingProgress | None]:
+    """A rich bar over training steps showing the running loss (stderr), like
+    ``pipelines.places.scan_progress``; yields the training's progress callback."""
+    if not enabled:
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    def __init__(self, enabled: bool, title: str) -> None:
-        self.enabled, self.title = enabled, title
-
-    def __enter__(self):
-        if not self.enabled:
-            return None
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-        self.bar = Progress(TextColumn(self.title), BarColumn(), MofNCompleteColumn(),
-                            TextColumn("loss {task.fields[loss]:.4f}"), TimeRemainingColumn(),
-                            console=Console(stderr=True), transient=True)
-        self.bar.__enter__()
-        self.task = self.bar.add_task("steps", total=None, loss=float("nan"))
-
-        def report(done: int, total: int, loss: float) -> None:
-            self.bar.update(self.task, completed=done, total=total, loss=loss)
-
-        return report
-
-    def __exit__(self, *exc) -> None:
-        if self.enabled:
-            self.bar.__exit__(*exc)
+    columns = (TextColumn(title), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]:.4f}"),
+               TimeRemainingColumn())
+    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
+        task = bar.add_task("steps", total=None, loss=float("nan"))
+        yield lambda done, total, loss: bar.update(task, completed=done, total=total, loss=loss)

@@ -57,6 +57,8 @@ class LoopEdge:
 class LoopDetector:
     """Feeds keyframes in order; returns the candidates each one raises, decided."""
 
+    _PREPARED_KEPT = 16  # Open3D clouds of verified places kept for the next queries
+
     def __init__(self, config: LoopConfig, recognizer: Recognizer) -> None:
         self.config = config
         self.recognizer = recognizer
@@ -71,8 +73,6 @@ class LoopDetector:
         # Open3D clouds of recently verified places: preparing (voxels, normals) costs more
         # than the ICP itself, and consecutive queries keep verifying against the same few.
         self._prepared: dict[int, object] = {}
-
-    _PREPARED_KEPT = 16
 
     def _prepared_cloud(self, keyframe: Keyframe):
         cloud = self._prepared.pop(keyframe.id, None)

@@ -43,26 +43,27 @@ def assemble_map(
     if not segments:
         return np.empty((0, 3)), None
     has_intensity = all(s.intensity is not None for s in segments)
-    merged_points, merged_intensity = np.empty((0, 3)), (np.empty(0, np.float32) if has_intensity else None)
-    batch: list[tuple[np.ndarray, np.ndarray | None]] = []
-    size = 0
+    points, intensity = np.empty((0, 3)), (np.empty(0, np.float32) if has_intensity else None)
+    for chunk in _chunks(segments, chunk_points):
+        moved = [transform_points(keyframe_poses[s.keyframe_id], s.points.astype(np.float64)) for s in chunk]
+        points = np.concatenate([points, *moved])
+        if has_intensity:
+            intensity = np.concatenate([intensity, *(s.intensity for s in chunk)])
+        points, intensity = voxel_downsample(points, voxel_size, intensity)
+    return points, intensity
 
-    def flush() -> None:
-        nonlocal merged_points, merged_intensity, batch, size
-        points = np.concatenate([merged_points, *(p for p, _ in batch)])
-        intensity = np.concatenate([merged_intensity, *(i for _, i in batch)]) if has_intensity else None
-        merged_points, merged_intensity = voxel_downsample(points, voxel_size, intensity)
-        batch, size = [], 0
 
+def _chunks(segments: Sequence[Segment], chunk_points: int):
+    """Consecutive runs of segments holding about ``chunk_points`` points each."""
+    chunk, size = [], 0
     for segment in segments:
-        points = transform_points(keyframe_poses[segment.keyframe_id], segment.points.astype(np.float64))
-        batch.append((points, segment.intensity if has_intensity else None))
-        size += len(points)
+        chunk.append(segment)
+        size += len(segment.points)
         if size >= chunk_points:
-            flush()
-    if batch:
-        flush()
-    return merged_points, merged_intensity
+            yield chunk
+            chunk, size = [], 0
+    if chunk:
+        yield chunk
 
 
 def write_ply(path: str | Path, points: np.ndarray, intensity: np.ndarray | None) -> None:

@@ -50,6 +50,7 @@ def one_torch_thread() -> Iterator[None]:
 class LearnedRecognizer:
     name: ClassVar[str]
     defaults: ClassVar[dict[str, Any]] = {}
+    training_defaults: ClassVar[dict[str, Any]] = {}  # TrainingSettings fields the method changes
 
     def __init__(self, model: str | Path | dict | ModelData | None = None, **hyper: Any) -> None:
         import torch

@@ -94,11 +94,14 @@ class PairTable:
 
     def sample_negatives(self, anchor: int, count: int, total: int, rng: np.random.Generator) -> np.ndarray:
         excluded = self.near[anchor]
-        chosen: list[int] = []
-        while len(chosen) < count:
+        chosen: list[np.ndarray] = []
+        found = 0
+        while found < count:
             draw = rng.integers(0, total, size=2 * count + 4)
-            chosen.extend(int(i) for i in draw if not np.isin(i, excluded))
-        return np.array(chosen[:count], dtype=np.int64)
+            kept = draw[~np.isin(draw, excluded)]
+            chosen.append(kept)
+            found += len(kept)
+        return np.concatenate(chosen)[:count].astype(np.int64)
 
 
 def pair_table(data: TrainingSet, settings: TrainingSettings) -> PairTable:

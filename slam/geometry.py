@@ -118,32 +118,74 @@ def interpolate_poses(
     return out
 
 
+def _voxel_groups(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Point indices grouped by voxel, each group in input order, and where each group starts."""
+    # Column by column: reductions over the rows of an (N,3) array are several times slower.
+    columns = []
+    for axis in range(3):
+        cell = np.floor(points[:, axis] * (1.0 / voxel_size))
+        cell -= cell.min()
+        columns.append(cell.astype(np.int64))
+    axis_bits = [int(column.max()).bit_length() for column in columns]
+    index_bits = (len(points) - 1).bit_length()
+    if sum(axis_bits) + index_bits <= 63:
+        # Cell and point index packed into one int64: a plain sort of that (several times
+        # faster than an argsort) groups the voxels with each one's first point at its head.
+        packed = columns[0]
+        for axis in (1, 2):
+            packed <<= axis_bits[axis]
+            packed |= columns[axis]
+        packed <<= index_bits
+        packed |= np.arange(len(points), dtype=np.int64)
+        packed.sort()
+        voxel = packed >> index_bits
+        order = packed & ((1 << index_bits) - 1)
+    else:  # more cells and points than 63 bits address: a (slower) unique over the cells
+        voxel = np.unique(np.stack(columns, axis=1), axis=0, return_inverse=True)[1].ravel()
+        order = np.argsort(voxel, kind="stable")
+        voxel = voxel[order]
+    heads = np.empty(len(voxel), dtype=bool)
+    heads[0] = True
+    np.not_equal(voxel[1:], voxel[:-1], out=heads[1:])
+    return order, np.flatnonzero(heads)
+
+
 def voxel_downsample(
     points: np.ndarray, voxel_size: float, *attributes: np.ndarray | None
 ) -> tuple[np.ndarray, ...]:
-    """Keep one point of each voxel (as KISS-ICP does), with its attributes, in input order.
+    """Keep the first point (in input order) of each voxel, as KISS-ICP keeps one, with its
+    attributes; the kept points stay in input order.
 
     Returns ``(points, *attributes)``; ``None`` attributes stay ``None``.
     """
     if len(points) == 0:
         return (points, *attributes)
-    cells = np.floor(points / voxel_size).astype(np.int64) + (1 << 20)
-    # Pack three 21-bit cell indices into one int64 and sort that flat array; an unstable
-    # sort is enough (any point may represent its voxel) and much faster than np.unique's.
-    keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
-    order = np.argsort(keys)
-    sorted_keys = keys[order]
-    starts = np.empty(len(keys), dtype=bool)
-    starts[0] = True
-    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=starts[1:])
+    order, starts = _voxel_groups(points, voxel_size)
     kept = np.sort(order[starts])
     return (points[kept], *(None if a is None else a[kept] for a in attributes))
+
+
+def voxel_centroids(
+    points: np.ndarray, voxel_size: float, *attributes: np.ndarray | None
+) -> tuple[np.ndarray, ...]:
+    """The mean point of each voxel, with the mean of each attribute: less noisy than one
+    kept point, which registration notices."""
+    if len(points) == 0:
+        return (points, *attributes)
+    order, starts = _voxel_groups(points, voxel_size)
+    counts = np.diff(starts, append=len(order)).astype(np.float64)
+    means = [np.add.reduceat(points[order], starts) / counts[:, None]]
+    for a in attributes:
+        means.append(None if a is None else np.add.reduceat(a[order], starts) / counts)
+    return tuple(means)
 
 
 def crop_range(
     points: np.ndarray, max_range: float, *attributes: np.ndarray | None, min_range: float = 0.0
 ) -> tuple[np.ndarray, ...]:
     """Keep the points whose distance to the origin lies in [min_range, max_range]."""
-    distance = np.linalg.norm(points, axis=1)
-    keep = (distance <= max_range) & (distance >= min_range)
+    squared = np.einsum("ij,ij->i", points, points)
+    keep = squared <= max_range * max_range
+    if min_range > 0:
+        keep &= squared >= min_range * min_range
     return (points[keep], *(None if a is None else a[keep] for a in attributes))

@@ -11,7 +11,9 @@ import pytest
 from slam.config import LoopmapConfig, load_config
 from slam.errors import LoopmapError
 from slam.evaluation import absolute_trajectory_error
-from slam.geometry import deskew, interpolate_poses, transform_points, voxel_downsample, yaw_rotation
+from slam.geometry import (
+    deskew, interpolate_poses, transform_points, voxel_centroids, voxel_downsample, yaw_rotation,
+)
 from slam.loops import LoopEdge
 
 
@@ -73,6 +75,30 @@ def test_voxel_downsample_keeps_one_point_per_cell_with_its_attribute() -> None:
     thinned, _ = voxel_downsample(cloud, 0.5, None)
     cells = np.floor(thinned / 0.5)
     assert len(np.unique(cells, axis=0)) == len(thinned) == len(np.unique(np.floor(cloud / 0.5), axis=0))
+
+
+def test_voxel_downsample_keeps_the_first_point_of_each_voxel_and_is_idempotent() -> None:
+    rng = np.random.default_rng(2)
+    base = rng.uniform(-30, 30, (5000, 3))
+    cloud = np.concatenate([base + rng.normal(0, 0.05, base.shape) for _ in range(4)])
+    intensity = rng.random(len(cloud))
+    kept, kept_intensity = voxel_downsample(cloud, 0.25, intensity)
+    first = np.sort(np.unique(np.floor(cloud / 0.25), axis=0, return_index=True)[1])
+    assert np.array_equal(kept, cloud[first]) and np.array_equal(kept_intensity, intensity[first])
+    # The grid is absolute, so thinning again at the same voxel (map.db after Place.thinned) keeps all.
+    assert np.array_equal(voxel_downsample(kept, 0.25)[0], kept)
+    # Coordinates and point count beyond what one packed int64 holds take the other path.
+    far = np.array([[0.0, 0.0, 0.0], [1e6, 1e6, 1e6], [1e6 + 0.4, 1e6, 1e6], [0.3, 0.0, 0.0]])
+    assert np.array_equal(voxel_downsample(far, 1e-4)[0], far)
+    assert np.array_equal(voxel_downsample(far, 1.0)[0], far[[0, 1]])
+
+
+def test_voxel_centroids_average_points_and_attributes() -> None:
+    points = np.array([[0.1, 0.0, 0.0], [0.3, 0.2, 0.0], [1.2, 0.0, 0.0]])
+    means, times = voxel_centroids(points, 1.0, np.array([0.01, 0.03, 0.05]))
+    order = np.argsort(means[:, 0])
+    assert np.allclose(means[order], [[0.2, 0.1, 0.0], [1.2, 0.0, 0.0]])
+    assert np.allclose(times[order], [0.02, 0.05])
 
 
 def test_interpolate_poses_is_exact_at_the_ends_and_halfway() -> None:

@@ -173,9 +173,9 @@ class PlaceSampler:
                     break  # stamps only grow: nothing later can overlap either
                 continue
             counts.used += 1
-            points, intensity = sweeps.prepare(scan)
+            sweep = sweeps.prepare(scan)
             sweeps.record(scan.stamp_ns, pose)
-            keyframe = tracker.add_scan(scan.index, scan.stamp_ns, pose, points, intensity)
+            keyframe = tracker.add_scan(scan.index, scan.stamp_ns, pose, sweep.points, sweep.intensity)
             if keyframe is not None:
                 counts.keyframes += 1
                 yield PlaceSample(keyframe.id, keyframe.stamp_ns, keyframe.pose, keyframe.travel, keyframe.place)

@@ -8,23 +8,70 @@ from typing import Protocol
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.geometry import MotionModel, crop_range, deskew
+from slam.geometry import MotionModel, crop_range, deskew, voxel_centroids
 from slam.types import Scan
+
+
+class Sweep:
+    """A scan cropped to the odometry's range, with the motion that deskews it to its header
+    stamp. Deskewing every point is left to whoever needs them all (places, the map), once:
+    registration deskews only the voxel means it uses (``deskewed_centroids``)."""
+
+    def __init__(
+        self, points: np.ndarray, intensity: np.ndarray | None, times: np.ndarray | None,
+        motion: np.ndarray | None, period: float,
+    ) -> None:
+        self.raw_points = points
+        self.intensity = intensity
+        self._times = times if motion is not None else None
+        self._motion = motion
+        self._period = period
+        self._deskewed: np.ndarray | None = None
+
+    def _deskew(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        if times is None:
+            return points
+        return deskew(points, times, self._motion, self._period)
+
+    def deskew_all(self) -> np.ndarray:
+        """(N,3) every point, deskewed (computed once, on the first call or use of ``points``)."""
+        if self._deskewed is None:
+            self._deskewed = self._deskew(self.raw_points, self._times)
+        return self._deskewed
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.deskew_all()
+
+    def deskewed_centroids(self, voxel_size: float) -> np.ndarray:
+        """(M,3) the deskewed mean point of each ``voxel_size`` voxel (voxels of the raw
+        points; a voxel's few centimetres of sweep deskew as their mean time does)."""
+        if self._deskewed is not None or self._times is None:
+            return voxel_centroids(self.points, voxel_size)[0]
+        points, times = voxel_centroids(self.raw_points, voxel_size, self._times)
+        return self._deskew(points, times)
 
 
 @dataclass
 class OdometryStep:
-    """What odometry made of one scan: its pose and the points it used, deskewed to the stamp."""
+    """What odometry made of one scan: its pose and its sweep (deskewed to the stamp)."""
 
     pose: np.ndarray
-    points: np.ndarray
-    intensity: np.ndarray | None
+    sweep: Sweep
     information: np.ndarray | None = None  # 6x6 registration Hessian (rotation, translation)
+
+    @property
+    def points(self) -> np.ndarray:
+        return self.sweep.points
+
+    @property
+    def intensity(self) -> np.ndarray | None:
+        return self.sweep.intensity
 
 
 class SweepPreparer:
-    """What every backend does before registering: crop to the odometry's range and deskew
-    the sweep to its header stamp with the recent average velocity (see ``MotionModel``)."""
+    """What every backend does before registering: crop to the odometry's range and attach
+    the deskewing motion (the recent average velocity, see ``MotionModel``)."""
 
     def __init__(self, config: OdometryConfig) -> None:
         self.config = config
@@ -32,18 +79,18 @@ class SweepPreparer:
         self._last_stamp_ns: int | None = None
         self._period = 0.0
 
-    def prepare(self, scan: Scan) -> tuple[np.ndarray, np.ndarray | None]:
-        """(points, intensity) of the scan, cropped and deskewed."""
+    def prepare(self, scan: Scan) -> Sweep:
+        """The scan's sweep, cropped, deskewed when its points carry times."""
         points, intensity, times = crop_range(
             scan.points, self.config.max_range, scan.intensity, scan.time, min_range=self.config.min_range
         )
         if self._last_stamp_ns is not None:
             self._period = (scan.stamp_ns - self._last_stamp_ns) * 1e-9
         self._last_stamp_ns = scan.stamp_ns
-        motion = self.motion.delta(self._period)
-        if self.config.deskew and times is not None and motion is not None:
-            points = deskew(points, times, motion, self._period)
-        return points, intensity
+        motion = self.motion.delta(self._period) if self.config.deskew and times is not None else None
+        if motion is None or self._period <= 0:
+            return Sweep(points, intensity, None, None, 0.0)
+        return Sweep(points, intensity, times, motion, self._period)
 
     def record(self, stamp_ns: int, pose: np.ndarray) -> None:
         """The pose registration found for the scan just prepared."""

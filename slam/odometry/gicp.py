@@ -39,6 +39,15 @@ class GicpOdometry:
         # Inlier shares of the last scans: what "explains the scan well" means in this scene.
         self._recent_inliers: deque[float] = deque(maxlen=20)
 
+    def _source(self, sweep):
+        """The registration's source: the deskewed voxel means, with their covariances."""
+        sg = self._small_gicp
+        source = sg.PointCloud(sweep.deskewed_centroids(self.config.voxel_size))
+        if source.size() > 0:
+            sg.estimate_covariances(source, sg.KdTree(source, num_threads=self.threads),
+                                    num_neighbors=10, num_threads=self.threads)
+        return source
+
     def _align(self, source, initial: np.ndarray):
         result = None
         transform = initial
@@ -61,10 +70,8 @@ class GicpOdometry:
 
     def register(self, scan: Scan) -> OdometryStep:
         cfg = self.config
-        points, intensity = self.sweeps.prepare(scan)
-        source, _ = self._small_gicp.preprocess_points(
-            points, downsampling_resolution=cfg.voxel_size, num_neighbors=10, num_threads=self.threads
-        )
+        sweep = self.sweeps.prepare(scan)
+        source = self._source(sweep)
         information = None
         if self._started and source.size() > 0:
             typical = float(np.median(self._recent_inliers)) if self._recent_inliers else 1.0
@@ -85,4 +92,4 @@ class GicpOdometry:
         self._started = True
         self.local_map.insert(source, self.pose)
         self.sweeps.record(scan.stamp_ns, self.pose)
-        return OdometryStep(pose=self.pose.copy(), points=points, intensity=intensity, information=information)
+        return OdometryStep(pose=self.pose.copy(), sweep=sweep, information=information)

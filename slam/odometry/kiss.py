@@ -42,7 +42,7 @@ class KissOdometry:
         self.sweeps = SweepPreparer(config)
 
     def register(self, scan: Scan) -> OdometryStep:
-        points, intensity = self.sweeps.prepare(scan)
-        self.kiss.register_frame(points, np.empty(0))
+        sweep = self.sweeps.prepare(scan)
+        self.kiss.register_frame(sweep.points, np.empty(0))
         self.sweeps.record(scan.stamp_ns, self.kiss.last_pose)
-        return OdometryStep(pose=self.kiss.last_pose.copy(), points=points, intensity=intensity)
+        return OdometryStep(pose=self.kiss.last_pose.copy(), sweep=sweep)

@@ -13,6 +13,7 @@ import time
 from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -48,6 +49,58 @@ class StageTimer:
             yield
         finally:
             self.seconds[stage] += time.perf_counter() - start
+
+
+class InOrderWorker:
+    """Hands items to ``handle`` one at a time, in order, on a thread of its own.
+
+    `map build` reads and registers scans on the calling thread and builds keyframes, places
+    and loop candidates here. small_gicp holds the GIL while it registers, but the place work
+    is mostly numpy, Open3D and faiss, which release it, so on two cores the two overlap in
+    part (docs/benchmarks.md; a child process for reading and odometry overlapped a little
+    more, ~5 %, and cost a second interpreter's memory). Nothing computed here feeds back into
+    odometry: the results are those of running both in turn. An exception of ``handle`` is
+    raised again by the next ``submit`` or on leaving the ``with`` block.
+    """
+
+    def __init__(self, handle: Callable[[object], None], depth: int = 32) -> None:
+        import queue
+        import threading
+
+        self._handle = handle
+        # Bounded: registration runs ahead of the places by ``depth`` scans at most (memory).
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._failure: BaseException | None = None
+        self._cancelled = False
+        self._thread = threading.Thread(target=self._run, name="loopmap-places", daemon=True)
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not _END:
+            if self._failure is not None or self._cancelled:
+                continue  # drain: the caller may be blocked on a full queue
+            try:
+                self._handle(item)
+            except BaseException as exc:  # noqa: BLE001 -- raised again on the caller's thread
+                self._failure = exc
+
+    def submit(self, item: object) -> None:
+        if self._failure is not None:
+            raise self._failure
+        self._queue.put(item)
+
+    def __enter__(self) -> "InOrderWorker":
+        self._thread.start()
+        return self
+
+    def __exit__(self, exc_type, exc, traceback) -> None:
+        self._cancelled = exc_type is not None
+        self._queue.put(_END)
+        self._thread.join()
+        if exc_type is None and self._failure is not None:
+            raise self._failure
+
+
+_END = object()
 
 
 class BuildPipeline:
@@ -114,17 +167,24 @@ class BuildPipeline:
         return self.summary
 
     def _track(self) -> None:
-        """One pass over the scans: odometry, keyframes, places, loop candidates."""
+        """One pass over the scans: reading and odometry on this thread, keyframes, places
+        and loop candidates on an ``InOrderWorker`` beside it."""
         from slam.keyframes import KeyframeTracker
         from slam.loops import LoopDetector
         from slam.odometry import make_odometry
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
 
-        odometry = make_odometry(self.config.odometry)
-        uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
+        self._uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
         self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
-        detector = LoopDetector(self.config.loops, self.recognizer)
-        with self._progress_bar() as advance:
+        self._detector = LoopDetector(self.config.loops, self.recognizer)
+        # Described, a place is only needed for ICP verification and map.db, which both
+        # voxelize it coarser: keeping every place at full resolution was most of a long
+        # build's memory.
+        self._kept_place_voxel = min(
+            self.config.loops.verification.voxel_size, self.config.database.place_voxel_size
+        )
+        odometry = make_odometry(self.config.odometry)
+        with self._progress_bar() as advance, InOrderWorker(self._add_registered_scan) as places:
             scans = iter(self.source)
             while True:
                 with self.timer("read"):
@@ -137,6 +197,9 @@ class BuildPipeline:
                     continue
                 with self.timer("odometry"):
                     step = odometry.register(scan)
+                    # Deskewed on this thread, not on the places one: that one waits for the
+                    # GIL at every numpy call while small_gicp registers (measured: slower).
+                    step.sweep.deskew_all()
                 self.scan_stamps.append(scan.stamp_ns)
                 self.scan_indices.append(scan.index)
                 self.scan_poses.append(step.pose)
@@ -144,24 +207,31 @@ class BuildPipeline:
                     None if step.information is None
                     else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
                 )
-                uncertainty.add(step.pose, step.information)
-                with self.timer("keyframes"):
-                    keyframe = self.tracker.add_scan(
-                        scan.index, scan.stamp_ns, step.pose, step.points, step.intensity
-                    )
-                if keyframe is None:
-                    continue
-                self.odometry_shapes.append(uncertainty.take(keyframe.pose))
-                with self.timer("recognition"):
-                    keyframe.descriptor = self.recognizer.describe(keyframe.place)
-                with self.timer("loops"):
-                    self.loops.extend(detector.add(keyframe))
+                places.submit((scan.index, scan.stamp_ns, step))
         with self.timer("keyframes"):
             self.tracker.finish()
         if not self.scan_poses:
             raise InputError(
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
+
+    def _add_registered_scan(self, registered: tuple) -> None:
+        """Keyframe, place, descriptors and loop candidates of one registered scan
+        ``(index, stamp_ns, OdometryStep)``; runs on the ``InOrderWorker`` thread."""
+        scan_index, stamp_ns, step = registered
+        self._uncertainty.add(step.pose, step.information)
+        with self.timer("keyframes"):
+            keyframe = self.tracker.add_scan(scan_index, stamp_ns, step.pose, step.points, step.intensity)
+        if keyframe is None:
+            return
+        self.odometry_shapes.append(self._uncertainty.take(keyframe.pose))
+        with self.timer("recognition"):
+            keyframe.descriptor = self.recognizer.describe(keyframe.place)
+            for name, recognizer in self.database_recognizers[1:]:
+                keyframe.stored_descriptors[name] = recognizer.describe(keyframe.place)
+        keyframe.place = keyframe.place.thinned(self._kept_place_voxel)
+        with self.timer("loops"):
+            self.loops.extend(self._detector.add(keyframe))
 
     def _optimize(self) -> None:
         from slam.graph import optimize

@@ -164,7 +164,8 @@ def database_from_keyframes(
     """A one-session database from a mapping run's keyframes (``slam.loops.Keyframe``).
 
     ``recognizers`` are (registry name, recognizer) pairs; the first is the one the run used
-    (its descriptors are on the keyframes), the others describe every place here with the
+    (its descriptors are on the keyframes), the others' descriptors are taken from the
+    keyframes' ``stored_descriptors`` or, where missing, made here from the places with the
     parameters they come with (a calibrated MSCD is configured with its ``layers_file``).
     """
     places = [kf.place for kf in keyframes]
@@ -172,6 +173,8 @@ def database_from_keyframes(
     for position, (name, recognizer) in enumerate(recognizers):
         if position == 0 and all(kf.descriptor is not None for kf in keyframes):
             descriptors = np.stack([kf.descriptor for kf in keyframes])
+        elif position > 0 and all(name in kf.stored_descriptors for kf in keyframes):
+            descriptors = np.stack([kf.stored_descriptors[name] for kf in keyframes])
         else:
             descriptors = np.stack([recognizer.describe(place) for place in places])
         entries[name] = RecognizerData(name, recognizer.state(), descriptors)

@@ -30,6 +30,8 @@ class Keyframe:
     travel: float
     place: Place
     descriptor: np.ndarray | None = None
+    # Descriptors of the other recognizers map.db stores (``database.recognizers``), by name.
+    stored_descriptors: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass

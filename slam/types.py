@@ -54,6 +54,13 @@ class Place:
     intensity: np.ndarray | None = None
     scan_indices: list[int] = field(default_factory=list)
 
+    def thinned(self, voxel_size: float) -> "Place":
+        """The same place with one point per ``voxel_size`` voxel."""
+        from slam.geometry import voxel_downsample
+
+        points, intensity = voxel_downsample(self.points, voxel_size, self.intensity)
+        return Place(self.keyframe_id, self.stamp_ns, points, intensity, list(self.scan_indices))
+
 
 @dataclass
 class SourceInfo:

@@ -161,3 +161,52 @@ def test_dump_config_resolves_derived_values() -> None:
     config = yaml.safe_load(result.stdout)
     assert config["odometry"]["voxel_size"] > 0
     assert config["loops"]["exclude_recent"] == config["keyframes"]["place_length"] / 2
+
+
+def test_in_order_worker_keeps_order_and_raises_the_workers_error() -> None:
+    import pytest
+
+    from pipelines.build import InOrderWorker
+
+    seen: list[int] = []
+    with InOrderWorker(seen.append, depth=2) as worker:
+        for item in range(200):
+            worker.submit(item)
+    assert seen == list(range(200))
+
+    def fail_at_five(item: int) -> None:
+        if item == 5:
+            raise ValueError("place failed")
+        seen.append(item)
+
+    seen.clear()
+    with pytest.raises(ValueError, match="place failed"):
+        with InOrderWorker(fail_at_five) as worker:
+            for item in range(10):
+                worker.submit(item)
+    assert seen == [0, 1, 2, 3, 4]
+    # The caller's own error is not masked, and nothing after it is handled.
+    with pytest.raises(KeyError):
+        with InOrderWorker(lambda item: None) as worker:
+            worker.submit(1)
+            raise KeyError("caller")
+
+
+def test_a_failing_recognizer_stops_the_build_and_writes_nothing(real_data: Path, tmp_path: Path) -> None:
+    import pytest
+
+    from pipelines.build import BuildPipeline
+    from slam.config import load_config
+
+    pipeline = BuildPipeline(
+        real_data / "balm_ouster" / "bag", load_config("default"), tmp_path / "out",
+        progress=False, report=False, scan_range=(0, 40),
+    )
+
+    def broken(place):
+        raise RuntimeError("descriptor failed")
+
+    pipeline.recognizer.describe = broken
+    with pytest.raises(RuntimeError, match="descriptor failed"):
+        pipeline.run()
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -13,7 +13,6 @@ import time
 from collections import defaultdict
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -51,58 +50,6 @@ class StageTimer:
             self.seconds[stage] += time.perf_counter() - start
 
 
-class InOrderWorker:
-    """Hands items to ``handle`` one at a time, in order, on a thread of its own.
-
-    `map build` reads and registers scans on the calling thread and builds keyframes, places
-    and loop candidates here. small_gicp holds the GIL while it registers, but the place work
-    is mostly numpy, Open3D and faiss, which release it, so on two cores the two overlap in
-    part (docs/benchmarks.md; a child process for reading and odometry overlapped a little
-    more, ~5 %, and cost a second interpreter's memory). Nothing computed here feeds back into
-    odometry: the results are those of running both in turn. An exception of ``handle`` is
-    raised again by the next ``submit`` or on leaving the ``with`` block.
-    """
-
-    def __init__(self, handle: Callable[[object], None], depth: int = 32) -> None:
-        import queue
-        import threading
-
-        self._handle = handle
-        # Bounded: registration runs ahead of the places by ``depth`` scans at most (memory).
-        self._queue: queue.Queue = queue.Queue(maxsize=depth)
-        self._failure: BaseException | None = None
-        self._cancelled = False
-        self._thread = threading.Thread(target=self._run, name="loopmap-places", daemon=True)
-
-    def _run(self) -> None:
-        while (item := self._queue.get()) is not _END:
-            if self._failure is not None or self._cancelled:
-                continue  # drain: the caller may be blocked on a full queue
-            try:
-                self._handle(item)
-            except BaseException as exc:  # noqa: BLE001 -- raised again on the caller's thread
-                self._failure = exc
-
-    def submit(self, item: object) -> None:
-        if self._failure is not None:
-            raise self._failure
-        self._queue.put(item)
-
-    def __enter__(self) -> "InOrderWorker":
-        self._thread.start()
-        return self
-
-    def __exit__(self, exc_type, exc, traceback) -> None:
-        self._cancelled = exc_type is not None
-        self._queue.put(_END)
-        self._thread.join()
-        if exc_type is None and self._failure is not None:
-            raise self._failure
-
-
-_END = object()
-
-
 class BuildPipeline:
     def __init__(
         self,
@@ -128,11 +75,15 @@ class BuildPipeline:
         check_output_dir(self.out_dir, force)
         self.ground_truth_path = Path(ground_truth).absolute() if ground_truth is not None else None
         self.ground_truth = read_tum(ground_truth) if ground_truth is not None else None
+        # Opened here to fail early on bad input; the odometry process opens it again to read.
+        self.input_path = Path(input_path)
         self.source = open_source(input_path, topic=config.input.topic)
+        self.scan_range = None
         if scan_range is not None and any(v is not None for v in scan_range):
             from slam.io.source import ScanWindow
 
             self.source = ScanWindow(self.source, *scan_range)
+            self.scan_range = tuple(scan_range)
         try:
             self.recognizer = make_recognizer(config.recognizer.name, config.recognizer.options)
         except (KeyError, TypeError, ValueError) as exc:
@@ -167,12 +118,12 @@ class BuildPipeline:
         return self.summary
 
     def _track(self) -> None:
-        """One pass over the scans: reading and odometry on this thread, keyframes, places
-        and loop candidates on an ``InOrderWorker`` beside it."""
+        """One pass over the scans: reading and odometry in a process of their own
+        (``slam.odometry.process``), keyframes, places and loop candidates here, at once."""
         from slam.keyframes import KeyframeTracker
         from slam.loops import LoopDetector
-        from slam.odometry import make_odometry
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
+        from slam.odometry.process import OdometryProcess
 
         self._uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
         self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
@@ -183,31 +134,29 @@ class BuildPipeline:
         self._kept_place_voxel = min(
             self.config.loops.verification.voxel_size, self.config.database.place_voxel_size
         )
-        odometry = make_odometry(self.config.odometry)
-        with self._progress_bar() as advance, InOrderWorker(self._add_registered_scan) as places:
-            scans = iter(self.source)
-            while True:
-                with self.timer("read"):
-                    scan = next(scans, None)
-                if scan is None:
-                    break
+        front_end = OdometryProcess(
+            self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
+            self.config.input.min_points,
+        )
+        with self._progress_bar() as advance, front_end:
+            for registered in front_end:
                 advance()
-                if len(scan.points) < self.config.input.min_points:
+                step = registered.step
+                if step is None:
                     self.skipped_scans += 1
                     continue
-                with self.timer("odometry"):
-                    step = odometry.register(scan)
-                    # Deskewed on this thread, not on the places one: that one waits for the
-                    # GIL at every numpy call while small_gicp registers (measured: slower).
-                    step.sweep.deskew_all()
-                self.scan_stamps.append(scan.stamp_ns)
-                self.scan_indices.append(scan.index)
+                self.scan_stamps.append(registered.stamp_ns)
+                self.scan_indices.append(registered.index)
                 self.scan_poses.append(step.pose)
                 self.scan_constraints.append(
                     None if step.information is None
                     else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
                 )
-                places.submit((scan.index, scan.stamp_ns, step))
+                self._add_registered_scan(registered)
+        report = front_end.report
+        self.timer.seconds["read"] += report.read_seconds
+        self.timer.seconds["odometry"] += report.odometry_seconds
+        self.source.info.warnings[:] = report.warnings
         with self.timer("keyframes"):
             self.tracker.finish()
         if not self.scan_poses:
@@ -215,13 +164,14 @@ class BuildPipeline:
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
 
-    def _add_registered_scan(self, registered: tuple) -> None:
-        """Keyframe, place, descriptors and loop candidates of one registered scan
-        ``(index, stamp_ns, OdometryStep)``; runs on the ``InOrderWorker`` thread."""
-        scan_index, stamp_ns, step = registered
+    def _add_registered_scan(self, registered) -> None:
+        """Keyframe, place, descriptors and loop candidates of one registered scan."""
+        step = registered.step
         self._uncertainty.add(step.pose, step.information)
         with self.timer("keyframes"):
-            keyframe = self.tracker.add_scan(scan_index, stamp_ns, step.pose, step.points, step.intensity)
+            keyframe = self.tracker.add_scan(
+                registered.index, registered.stamp_ns, step.pose, step.points, step.intensity
+            )
         if keyframe is None:
             return
         self.odometry_shapes.append(self._uncertainty.take(keyframe.pose))

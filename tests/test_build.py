@@ -163,33 +163,47 @@ def test_dump_config_resolves_derived_values() -> None:
     assert config["loops"]["exclude_recent"] == config["keyframes"]["place_length"] / 2
 
 
-def test_in_order_worker_keeps_order_and_raises_the_workers_error() -> None:
+def test_odometry_process_streams_what_odometry_in_this_process_computes(real_data: Path) -> None:
+    from slam.config import load_config
+    from slam.io import open_source
+    from slam.io.source import ScanWindow
+    from slam.odometry import make_odometry
+    from slam.odometry.process import OdometryProcess
+
+    bag = real_data / "balm_ouster" / "bag"
+    # One thread: small_gicp's two-thread reductions differ in the last bit from run to run.
+    config = load_config("default", {"odometry": {"max_threads": 1}}).odometry
+    here = make_odometry(config)
+    expected = [(scan.index, here.register(scan)) for scan in ScanWindow(open_source(bag), 5, 25)]
+    # min_points above some scans' counts: those come through as skipped, in order.
+    counts = {scan.index: len(scan.points) for scan in ScanWindow(open_source(bag), 5, 25)}
+    threshold = sorted(counts.values())[3]
+    with OdometryProcess(bag, None, (5, 25), config, min_points=1) as front_end:
+        streamed = list(front_end)
+    assert [r.index for r in streamed] == [index for index, _ in expected]
+    for registered, (_, step) in zip(streamed, expected):
+        assert np.array_equal(registered.step.pose, step.pose)
+        assert np.array_equal(registered.step.points, step.points)
+    assert front_end.report.odometry_seconds > 0
+    with OdometryProcess(bag, None, (5, 25), config, min_points=threshold) as front_end:
+        skipped = [r.index for r in front_end if r.step is None]
+    assert skipped == sorted(index for index, count in counts.items() if count < threshold)
+
+
+def test_odometry_process_raises_the_childs_errors(real_data: Path, tmp_path: Path) -> None:
     import pytest
 
-    from pipelines.build import InOrderWorker
+    from slam.config import load_config
+    from slam.errors import InputError
+    from slam.odometry.process import OdometryProcess
 
-    seen: list[int] = []
-    with InOrderWorker(seen.append, depth=2) as worker:
-        for item in range(200):
-            worker.submit(item)
-    assert seen == list(range(200))
-
-    def fail_at_five(item: int) -> None:
-        if item == 5:
-            raise ValueError("place failed")
-        seen.append(item)
-
-    seen.clear()
-    with pytest.raises(ValueError, match="place failed"):
-        with InOrderWorker(fail_at_five) as worker:
-            for item in range(10):
-                worker.submit(item)
-    assert seen == [0, 1, 2, 3, 4]
-    # The caller's own error is not masked, and nothing after it is handled.
-    with pytest.raises(KeyError):
-        with InOrderWorker(lambda item: None) as worker:
-            worker.submit(1)
-            raise KeyError("caller")
+    config = load_config("default").odometry
+    with pytest.raises(InputError, match="nowhere"):
+        with OdometryProcess(tmp_path / "nowhere.mcap", None, None, config, 1) as front_end:
+            list(front_end)
+    with pytest.raises(RuntimeError, match="odometry process failed"):
+        with OdometryProcess(real_data / "balm_ouster" / "bag", None, None, None, 1) as front_end:  # type: ignore[arg-type]
+            list(front_end)
 
 
 def test_a_failing_recognizer_stops_the_build_and_writes_nothing(real_data: Path, tmp_path: Path) -> None:

@@ -33,6 +33,14 @@ class Sweep:
             return points
         return deskew(points, times, self._motion, self._period)
 
+    def __getstate__(self) -> dict:
+        # Sent to another process (``slam.odometry.process``): the raw points only when they
+        # are still to be deskewed.
+        state = dict(self.__dict__)
+        if self._deskewed is not None:
+            state["raw_points"] = state["_times"] = None
+        return state
+
     def deskew_all(self) -> np.ndarray:
         """(N,3) every point, deskewed (computed once, on the first call or use of ``points``)."""
         if self._deskewed is None:

@@ -1,0 +1,140 @@
+"""Reading and odometry in a process of their own, streaming registered scans in order.
+
+`map build` spends about half of its time reading and registering scans and the other half
+on what it does with them (keyframes, places, descriptors, ICP verification). In one process
+the halves barely overlap: small_gicp and Open3D hold the GIL while they work, so a second
+thread doing the place work waited for the odometry at nearly every call (tried: on hku_mb
+the keyframe stage took 7 s beside odometry instead of 1 s alone, and the build was no faster
+than doing both in turn). Here the front end runs in a spawned child process and hands each
+registered scan over a bounded queue, so on two cores both halves run at once. Nothing
+downstream feeds back into odometry: the results are those of running both in turn.
+The child holds only the reader and the odometry's local map (~140 MiB) and is gone before
+the build's memory peaks (the map assembly).
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+from slam.config import OdometryConfig
+from slam.errors import InputError
+from slam.odometry import OdometryStep
+
+# How far registration may run ahead of the consumer: bounds the scans in flight (memory).
+QUEUE_DEPTH = 16
+
+
+@dataclass
+class RegisteredScan:
+    """One scan as the front end saw it: ``step`` is None for a scan skipped for having
+    fewer than ``min_points`` valid points."""
+
+    index: int
+    stamp_ns: int
+    step: OdometryStep | None
+
+
+@dataclass
+class FrontEndReport:
+    """What the front end tells at its end: the reader's warnings and its own seconds."""
+
+    warnings: list[str] = field(default_factory=list)
+    read_seconds: float = 0.0
+    odometry_seconds: float = 0.0
+
+
+def _run_front_end(
+    out, input_path: str, topic: str | None, scan_range: tuple | None, config: OdometryConfig, min_points: int,
+) -> None:
+    try:
+        from slam.io import open_source
+        from slam.odometry import make_odometry
+
+        source = open_source(input_path, topic=topic)
+        if scan_range is not None:
+            from slam.io.source import ScanWindow
+
+            source = ScanWindow(source, *scan_range)
+        odometry = make_odometry(config)
+        report = FrontEndReport()
+        scans = iter(source)
+        while True:
+            start = time.perf_counter()
+            scan = next(scans, None)
+            registered = time.perf_counter()
+            report.read_seconds += registered - start
+            if scan is None:
+                break
+            step = None
+            if len(scan.points) >= min_points:
+                step = odometry.register(scan)
+                report.odometry_seconds += time.perf_counter() - registered
+            out.put(("scan", RegisteredScan(scan.index, scan.stamp_ns, step)))
+        report.warnings = list(source.info.warnings)
+        out.put(("end", report))
+    except InputError as exc:
+        out.put(("input-error", str(exc)))
+    except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
+        out.put(("crash", traceback.format_exc()))
+
+
+class OdometryProcess:
+    """Iterate over the registered scans of ``input_path`` (opened as ``slam.io.open_source``
+    does, windowed by ``scan_range`` = (start, stop[, step])), read and registered in a child
+    process. An ``InputError`` of the child is raised again here with its message; any other
+    failure as a ``RuntimeError`` carrying the child's traceback. ``report`` is set once the
+    iteration has ended."""
+
+    def __init__(
+        self, input_path: str | Path, topic: str | None, scan_range: tuple | None,
+        config: OdometryConfig, min_points: int,
+    ) -> None:
+        import multiprocessing
+
+        # Spawned, not forked: the parent may hold OpenMP and torch thread pools, which do not
+        # survive a fork.
+        context = multiprocessing.get_context("spawn")
+        self._queue = context.Queue(maxsize=QUEUE_DEPTH)
+        self._process = context.Process(
+            target=_run_front_end, name="loopmap-odometry", daemon=True,
+            args=(self._queue, str(input_path), topic, scan_range, config, min_points),
+        )
+        self.report: FrontEndReport | None = None
+
+    def __enter__(self) -> "OdometryProcess":
+        self._process.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._process.is_alive():
+            self._process.terminate()
+        self._process.join()
+        self._queue.close()
+
+    def _next_message(self) -> tuple:
+        while True:
+            try:
+                return self._queue.get(timeout=1.0)
+            except queue.Empty:
+                if not self._process.is_alive():
+                    raise RuntimeError(
+                        f"the odometry process ended without a word (exit code {self._process.exitcode})"
+                    ) from None
+
+    def __iter__(self) -> Iterator[RegisteredScan]:
+        while True:
+            kind, payload = self._next_message()
+            if kind == "scan":
+                yield payload
+            elif kind == "end":
+                self.report = payload
+                return
+            elif kind == "input-error":
+                raise InputError(payload)
+            else:
+                raise RuntimeError(f"the odometry process failed:\n{payload}")

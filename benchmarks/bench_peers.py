@@ -8,7 +8,8 @@ Run it with the project's venv. The peers live in a virtualenv of their own
 (`benchmarks/.peers-venv/`, git-ignored), created here on first use with pinned versions:
 kiss-slam and map-closures pin numpy < 2.3 and pull the full open3d, which must not enter the
 project's venv. Each system runs as a separate process under `/usr/bin/time -v` (wall clock,
-peak RSS), in a folder of its own (the peers write their outputs relative to the working
+peak RSS; the peak is the larger of GNU time's and the process tree's summed RSS sampled every
+0.1 s, since loopmap registers scans in a child process), in a folder of its own (the peers write their outputs relative to the working
 directory). Their trajectories are then read back and evaluated with loopmap's own metrics
 (`slam.evaluation`: ATE after SE(3) alignment, KITTI-style RPE), and every accepted loop is
 checked against ground truth with one rule for all systems (see `judge_loops`).
@@ -27,6 +28,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -160,6 +162,23 @@ def source_digest() -> str:
     return digest.hexdigest()[:12]
 
 
+def tree_rss_mib(pid: int) -> float:
+    """Summed RSS (MiB) of ``pid`` and all its descendants, from /proc."""
+    total, pending = 0.0, [pid]
+    while pending:
+        current = pending.pop()
+        proc = Path(f"/proc/{current}")
+        try:
+            for line in (proc / "status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1]) / 1024
+            for task in (proc / "task").iterdir():
+                pending += [int(child) for child in (task / "children").read_text().split()]
+        except (FileNotFoundError, ProcessLookupError):
+            continue  # ended while we looked
+    return total
+
+
 def load_average() -> list[float]:
     return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
 
@@ -221,15 +240,26 @@ def run_system(
     env["MPLBACKEND"] = "Agg"
     load_before = load_average()
     with open(run_dir / "stdout.txt", "w") as out, open(run_dir / "stderr.txt", "w") as err:
-        rc = subprocess.run(
+        process = subprocess.Popen(
             [str(time_tool), "-v", "-o", str(run_dir / "time.txt"), *command],
             cwd=run_dir, env=env, stdout=out, stderr=err,
-        ).returncode
+        )
+        tree_peak = 0.0
+        while process.poll() is None:
+            tree_peak = max(tree_peak, tree_rss_mib(process.pid))
+            time.sleep(0.1)
+        rc = process.returncode
+    timed = parse_gnu_time(run_dir / "time.txt")
+    # GNU time's figure is the largest single process; loopmap reads and registers scans in a
+    # child process, so the sum over the process tree, sampled every 0.1 s, is what counts.
+    timed["peak_rss_time_v_mib"] = timed["peak_rss_mib"]
+    timed["peak_rss_tree_mib"] = round(tree_peak, 1)
+    timed["peak_rss_mib"] = max(timed["peak_rss_mib"], round(tree_peak, 1))
     record = {
         "system": system, "bag": bag.name, "command": command, "cwd": str(run_dir), "rc": rc,
         "env": {"OMP_WAIT_POLICY": env["OMP_WAIT_POLICY"]} if "OMP_WAIT_POLICY" in env else {},
         "source_digest": source_digest(),
-        "load_before": load_before, "load_after": load_average(), **parse_gnu_time(run_dir / "time.txt"),
+        "load_before": load_before, "load_after": load_average(), **timed,
     }
     (run_dir / "run.json").write_text(json.dumps(record, indent=2))
     return record

@@ -3,7 +3,8 @@ pipeline holds when tracking ends.
 
     .venv/bin/python benchmarks/profile_build_memory.py BAG --config orchard
 
-Runs BuildPipeline in this process, samples its RSS every 0.1 s and attributes each sample to
+Runs BuildPipeline in this process, samples its RSS (with that of its odometry process,
+``slam.odometry.process``) every 0.1 s and attributes each sample to
 the step running (`_track`, `_optimize`, `_correct_trajectory`, `_assemble_map`,
 `_write_outputs`, the report); after `_track` it sums the bytes of the numpy arrays reachable
 from the pipeline's attributes, per attribute. Prints JSON.
@@ -24,11 +25,22 @@ import numpy as np
 STEPS = ("_track", "_optimize", "_correct_trajectory", "_assemble_map", "_write_outputs")
 
 
+def process_rss_mib(pid: int | str) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except (FileNotFoundError, ProcessLookupError):
+        pass  # a child that has just ended
+    return 0.0
+
+
 def rss_mib() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    """RSS of this process plus its children's (the build's odometry process)."""
+    children = []
+    for task in Path("/proc/self/task").iterdir():
+        children += (task / "children").read_text().split()
+    return process_rss_mib("self") + sum(process_rss_mib(pid) for pid in children)
 
 
 def array_bytes(root: object) -> int:

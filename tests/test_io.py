@@ -657,3 +657,12 @@ def test_import_is_cheap() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=True
     ).stdout
     assert output.strip() == "[]"
+
+
+def test_valid_point_mask_drops_the_origin_and_non_finite_points() -> None:
+    from slam.io.pointcloud2 import valid_point_mask
+
+    points = np.array([
+        [0.0, 0.0, 0.0], [np.nan, 1.0, 1.0], [1.0, -np.inf, 0.0], [1e-3, 0.0, 0.0], [-5.0, 5.0, 5.0],
+    ])
+    assert valid_point_mask(points).tolist() == [False, False, False, True, True]

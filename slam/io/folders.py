@@ -26,6 +26,7 @@ from slam.io.pointcloud2 import (
     TIME_NAMES,
     normalise_point_time,
     time_reading_note,
+    valid_point_mask,
 )
 from slam.io.source import ScanSource
 from slam.types import Scan, SourceInfo
@@ -47,11 +48,6 @@ def scan_files(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
     """Regular files of ``folder`` with one of ``suffixes`` (any case), naturally sorted."""
     files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes]
     return sorted(files, key=natural_sort_key)
-
-
-def valid_point_mask(points: np.ndarray) -> np.ndarray:
-    """Points that are measurements: finite and not exactly at the origin (no-return)."""
-    return np.isfinite(points).all(axis=1) & np.any(points != 0.0, axis=1)
 
 
 def default_stamps(count: int) -> np.ndarray:

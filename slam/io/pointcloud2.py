@@ -223,6 +223,14 @@ def normalise_point_time(raw: np.ndarray, stamp_ns: int) -> tuple[np.ndarray, st
     )
 
 
+def valid_point_mask(points: np.ndarray) -> np.ndarray:
+    """Points that are measurements: finite and not exactly at the origin (no-return)."""
+    # One squared norm flags both (inf and nan propagate; beyond 1e154 m it overflows, which
+    # no measurement reaches); reductions along the rows of an (N,3) array cost 3x as much.
+    squared = np.einsum("ij,ij->i", points, points)
+    return np.isfinite(squared) & (squared > 0.0)
+
+
 def decode_pointcloud2(msg: Any, index: int, stamp_ns: int) -> Scan:
     """Decode a deserialised ``sensor_msgs/PointCloud2`` (ROS 1 or ROS 2) into a :class:`Scan`.
 
@@ -250,7 +258,7 @@ def decode_pointcloud2_with_notes(msg: Any, index: int, stamp_ns: int) -> tuple[
     # astype converts from the declared byte order, so big-endian data is swapped correctly.
     for column, axis in enumerate(("x", "y", "z")):
         xyz[:, column] = records[axis]
-    valid = np.isfinite(xyz).all(axis=1) & np.any(xyz != 0.0, axis=1)
+    valid = valid_point_mask(xyz)
     # The common dense case avoids copying every field a second time.
     keep = slice(None) if valid.all() else valid
 

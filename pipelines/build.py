@@ -125,15 +125,13 @@ class BuildPipeline:
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
         from slam.odometry.process import OdometryProcess
 
-        self._uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
+        uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
         self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
-        self._detector = LoopDetector(self.config.loops, self.recognizer)
+        detector = LoopDetector(self.config.loops, self.recognizer)
         # Described, a place is only needed for ICP verification and map.db, which both
         # voxelize it coarser: keeping every place at full resolution was most of a long
         # build's memory.
-        self._kept_place_voxel = min(
-            self.config.loops.verification.voxel_size, self.config.database.place_voxel_size
-        )
+        kept_place_voxel = min(self.config.loops.verification.voxel_size, self.config.database.place_voxel_size)
         front_end = OdometryProcess(
             self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
             self.config.input.min_points,
@@ -152,7 +150,21 @@ class BuildPipeline:
                     None if step.information is None
                     else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
                 )
-                self._add_registered_scan(registered)
+                uncertainty.add(step.pose, step.information)
+                with self.timer("keyframes"):  # deskewing every point of the scan included
+                    keyframe = self.tracker.add_scan(
+                        registered.index, registered.stamp_ns, step.pose, step.points, step.intensity
+                    )
+                if keyframe is None:
+                    continue
+                self.odometry_shapes.append(uncertainty.take(keyframe.pose))
+                with self.timer("recognition"):
+                    keyframe.descriptor = self.recognizer.describe(keyframe.place)
+                    for name, recognizer in self.database_recognizers[1:]:
+                        keyframe.stored_descriptors[name] = recognizer.describe(keyframe.place)
+                keyframe.place = keyframe.place.thinned(kept_place_voxel)
+                with self.timer("loops"):
+                    self.loops.extend(detector.add(keyframe))
         report = front_end.report
         self.timer.seconds["read"] += report.read_seconds
         self.timer.seconds["odometry"] += report.odometry_seconds
@@ -163,25 +175,6 @@ class BuildPipeline:
             raise InputError(
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
-
-    def _add_registered_scan(self, registered) -> None:
-        """Keyframe, place, descriptors and loop candidates of one registered scan."""
-        step = registered.step
-        self._uncertainty.add(step.pose, step.information)
-        with self.timer("keyframes"):
-            keyframe = self.tracker.add_scan(
-                registered.index, registered.stamp_ns, step.pose, step.points, step.intensity
-            )
-        if keyframe is None:
-            return
-        self.odometry_shapes.append(self._uncertainty.take(keyframe.pose))
-        with self.timer("recognition"):
-            keyframe.descriptor = self.recognizer.describe(keyframe.place)
-            for name, recognizer in self.database_recognizers[1:]:
-                keyframe.stored_descriptors[name] = recognizer.describe(keyframe.place)
-        keyframe.place = keyframe.place.thinned(self._kept_place_voxel)
-        with self.timer("loops"):
-            self.loops.extend(self._detector.add(keyframe))
 
     def _optimize(self) -> None:
         from slam.graph import optimize

@@ -23,7 +23,7 @@ class Sweep:
     ) -> None:
         self.raw_points = points
         self.intensity = intensity
-        self._times = times if motion is not None else None
+        self._times = times  # None: nothing to deskew
         self._motion = motion
         self._period = period
         self._deskewed: np.ndarray | None = None
@@ -88,7 +88,7 @@ class SweepPreparer:
         self._period = 0.0
 
     def prepare(self, scan: Scan) -> Sweep:
-        """The scan's sweep, cropped, deskewed when its points carry times."""
+        """The scan's sweep: cropped, with the deskewing motion when its points carry times."""
         points, intensity, times = crop_range(
             scan.points, self.config.max_range, scan.intensity, scan.time, min_range=self.config.min_range
         )

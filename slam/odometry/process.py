@@ -14,6 +14,7 @@ the build's memory peaks (the map assembly).
 
 from __future__ import annotations
 
+import os
 import queue
 import time
 import traceback
@@ -48,8 +49,22 @@ class FrontEndReport:
     odometry_seconds: float = 0.0
 
 
+def _put(out, message: tuple, parent: int) -> None:
+    # A build process killed outright (out of memory) would leave the queue full forever and
+    # this process waiting on it: give up once the parent is gone.
+    while True:
+        try:
+            out.put(message, timeout=1.0)
+            return
+        except queue.Full:
+            if os.getppid() != parent:
+                out.cancel_join_thread()  # its feeder is stuck on a pipe nobody reads
+                raise SystemExit(1) from None
+
+
 def _run_front_end(
     out, input_path: str, topic: str | None, scan_range: tuple | None, config: OdometryConfig, min_points: int,
+    parent: int,
 ) -> None:
     try:
         from slam.io import open_source
@@ -74,13 +89,13 @@ def _run_front_end(
             if len(scan.points) >= min_points:
                 step = odometry.register(scan)
                 report.odometry_seconds += time.perf_counter() - registered
-            out.put(("scan", RegisteredScan(scan.index, scan.stamp_ns, step)))
+            _put(out, ("scan", RegisteredScan(scan.index, scan.stamp_ns, step)), parent)
         report.warnings = list(source.info.warnings)
-        out.put(("end", report))
+        _put(out, ("end", report), parent)
     except InputError as exc:
-        out.put(("input-error", str(exc)))
+        _put(out, ("input-error", str(exc)), parent)
     except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
-        out.put(("crash", traceback.format_exc()))
+        _put(out, ("crash", traceback.format_exc()), parent)
 
 
 class OdometryProcess:
@@ -102,7 +117,7 @@ class OdometryProcess:
         self._queue = context.Queue(maxsize=QUEUE_DEPTH)
         self._process = context.Process(
             target=_run_front_end, name="loopmap-odometry", daemon=True,
-            args=(self._queue, str(input_path), topic, scan_range, config, min_points),
+            args=(self._queue, str(input_path), topic, scan_range, config, min_points, os.getpid()),
         )
         self.report: FrontEndReport | None = None
 

@@ -224,3 +224,31 @@ def test_a_failing_recognizer_stops_the_build_and_writes_nothing(real_data: Path
     with pytest.raises(RuntimeError, match="descriptor failed"):
         pipeline.run()
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_the_odometry_process_ends_when_the_build_is_killed(real_data: Path, tmp_path: Path) -> None:
+    import os
+    import signal
+    import time
+
+    build = subprocess.Popen(
+        [sys.executable, "-m", "pipelines.cli", "build", str(real_data / "balm_ouster" / "bag"),
+         "--out", str(tmp_path / "out"), "--quiet", "--no-report"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    children: list[int] = []
+    deadline = time.monotonic() + 60
+    while not children and time.monotonic() < deadline and build.poll() is None:
+        time.sleep(0.2)
+        for task in Path(f"/proc/{build.pid}/task").iterdir():
+            children += [int(pid) for pid in (task / "children").read_text().split()]
+    assert children, "map build started no odometry process"
+    time.sleep(2.0)  # let it fill the queue nobody will empty
+    os.kill(build.pid, signal.SIGKILL)
+    build.wait()
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() for pid in children):
+        time.sleep(0.2)
+    alive = [pid for pid in children if Path(f"/proc/{pid}/status").exists()
+             and "Z" not in (Path(f"/proc/{pid}/status").read_text().split("State:")[1][:4])]
+    assert not alive, f"odometry process {alive} outlived the killed build"

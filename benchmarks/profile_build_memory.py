@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import threading
 import time
@@ -21,26 +22,14 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+from bench_peers import tree_rss_mib  # this script's folder is on sys.path
 
 STEPS = ("_track", "_optimize", "_correct_trajectory", "_assemble_map", "_write_outputs")
 
 
-def process_rss_mib(pid: int | str) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except (FileNotFoundError, ProcessLookupError):
-        pass  # a child that has just ended
-    return 0.0
-
-
 def rss_mib() -> float:
     """RSS of this process plus its children's (the build's odometry process)."""
-    children = []
-    for task in Path("/proc/self/task").iterdir():
-        children += (task / "children").read_text().split()
-    return process_rss_mib("self") + sum(process_rss_mib(pid) for pid in children)
+    return tree_rss_mib(os.getpid())
 
 
 def array_bytes(root: object) -> int:

@@ -77,13 +77,8 @@ class BuildPipeline:
         self.ground_truth = read_tum(ground_truth) if ground_truth is not None else None
         # Opened here to fail early on bad input; the odometry process opens it again to read.
         self.input_path = Path(input_path)
-        self.source = open_source(input_path, topic=config.input.topic)
-        self.scan_range = None
-        if scan_range is not None and any(v is not None for v in scan_range):
-            from slam.io.source import ScanWindow
-
-            self.source = ScanWindow(self.source, *scan_range)
-            self.scan_range = tuple(scan_range)
+        self.scan_range = tuple(scan_range) if scan_range is not None else None
+        self.source = open_source(input_path, topic=config.input.topic, scan_range=self.scan_range)
         try:
             self.recognizer = make_recognizer(config.recognizer.name, config.recognizer.options)
         except (KeyError, TypeError, ValueError) as exc:

@@ -116,11 +116,7 @@ class RelocalizePipeline:
             query_reference = read_reference(ground_truth)
             map_reference = read_reference(map_ground_truth) if map_ground_truth is not None else None
             self.truth, self.truth_note = truth_in_map(self.database, query_reference, map_reference)
-        self.source = open_source(query_path, topic=topic or self.config.input.topic)
-        if scan_range is not None and any(v is not None for v in scan_range):
-            from slam.io.source import ScanWindow
-
-            self.source = ScanWindow(self.source, *scan_range)
+        self.source = open_source(query_path, topic=topic or self.config.input.topic, scan_range=scan_range)
         from slam.relocalization import ScanRelocalizer
 
         self.relocalizer = ScanRelocalizer(self.database, self.config, recognizer)

@@ -34,12 +34,18 @@ from slam.io.writer import write_bag
 __all__ = ["ScanSource", "open_source", "write_bag"]
 
 
-def open_source(path: str | Path, topic: str | None = None) -> ScanSource:
+def open_source(path: str | Path, topic: str | None = None, scan_range: tuple | None = None) -> ScanSource:
     """A :class:`ScanSource` for ``path``, or :class:`slam.errors.InputError` saying why not.
 
     ``topic`` selects the PointCloud2 topic of a bag; without it the bag's only PointCloud2
-    topic is used.  It is ignored for folders of scan files.
+    topic is used.  It is ignored for folders of scan files.  ``scan_range`` =
+    ``(start, stop[, step])`` (any may be None) keeps only those scans (``ScanWindow``).
     """
     from slam.io.detect import open_detected
 
-    return open_detected(Path(path), topic)
+    source = open_detected(Path(path), topic)
+    if scan_range is not None and any(v is not None for v in scan_range):
+        from slam.io.source import ScanWindow
+
+        source = ScanWindow(source, *scan_range)
+    return source

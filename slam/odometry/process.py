@@ -70,25 +70,21 @@ def _run_front_end(
         from slam.io import open_source
         from slam.odometry import make_odometry
 
-        source = open_source(input_path, topic=topic)
-        if scan_range is not None:
-            from slam.io.source import ScanWindow
-
-            source = ScanWindow(source, *scan_range)
+        source = open_source(input_path, topic=topic, scan_range=scan_range)
         odometry = make_odometry(config)
         report = FrontEndReport()
         scans = iter(source)
         while True:
             start = time.perf_counter()
             scan = next(scans, None)
-            registered = time.perf_counter()
-            report.read_seconds += registered - start
+            read = time.perf_counter()
+            report.read_seconds += read - start
             if scan is None:
                 break
             step = None
             if len(scan.points) >= min_points:
                 step = odometry.register(scan)
-                report.odometry_seconds += time.perf_counter() - registered
+                report.odometry_seconds += time.perf_counter() - read
             _put(out, ("scan", RegisteredScan(scan.index, scan.stamp_ns, step)), parent)
         report.warnings = list(source.info.warnings)
         _put(out, ("end", report), parent)

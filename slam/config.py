@@ -31,10 +31,12 @@ class InputConfig(_Section):
 class GicpConfig(_Section):
     map_voxel_size: float = Field(0.5, gt=0, description="Gaussian voxel map resolution (m)")
     map_horizon: int = Field(100, ge=1, description="scans a voxel survives without being seen")
+    # A source point only ever matches the map voxel it falls in, so every gate above the
+    # voxel's diagonal (0.87 m at 0.5 m) is the same gate: a stage only narrows below that.
     correspondence_schedule: list[float] = Field(
-        default_factory=lambda: [3.0, 1.0], min_length=1, description="max correspondence (m) per stage"
+        default_factory=lambda: [1.0], min_length=1, description="max correspondence (m) per stage"
     )
-    max_iterations: int = Field(20, ge=1)
+    max_iterations: int = Field(40, ge=1, description="per stage")
     hypothesis_inlier_ratio: float = Field(
         0.8, ge=0, le=1,
         description="below this share of the recent inlier share, try the yaw hypotheses too",

@@ -1,7 +1,7 @@
 """GICP odometry against a local Gaussian voxel map (small_gicp).
 
 Each deskewed scan is registered to a sliding voxel map of the recent scans (least recently
-seen voxels are dropped), coarse to fine. The initial guess is the constant-velocity
+seen voxels are dropped). The initial guess is the constant-velocity
 prediction *and* the no-motion one; when neither explains the scan well (hand-held sensors
 swinging 20-30 degrees between 2 Hz sweeps, sharp turns), yaw-offset hypotheses are tried too
 and the one with the most inliers wins. "Well" is relative to the inlier share of the
@@ -11,6 +11,7 @@ which directions the scene constrains (the corridor problem) and feeds the pose 
 
 from __future__ import annotations
 
+import os
 from collections import deque
 
 import numpy as np
@@ -30,7 +31,7 @@ class GicpOdometry:
         gicp = config.gicp
         self.local_map = small_gicp.GaussianVoxelMap(gicp.map_voxel_size)
         self.local_map.set_lru(horizon=gicp.map_horizon, clear_cycle=10)
-        self.threads = config.max_threads or 2
+        self.threads = config.max_threads or os.cpu_count() or 1
         self.pose = np.eye(4)
         self.delta = np.eye(4)
         self.sweeps = SweepPreparer(config)

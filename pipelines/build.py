@@ -132,6 +132,7 @@ class BuildPipeline:
             self.config.input.min_points,
         )
         with self._progress_bar() as advance, front_end:
+            self._import_later_stages(until=front_end.has_scan)
             for registered in front_end:
                 advance()
                 step = registered.step
@@ -146,10 +147,8 @@ class BuildPipeline:
                     else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
                 )
                 uncertainty.add(step.pose, step.information)
-                with self.timer("keyframes"):  # deskewing every point of the scan included
-                    keyframe = self.tracker.add_scan(
-                        registered.index, registered.stamp_ns, step.pose, step.points, step.intensity
-                    )
+                with self.timer("keyframes"):  # deskewing the scan included
+                    keyframe = self.tracker.add_sweep(registered.index, registered.stamp_ns, step.pose, step.sweep)
                 if keyframe is None:
                     continue
                 self.odometry_shapes.append(uncertainty.take(keyframe.pose))
@@ -170,6 +169,21 @@ class BuildPipeline:
             raise InputError(
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
+
+    def _import_later_stages(self, until) -> None:
+        """Import the libraries of the later steps while the odometry process starts and
+        reads its first scan (about a second), in the order they are needed, until ``until()``
+        says a scan is waiting: this process would otherwise only wait, and each library
+        imported later costs its time again (open3d alone ~0.7 s) while everything waits."""
+        import importlib
+
+        modules = ["faiss", "open3d", "gtsam"]
+        if self.report:
+            modules += ["matplotlib.figure", "matplotlib.backends.backend_agg"]
+        for name in modules:
+            if until():
+                return
+            importlib.import_module(name)
 
     def _optimize(self) -> None:
         from slam.graph import optimize

@@ -175,7 +175,7 @@ class PlaceSampler:
             counts.used += 1
             sweep = sweeps.prepare(scan)
             sweeps.record(scan.stamp_ns, pose)
-            keyframe = tracker.add_scan(scan.index, scan.stamp_ns, pose, sweep.points, sweep.intensity)
+            keyframe = tracker.add_sweep(scan.index, scan.stamp_ns, pose, sweep)
             if keyframe is not None:
                 counts.keyframes += 1
                 yield PlaceSample(keyframe.id, keyframe.stamp_ns, keyframe.pose, keyframe.travel, keyframe.place)

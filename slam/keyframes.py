@@ -10,6 +10,7 @@ metres of travel, re-expressed in its frame and voxelized at the place voxel siz
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,9 @@ from slam.config import KeyframeConfig
 from slam.geometry import crop_range, rotation_angle, transform_points, voxel_downsample
 from slam.loops import Keyframe
 from slam.types import Place
+
+if TYPE_CHECKING:
+    from slam.odometry import Sweep
 
 
 @dataclass
@@ -123,6 +127,12 @@ class KeyframeTracker:
                 # A robot standing still would otherwise pile up full scans until it moves.
                 self._pending = [_merge(self._pending, self.map_voxel_size)]
         return keyframe
+
+    def add_sweep(self, scan_index: int, stamp_ns: int, pose: np.ndarray, sweep: Sweep) -> Keyframe | None:
+        """``add_scan`` for an odometry sweep, deskewed at the finest voxel this tracker keeps
+        (segments at the map voxel, places at the place voxel) instead of point by point."""
+        voxel = min(self.map_voxel_size, self.config.place_voxel_size)
+        return self.add_scan(scan_index, stamp_ns, pose, *sweep.deskewed_sample(voxel))
 
     def finish(self) -> None:
         """Close the last segment (call once, after the last scan)."""

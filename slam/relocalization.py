@@ -368,7 +368,7 @@ class ScanRelocalizer:
         start, cpu_start = time.perf_counter(), time.process_time()
         step = self.odometry.register(scan)
         odometry_done, odometry_cpu = time.perf_counter(), time.process_time()
-        keyframe = self.tracker.add_scan(scan.index, scan.stamp_ns, step.pose, step.points, step.intensity)
+        keyframe = self.tracker.add_sweep(scan.index, scan.stamp_ns, step.pose, step.sweep)
         places_done, places_cpu = time.perf_counter(), time.process_time()
         event, match = "", None
         if keyframe is not None:

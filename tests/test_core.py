@@ -66,6 +66,27 @@ def test_deskew_moves_points_to_the_stamp_frame() -> None:
     assert np.allclose(deskew(observed, times, delta, 0.1), world, atol=1e-9)
 
 
+def test_a_sweeps_sample_is_one_deskewed_point_per_raw_voxel() -> None:
+    from slam.odometry import Sweep
+
+    rng = np.random.default_rng(1)
+    raw = rng.uniform(-20, 20, (4000, 3))
+    intensity = rng.uniform(0, 100, 4000)
+    times = np.sort(rng.uniform(0, 0.1, 4000))
+    sweep = Sweep(raw, intensity, times, _pose(0.8, 0.1, 0.3), 0.1)
+    points, kept_intensity = sweep.deskewed_sample(1.0)
+    expected, expected_intensity = voxel_downsample(sweep.deskew_all(), 1.0, intensity)
+    occupied = len(np.unique(np.floor(raw / 1.0), axis=0))
+    assert len(points) == occupied < len(raw)
+    # Each kept point is the deskewed copy of a raw point, with that point's intensity.
+    full = sweep.deskew_all()
+    rows = [int(np.flatnonzero(intensity == value)[0]) for value in kept_intensity]
+    assert np.allclose(points, full[rows], atol=1e-12)
+    # Deskewed already: the same as thinning the deskewed points.
+    points, kept_intensity = sweep.deskewed_sample(1.0)
+    assert np.array_equal(points, expected) and np.array_equal(kept_intensity, expected_intensity)
+
+
 def test_voxel_downsample_keeps_one_point_per_cell_with_its_attribute() -> None:
     points = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [1.5, 0, 0]])
     kept, intensity = voxel_downsample(points, 1.0, np.array([1.0, 2.0, 3.0]))

@@ -8,14 +8,15 @@ from typing import Protocol
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.geometry import MotionModel, crop_range, deskew, voxel_centroids
+from slam.geometry import MotionModel, crop_range, deskew, voxel_centroids, voxel_downsample
 from slam.types import Scan
 
 
 class Sweep:
     """A scan cropped to the odometry's range, with the motion that deskews it to its header
-    stamp. Deskewing every point is left to whoever needs them all (places, the map), once:
-    registration deskews only the voxel means it uses (``deskewed_centroids``)."""
+    stamp. Points are deskewed where and as far as they are used: registration deskews the
+    voxel means it uses (``deskewed_centroids``), the keyframes one point per map voxel
+    (``deskewed_sample``); ``points`` deskews every point (once)."""
 
     def __init__(
         self, points: np.ndarray, intensity: np.ndarray | None, times: np.ndarray | None,
@@ -50,6 +51,16 @@ class Sweep:
     @property
     def points(self) -> np.ndarray:
         return self.deskew_all()
+
+    def deskewed_sample(self, voxel_size: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """(M,3) the first point of each ``voxel_size`` voxel of the raw points, deskewed, and
+        its intensity: the scan at that resolution for a fraction of deskewing every point
+        (a voxel's points are a few centimetres of sweep apart, so its grid is that of the
+        deskewed points but for those)."""
+        if self._deskewed is not None or self._times is None:
+            return voxel_downsample(self.points, voxel_size, self.intensity)
+        points, intensity, times = voxel_downsample(self.raw_points, voxel_size, self.intensity, self._times)
+        return self._deskew(points, times), intensity
 
     def deskewed_centroids(self, voxel_size: float) -> np.ndarray:
         """(M,3) the deskewed mean point of each ``voxel_size`` voxel (voxels of the raw

@@ -71,6 +71,10 @@ def _run_front_end(
         from slam.odometry import make_odometry
 
         source = open_source(input_path, topic=topic, scan_range=scan_range)
+        if config.max_threads == 0:
+            # "All cores" less the one the build process keeps busy with the places: threads
+            # beyond the free cores only wait for each other (measured in docs/benchmarks.md).
+            config = config.model_copy(update={"max_threads": max(1, (os.cpu_count() or 1) - 1)})
         odometry = make_odometry(config)
         report = FrontEndReport()
         scans = iter(source)
@@ -126,6 +130,10 @@ class OdometryProcess:
             self._process.terminate()
         self._process.join()
         self._queue.close()
+
+    def has_scan(self) -> bool:
+        """Whether a message is waiting (the first scan, or the end), without taking it."""
+        return not self._queue.empty()
 
     def _next_message(self) -> tuple:
         while True:

@@ -1,13 +1,18 @@
 # Orchards: repetitive rows ~3.5 m apart. Aliasing loops between neighbouring aisles look
 # perfect to ICP, so loops must agree with odometry (which drifts little there) and with
 # several consecutive queries.
+# Trunks and canopy register as well from 0.35 m voxel means as from 0.25 m ones, for 20 %
+# less time (docs/benchmarks.md); the places and the map keep the finer voxels.
 odometry:
   backend: gicp
   max_range: 60.0
-  voxel_size: 0.25
+  voxel_size: 0.35
 keyframes:
   distance: 1.0
   place_length: 20.0
+  place_voxel_size: 0.25
+mapping:
+  voxel_size: 0.125
 loops:
   temporal_consistency: 4
   verification:

@@ -304,8 +304,14 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
 
     written: dict[str, str] = {}
 
-    def figure(width: float, height: float) -> Figure:
-        return Figure(figsize=(width, height), layout="constrained")
+    def figure(width: float, height: float, *, left: float = 0.9, right: float = 0.3, bottom: float = 0.6,
+               top: float = 0.45, hspace: float = 0.12, wspace: float = 0.3) -> Figure:
+        # Margins in inches, set by hand: constrained layout measured every tick label of every
+        # figure twice, a third of the report's time.
+        fig = Figure(figsize=(width, height))
+        fig.subplots_adjust(left=left / width, right=1 - right / width, bottom=bottom / height,
+                            top=1 - top / height, hspace=hspace, wspace=wspace)
+        return fig
 
     def save(fig: Figure, key: str) -> None:
         name = f"{IMAGE_PREFIX}{key}.png"
@@ -318,7 +324,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
 
     # Top view: trajectories, loop edges, degenerate stretches.
     span = np.ptp(np.vstack([optimized[:, :2], odometry[:, :2]]), axis=0) + 2.0
-    fig = figure(9, float(np.clip(8.0 * span[1] / span[0] + 1.8, 4.0, 10.0)))
+    fig = figure(9, float(np.clip(8.0 * span[1] / span[0] + 1.8, 4.0, 10.0)), bottom=1.2)
     ax = fig.subplots()
     ax.plot(odometry[:, 0], odometry[:, 1], color=COLOURS["odometry"], lw=1.2, label="odometry")
     ax.plot(optimized[:, 0], optimized[:, 1], color=COLOURS["optimized"], lw=1.2, label="optimized")
@@ -348,7 +354,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_title("top view (map frame = first scan); loops drawn between optimized keyframes")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=8, frameon=False)
+    fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=4, fontsize=8, frameon=False)
     ax.grid(alpha=0.3)
     save(fig, "top_view")
 
@@ -375,7 +381,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
 
     with_residual = [row for row in facts.loops if row.accepted and np.isfinite(row.before_m)]
     if with_residual:
-        fig = figure(9, 3.6)
+        fig = figure(9, 3.6, top=0.5)
         ax_m, ax_deg = fig.subplots(1, 2)
         labels = np.arange(len(with_residual))
         for ax, before, after, unit, threshold in (
@@ -447,7 +453,7 @@ def _stretches(travel: np.ndarray, flags: np.ndarray) -> list[tuple[float, float
     return spans
 
 
-def _map_figure(figure: Callable[[float, float], Figure], points: np.ndarray, trajectory: np.ndarray) -> Figure:
+def _map_figure(figure: Callable[..., Figure], points: np.ndarray, trajectory: np.ndarray) -> Figure:
     """Bird's-eye raster of the map: the highest point per cell, coloured by height."""
     # The few far returns would shrink the mapped area to a dot: keep the bulk of the map
     # and all of the trajectory.
@@ -466,7 +472,7 @@ def _map_figure(figure: Callable[[float, float], Figure], points: np.ndarray, tr
     image = image.reshape(shape[1], shape[0])
     vmin, vmax = np.nanpercentile(image, [2, 98])
     aspect = shape[1] / shape[0]
-    fig = figure(9, float(np.clip(9 * aspect, 3.5, 11)))
+    fig = figure(9, float(np.clip(9 * aspect, 3.5, 11)), right=0.2)
     ax = fig.subplots()
     shown = ax.imshow(image, origin="lower", cmap="viridis", vmin=vmin, vmax=vmax, interpolation="nearest",
                       extent=(low[0], low[0] + shape[0] * cell, low[1], low[1] + shape[1] * cell))

@@ -150,6 +150,18 @@ def _voxel_groups(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np
     return order, np.flatnonzero(heads)
 
 
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """(N,) int64 key of each point's voxel on the absolute grid, so that keys of different
+    calls compare (``voxel_downsample``'s are relative to each call's points). Keys repeat
+    every 2^21 cells per axis (524 km at 0.25 m): unique within any smaller region."""
+    mask = (1 << 21) - 1
+    keys = np.zeros(len(points), dtype=np.int64)
+    for axis in range(3):
+        keys <<= 21
+        keys |= np.floor(points[:, axis] * (1.0 / voxel_size)).astype(np.int64) & mask
+    return keys
+
+
 def voxel_downsample(
     points: np.ndarray, voxel_size: float, *attributes: np.ndarray | None
 ) -> tuple[np.ndarray, ...]:

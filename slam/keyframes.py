@@ -4,7 +4,8 @@ Every scan belongs to the *segment* of the latest keyframe: the scans from that 
 the next one, merged in the keyframe's frame at the map voxel size. Segments are what the map
 is made of (each moves rigidly with its keyframe's corrected pose), and a keyframe's *place*
 (what recognizers describe and ICP verifies) is the segments of the last ``place_length``
-metres of travel, re-expressed in its frame and voxelized at the place voxel size.
+metres of travel, re-expressed in its frame and voxelized at the place voxel size (kept
+ready, one point per place voxel in the map frame, by ``RecentPlacePoints``).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from slam.config import KeyframeConfig
-from slam.geometry import crop_range, rotation_angle, transform_points, voxel_downsample
+from slam.geometry import crop_range, rotation_angle, transform_points, voxel_downsample, voxel_keys
 from slam.loops import Keyframe
 from slam.types import Place
 
@@ -28,9 +29,41 @@ class Segment:
     keyframe_id: int
     points: np.ndarray  # (M,3) float32, keyframe frame, map voxel size
     intensity: np.ndarray | None  # (M,) float32
-    # The same thinned to the place voxel: places are rebuilt from these at every keyframe.
-    place_points: np.ndarray  # (P,3) float32
-    place_intensity: np.ndarray | None  # (P,) float32
+
+
+class RecentPlacePoints:
+    """The segments of the last ``length`` metres of travel at the place voxel, in the map
+    (odometry) frame, one point per voxel: each voxel remembers the travel of the newest
+    segment that saw it and is forgotten once that is ``length`` behind. A place is then one
+    transform and one voxel filter of these, instead of both over every recent segment (which
+    see the same scene again and again: most of the keyframes' time)."""
+
+    def __init__(self, voxel_size: float, length: float) -> None:
+        self.voxel_size = voxel_size
+        self.length = length
+        self._keys = np.empty(0, dtype=np.int64)
+        self._points = np.empty((0, 3))
+        self._intensity: np.ndarray | None = np.empty(0, dtype=np.float32)
+        self._travel = np.empty(0)
+
+    def add(self, points: np.ndarray, intensity: np.ndarray | None, travel: float) -> None:
+        """Points (map frame) of a segment whose keyframe is ``travel`` metres along."""
+        keep = self._travel >= travel - self.length
+        # The new points first: a voxel seen again takes the newer point and travel.
+        keys = np.concatenate([voxel_keys(points, self.voxel_size), self._keys[keep]])
+        _, first = np.unique(keys, return_index=True)
+        self._keys = keys[first]
+        self._points = np.concatenate([points, self._points[keep]])[first]
+        self._travel = np.concatenate([np.full(len(points), travel), self._travel[keep]])[first]
+        if intensity is None or self._intensity is None:
+            self._intensity = None  # as a merged place: intensity only where every part has it
+        else:
+            self._intensity = np.concatenate([intensity, self._intensity[keep]])[first]
+
+    def within(self, travel: float) -> tuple[np.ndarray, np.ndarray | None]:
+        """(points, intensity) of the voxels seen within ``length`` metres before ``travel``."""
+        keep = self._travel >= travel - self.length
+        return self._points[keep], None if self._intensity is None else self._intensity[keep]
 
 
 def _merge(parts: list[tuple[np.ndarray, np.ndarray | None]], voxel: float):
@@ -53,6 +86,7 @@ class KeyframeTracker:
         self.travel = 0.0
         self._last_pose: np.ndarray | None = None
         self._pending: list[tuple[np.ndarray, np.ndarray | None]] = []
+        self._recent = RecentPlacePoints(config.place_voxel_size, config.place_length)
 
     def _is_new_keyframe(self, pose: np.ndarray) -> bool:
         if not self.keyframes:
@@ -68,30 +102,20 @@ class KeyframeTracker:
         if not self._pending:
             return
         points, intensity = _merge(self._pending, self.map_voxel_size)
+        owner = self.keyframes[-1]
         place_points, place_intensity = voxel_downsample(points, self.config.place_voxel_size, intensity)
+        self._recent.add(transform_points(owner.pose, place_points), place_intensity, owner.travel)
         # Stored as float32 (millimetres at 100 m): the segments of a long bag are most of the
         # build's memory, and they are moved back to float64 whenever they are used.
         self.segments.append(
-            Segment(
-                self.keyframes[-1].id,
-                points.astype(np.float32),
-                None if intensity is None else intensity.astype(np.float32),
-                place_points.astype(np.float32),
-                None if place_intensity is None else place_intensity.astype(np.float32),
-            )
+            Segment(owner.id, points.astype(np.float32), None if intensity is None else intensity.astype(np.float32))
         )
         self._pending = []
 
     def _place(self, keyframe_id: int, stamp_ns: int, pose: np.ndarray, scan_index: int,
                points: np.ndarray, intensity: np.ndarray | None) -> Place:
-        parts = [(points, intensity)]
-        inverse = np.linalg.inv(pose)
-        for segment in reversed(self.segments):
-            owner = self.keyframes[segment.keyframe_id]
-            if self.travel - owner.travel > self.config.place_length:
-                break
-            relative = inverse @ owner.pose
-            parts.append((transform_points(relative, segment.place_points.astype(np.float64)), segment.place_intensity))
+        recent_points, recent_intensity = self._recent.within(self.travel)
+        parts = [(points, intensity), (transform_points(np.linalg.inv(pose), recent_points), recent_intensity)]
         merged_points, merged_intensity = _merge(parts, self.config.place_voxel_size)
         merged_points, merged_intensity = crop_range(
             merged_points, self.config.place_max_range, merged_intensity

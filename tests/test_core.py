@@ -87,6 +87,21 @@ def test_a_sweeps_sample_is_one_deskewed_point_per_raw_voxel() -> None:
     assert np.array_equal(points, expected) and np.array_equal(kept_intensity, expected_intensity)
 
 
+def test_a_sweep_sent_to_another_process_keeps_its_points_exactly() -> None:
+    import pickle
+
+    from slam.odometry import Sweep
+
+    rng = np.random.default_rng(2)
+    times = rng.uniform(0, 0.1, 1000)
+    for raw in (rng.uniform(-20, 20, (1000, 3)).astype(np.float32).astype(np.float64),  # as drivers write
+                rng.uniform(-20, 20, (1000, 3))):  # not float32-exact: sent as it is
+        sweep = Sweep(raw, None, times, _pose(0.5, 0.0, 0.2), 0.1)
+        received = pickle.loads(pickle.dumps(sweep))
+        assert received.raw_points.dtype == np.float64 and np.array_equal(received.raw_points, raw)
+        assert np.array_equal(received.deskew_all(), sweep.deskew_all())
+
+
 def test_voxel_downsample_keeps_one_point_per_cell_with_its_attribute() -> None:
     points = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [1.5, 0, 0]])
     kept, intensity = voxel_downsample(points, 1.0, np.array([1.0, 2.0, 3.0]))
@@ -267,6 +282,24 @@ def test_ate_of_a_known_perturbation() -> None:
     assert transform_points(np.eye(4), np.zeros((1, 3))).shape == (1, 3)
 
 
+def test_recent_place_points_are_the_union_of_the_recent_segments_one_per_voxel() -> None:
+    from slam.keyframes import RecentPlacePoints
+
+    rng = np.random.default_rng(4)
+    recent = RecentPlacePoints(voxel_size=0.5, length=4.0)
+    segments = []
+    for travel in np.arange(0.0, 10.0, 1.0):  # overlapping segments: voxels seen again and again
+        points = rng.uniform(-6, 6, (800, 3)) + [travel, 0.0, 0.0]
+        segments.append((travel, points))
+        recent.add(points, rng.uniform(0, 1, 800).astype(np.float32), travel)
+        points_now, intensity_now = recent.within(travel)
+        cells = lambda p: {tuple(c) for c in np.floor(p / 0.5).astype(int)}  # noqa: E731
+        expected = set().union(*(cells(p) for t, p in segments if t >= travel - 4.0))
+        assert cells(points_now) == expected and len(points_now) == len(expected) == len(intensity_now)
+    recent.add(rng.uniform(-6, 6, (10, 3)), None, 10.0)  # a part without intensity: none for all
+    assert recent.within(10.0)[1] is None
+
+
 def test_assemble_map_in_chunks_keeps_one_point_per_voxel_of_the_whole() -> None:
     from slam.keyframes import Segment
     from slam.mapping import assemble_map
@@ -275,7 +308,7 @@ def test_assemble_map_in_chunks_keeps_one_point_per_voxel_of_the_whole() -> None
     segments, poses = [], []
     for k in range(6):  # overlapping segments, so voxels repeat across chunks
         points = rng.uniform(-5, 5, (3000, 3)).astype(np.float32)
-        segments.append(Segment(k, points, rng.uniform(0, 1, 3000).astype(np.float32), points, None))
+        segments.append(Segment(k, points, rng.uniform(0, 1, 3000).astype(np.float32)))
         poses.append(_pose(0.5 * k, 0.0, 0.1 * k))
     poses = np.stack(poses)
     whole, whole_intensity = assemble_map(segments, poses, 0.5, chunk_points=10**9)

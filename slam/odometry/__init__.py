@@ -36,11 +36,21 @@ class Sweep:
 
     def __getstate__(self) -> dict:
         # Sent to another process (``slam.odometry.process``): the raw points only when they
-        # are still to be deskewed.
+        # are still to be deskewed, and as float32 when that loses nothing (drivers write
+        # float32 coordinates): half the bytes through the pipe.
         state = dict(self.__dict__)
         if self._deskewed is not None:
             state["raw_points"] = state["_times"] = None
+        else:
+            single = self.raw_points.astype(np.float32)
+            if np.array_equal(single, self.raw_points):
+                state["raw_points"] = single
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        if state["raw_points"] is not None:
+            state["raw_points"] = state["raw_points"].astype(np.float64)
+        self.__dict__.update(state)
 
     def deskew_all(self) -> np.ndarray:
         """(N,3) every point, deskewed (computed once, on the first call or use of ``points``)."""

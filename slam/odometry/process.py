@@ -26,8 +26,11 @@ from slam.config import OdometryConfig
 from slam.errors import InputError
 from slam.odometry import OdometryStep
 
-# How far registration may run ahead of the consumer: bounds the scans in flight (memory).
-QUEUE_DEPTH = 16
+# How far registration may run ahead of the consumer, which bounds the scans in flight
+# (memory: ~0.5 MB each for a 20 k-point sweep). Verifying a loop candidate takes the build
+# process a few hundred milliseconds, during which 16 scans were not enough to keep the
+# odometry going (measured in docs/benchmarks.md).
+QUEUE_DEPTH = 64
 
 
 @dataclass

@@ -40,13 +40,7 @@ def map_points(database, database_path: Path | None = None, voxel: float = MAP_V
 
 
 def _figures(database, results, errors, folder: Path, database_path: Path | None = None) -> dict[str, str]:
-    # Figure objects without pyplot, as `map report` draws: no global backend or registry.
-    from matplotlib.figure import Figure
-
-    from pipelines.report import _map_figure
-
-    def figure(width: float, height: float) -> Figure:
-        return Figure(figsize=(width, height), layout="constrained")
+    from pipelines.report import _figure, _map_figure
 
     images = {}
     keyframes = database.poses[:, :3, 3]
@@ -54,7 +48,7 @@ def _figures(database, results, errors, folder: Path, database_path: Path | None
     positions = np.array([r.pose[:3, 3] if r.pose is not None else [np.nan] * 3 for r in results])
     points = map_points(database, database_path)
     if len(points):
-        fig = _map_figure(figure, points, np.concatenate([keyframes, positions[localized]]) if localized.any() else keyframes)
+        fig = _map_figure(points, np.concatenate([keyframes, positions[localized]]) if localized.any() else keyframes)
         ax = fig.axes[0]
         ax.lines[0].set_data(keyframes[:, 0], keyframes[:, 1])
         ax.lines[0].set_label("map keyframes")
@@ -73,7 +67,7 @@ def _figures(database, results, errors, folder: Path, database_path: Path | None
 
     scans = np.array([r.index for r in results])
     rows = 3 if errors is not None else 2
-    fig = figure(9, 1.6 + 1.6 * rows)
+    fig = _figure(9, 1.6 + 1.6 * rows)
     axes = fig.subplots(rows, 1, sharex=True)
     axes[0].fill_between(scans, 0, localized.astype(float), step="mid", color="#1a9e3a", alpha=0.6, label="localized")
     checks = [r.index for r in results if r.match is not None and r.match.accepted]

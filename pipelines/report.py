@@ -19,7 +19,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -295,23 +295,26 @@ def _degeneracy_facts(build: BuildOutput, travel: np.ndarray) -> dict:
 
 # -- figures ---------------------------------------------------------------------------
 
+def _figure(width: float, height: float, *, left: float = 0.9, right: float = 0.3, bottom: float = 0.6,
+            top: float = 0.45, hspace: float = 0.12, wspace: float = 0.3) -> Figure:
+    """A matplotlib figure without pyplot (Agg rendering, no global backend or figure
+    registry), ``width`` x ``height`` inches with these margins in inches."""
+    # Margins set by hand: constrained layout measured every tick label of every figure twice,
+    # a third of the report's time.
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height))
+    fig.subplots_adjust(left=left / width, right=1 - right / width, bottom=bottom / height,
+                        top=1 - top / height, hspace=hspace, wspace=wspace)
+    return fig
+
+
 def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, str]:
     """Write the PNGs into ``folder``; returns {key: file name}."""
-    # Figure objects without pyplot: Agg rendering, no global backend or figure registry.
     from matplotlib.collections import LineCollection
-    from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
     written: dict[str, str] = {}
-
-    def figure(width: float, height: float, *, left: float = 0.9, right: float = 0.3, bottom: float = 0.6,
-               top: float = 0.45, hspace: float = 0.12, wspace: float = 0.3) -> Figure:
-        # Margins in inches, set by hand: constrained layout measured every tick label of every
-        # figure twice, a third of the report's time.
-        fig = Figure(figsize=(width, height))
-        fig.subplots_adjust(left=left / width, right=1 - right / width, bottom=bottom / height,
-                            top=1 - top / height, hspace=hspace, wspace=wspace)
-        return fig
 
     def save(fig: Figure, key: str) -> None:
         name = f"{IMAGE_PREFIX}{key}.png"
@@ -324,7 +327,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
 
     # Top view: trajectories, loop edges, degenerate stretches.
     span = np.ptp(np.vstack([optimized[:, :2], odometry[:, :2]]), axis=0) + 2.0
-    fig = figure(9, float(np.clip(8.0 * span[1] / span[0] + 1.8, 4.0, 10.0)), bottom=1.2)
+    fig = _figure(9, float(np.clip(8.0 * span[1] / span[0] + 1.8, 4.0, 10.0)), bottom=1.2)
     ax = fig.subplots()
     ax.plot(odometry[:, 0], odometry[:, 1], color=COLOURS["odometry"], lw=1.2, label="odometry")
     ax.plot(optimized[:, 0], optimized[:, 1], color=COLOURS["optimized"], lw=1.2, label="optimized")
@@ -359,10 +362,10 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
     save(fig, "top_view")
 
     if build.map_points is not None and len(build.map_points):
-        save(_map_figure(figure, build.map_points, optimized), "map")
+        save(_map_figure(build.map_points, optimized), "map")
 
     # Correction per keyframe along the path, loops marked where they were closed.
-    fig = figure(9, 5.5)
+    fig = _figure(9, 5.5)
     ax_m, ax_deg = fig.subplots(2, 1, sharex=True)
     ax_m.plot(facts.keyframe_travel, facts.correction_m, color=COLOURS["optimized"], lw=1.3)
     ax_deg.plot(facts.keyframe_travel, facts.correction_deg, color=COLOURS["odometry"], lw=1.3)
@@ -381,7 +384,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
 
     with_residual = [row for row in facts.loops if row.accepted and np.isfinite(row.before_m)]
     if with_residual:
-        fig = figure(9, 3.6, top=0.5)
+        fig = _figure(9, 3.6, top=0.5)
         ax_m, ax_deg = fig.subplots(1, 2)
         labels = np.arange(len(with_residual))
         for ax, before, after, unit, threshold in (
@@ -408,7 +411,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
         save(fig, "loop_residuals")
 
     if facts.truth is not None:
-        fig = figure(9, 3.8)
+        fig = _figure(9, 3.8)
         ax = fig.subplots()
         for name in ("odometry", "optimized"):
             evaluation = facts.truth[name]
@@ -423,7 +426,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
 
     if facts.degeneracy is not None:
         deg = facts.degeneracy
-        fig = figure(9, 4.8)
+        fig = _figure(9, 4.8)
         ax_eig, ax_ratio = fig.subplots(2, 1, sharex=True)
         ax_eig.semilogy(deg["travel"], np.maximum(deg["eig_min"], 1e-12), color=COLOURS["optimized"], lw=1.0)
         ax_ratio.plot(deg["travel"], deg["ratio"], color=COLOURS["odometry"], lw=1.0)
@@ -453,7 +456,7 @@ def _stretches(travel: np.ndarray, flags: np.ndarray) -> list[tuple[float, float
     return spans
 
 
-def _map_figure(figure: Callable[..., Figure], points: np.ndarray, trajectory: np.ndarray) -> Figure:
+def _map_figure(points: np.ndarray, trajectory: np.ndarray) -> Figure:
     """Bird's-eye raster of the map: the highest point per cell, coloured by height."""
     # The few far returns would shrink the mapped area to a dot: keep the bulk of the map
     # and all of the trajectory.
@@ -472,7 +475,7 @@ def _map_figure(figure: Callable[..., Figure], points: np.ndarray, trajectory: n
     image = image.reshape(shape[1], shape[0])
     vmin, vmax = np.nanpercentile(image, [2, 98])
     aspect = shape[1] / shape[0]
-    fig = figure(9, float(np.clip(9 * aspect, 3.5, 11)), right=0.2)
+    fig = _figure(9, float(np.clip(9 * aspect, 3.5, 11)), right=0.2)
     ax = fig.subplots()
     shown = ax.imshow(image, origin="lower", cmap="viridis", vmin=vmin, vmax=vmax, interpolation="nearest",
                       extent=(low[0], low[0] + shape[0] * cell, low[1], low[1] + shape[1] * cell))

@@ -11,6 +11,7 @@ import csv
 import json
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -170,7 +171,7 @@ class BuildPipeline:
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
 
-    def _import_later_stages(self, until) -> None:
+    def _import_later_stages(self, until: Callable[[], bool]) -> None:
         """Import the libraries of the later steps while the odometry process starts and
         reads its first scan (about a second), in the order they are needed, until ``until()``
         says a scan is waiting: this process would otherwise only wait, and each library

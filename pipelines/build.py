@@ -11,7 +11,6 @@ import csv
 import json
 import time
 from collections import defaultdict
-from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -133,7 +132,7 @@ class BuildPipeline:
             self.config.input.min_points,
         )
         with self._progress_bar() as advance, front_end:
-            self._import_later_stages(until=front_end.has_scan)
+            self._import_later_stages()
             for registered in front_end:
                 advance()
                 step = registered.step
@@ -171,19 +170,17 @@ class BuildPipeline:
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
 
-    def _import_later_stages(self, until: Callable[[], bool]) -> None:
-        """Import the libraries of the later steps while the odometry process starts and
-        reads its first scan (about a second), in the order they are needed, until ``until()``
-        says a scan is waiting: this process would otherwise only wait, and each library
-        imported later costs its time again (open3d alone ~0.7 s) while everything waits."""
+    def _import_later_stages(self) -> None:
+        """Import the libraries of the later steps while the odometry process starts (about
+        a second until its first scan, which this process would only wait for) and fills
+        its queue: imported where they are first used, they cost their time again (open3d
+        alone ~0.7 s), matplotlib's at the very end, where everything waits for it."""
         import importlib
 
         modules = ["faiss", "open3d", "gtsam"]
         if self.report:
             modules += ["matplotlib.figure", "matplotlib.backends.backend_agg"]
         for name in modules:
-            if until():
-                return
             importlib.import_module(name)
 
     def _optimize(self) -> None:

@@ -134,10 +134,6 @@ class OdometryProcess:
         self._process.join()
         self._queue.close()
 
-    def has_scan(self) -> bool:
-        """Whether a message is waiting (the first scan, or the end), without taking it."""
-        return not self._queue.empty()
-
     def _next_message(self) -> tuple:
         while True:
             try:

@@ -42,6 +42,9 @@ class GicpConfig(_Section):
         description="below this share of the recent inlier share, try the yaw hypotheses too",
     )
     yaw_hypotheses_deg: list[float] = Field(default_factory=lambda: [-24.0, -12.0, 12.0, 24.0])
+    screening_iterations: int = Field(
+        10, ge=1, description="iterations that compare the yaw hypotheses before the best is registered in full"
+    )
 
 
 class OdometryConfig(_Section):

@@ -49,25 +49,30 @@ class GicpOdometry:
                                     num_neighbors=10, num_threads=self.threads)
         return source
 
-    def _align(self, source, initial: np.ndarray):
+    def _align(self, source, initial: np.ndarray, max_iterations: int | None = None):
         result = None
         transform = initial
         for distance in self.config.gicp.correspondence_schedule:
             result = self._small_gicp.align(
                 self.local_map, source, transform,
                 max_correspondence_distance=distance, num_threads=self.threads,
-                max_iterations=self.config.gicp.max_iterations,
+                max_iterations=max_iterations or self.config.gicp.max_iterations,
             )
             transform = result.T_target_source
         return result
 
     def _best_of(self, source, initials: list[np.ndarray]):
-        """(inlier share, result) of the initial guess that registers best."""
-        scored = []
-        for initial in initials:
-            result = self._align(source, initial)
-            scored.append((result.num_inliers / max(source.size(), 1), result))
-        return max(scored, key=lambda item: item[0])
+        """(inlier share, result) of the initial guess that registers best. Several guesses
+        are compared after a few iterations each and only the best is registered in full:
+        the ones that fail would otherwise run to the iteration limit."""
+        def share(result) -> float:
+            return result.num_inliers / max(source.size(), 1)
+
+        if len(initials) > 1:
+            screened = [self._align(source, initial, self.config.gicp.screening_iterations) for initial in initials]
+            initials = [max(screened, key=share).T_target_source]
+        result = self._align(source, initials[0])
+        return share(result), result
 
     def register(self, scan: Scan) -> OdometryStep:
         cfg = self.config

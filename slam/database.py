@@ -354,7 +354,10 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
         with zipfile.ZipFile(temp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
             archive.writestr("manifest.json", json.dumps(manifest, indent=1))
             for name, array in arrays.items():
-                archive.writestr(name, _npy_bytes(array))
+                # Quantized coordinates are close to random bytes: deflating them saved 5 % of
+                # the place points' size for most of map.db's writing time (0.2 s on hku_mb).
+                stored = zipfile.ZIP_STORED if name == "places/points.npy" else None
+                archive.writestr(name, _npy_bytes(array), compress_type=stored)
             archive.comment = f"{FORMAT}/{FORMAT_VERSION} sha256:".encode() + b"0" * _DIGEST_LENGTH
         # The digest covers every byte before it (archive and comment prefix) and is written
         # over the placeholder at the very end of the file.

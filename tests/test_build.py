@@ -226,6 +226,38 @@ def test_a_failing_recognizer_stops_the_build_and_writes_nothing(real_data: Path
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
 
+def test_the_odometry_process_ends_when_its_parent_is_killed_after_the_last_scan(real_data: Path) -> None:
+    """A short bag is read to its end before the queue fills: the odometry process must not
+    then wait forever to hand its scans to a parent that is gone."""
+    import os
+    import signal
+    import time
+
+    parent = subprocess.Popen(
+        [sys.executable, "-c", (
+            "import sys, time\n"
+            "from slam.config import load_config\n"
+            "from slam.odometry.process import OdometryProcess\n"
+            "if __name__ == '__main__':\n"
+            "    config = load_config('default', {'odometry': {'max_threads': 1}}).odometry\n"
+            f"    with OdometryProcess({str(real_data / 'balm_ouster' / 'bag')!r}, None, (0, 12), config, 1) as f:\n"
+            "        print(f._process.pid, flush=True)\n"
+            "        time.sleep(120)\n"
+        )],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )
+    child = int(parent.stdout.readline())
+    time.sleep(8.0)  # 12 scans read, registered and queued: fewer than the queue holds
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 15
+    status = Path(f"/proc/{child}/status")
+    while time.monotonic() < deadline and status.exists() and "Z" not in status.read_text().split("State:")[1][:4]:
+        time.sleep(0.2)
+    assert not status.exists() or "Z" in status.read_text().split("State:")[1][:4], \
+        "odometry process outlived its killed parent"
+
+
 def test_the_odometry_process_ends_when_the_build_is_killed(real_data: Path, tmp_path: Path) -> None:
     import os
     import signal
@@ -243,7 +275,7 @@ def test_the_odometry_process_ends_when_the_build_is_killed(real_data: Path, tmp
         for task in Path(f"/proc/{build.pid}/task").iterdir():
             children += [int(pid) for pid in (task / "children").read_text().split()]
     assert children, "map build started no odometry process"
-    time.sleep(2.0)  # let it fill the queue nobody will empty
+    time.sleep(2.0)  # it goes on filling the queue that nobody will empty
     os.kill(build.pid, signal.SIGKILL)
     build.wait()
     deadline = time.monotonic() + 20

@@ -9,7 +9,7 @@ than doing both in turn). Here the front end runs in a spawned child process and
 registered scan over a bounded queue, so on two cores both halves run at once. Nothing
 downstream feeds back into odometry: the results are those of running both in turn.
 The child holds only the reader and the odometry's local map (~140 MiB) and is gone before
-the build's memory peaks (the map assembly).
+the map assembly and the outputs.
 """
 
 from __future__ import annotations
@@ -65,6 +65,16 @@ def _put(out, message: tuple, parent: int) -> None:
                 raise SystemExit(1) from None
 
 
+def _wait_until_taken(out, parent: int) -> None:
+    # At exit this process flushes what it queued into the pipe first; with the parent gone
+    # (a bag too short to fill the queue), nobody would ever read it.
+    while not out.empty():
+        if os.getppid() != parent:
+            out.cancel_join_thread()
+            return
+        time.sleep(0.2)
+
+
 def _run_front_end(
     out, input_path: str, topic: str | None, scan_range: tuple | None, config: OdometryConfig, min_points: int,
     parent: int,
@@ -99,6 +109,7 @@ def _run_front_end(
         _put(out, ("input-error", str(exc)), parent)
     except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
         _put(out, ("crash", traceback.format_exc()), parent)
+    _wait_until_taken(out, parent)
 
 
 class OdometryProcess:

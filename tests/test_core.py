@@ -97,7 +97,7 @@ def test_a_sweep_sent_to_another_process_keeps_its_points_exactly() -> None:
     for raw in (rng.uniform(-20, 20, (1000, 3)).astype(np.float32).astype(np.float64),  # as drivers write
                 rng.uniform(-20, 20, (1000, 3))):  # not float32-exact: sent as it is
         sweep = Sweep(raw, None, times, _pose(0.5, 0.0, 0.2), 0.1)
-        received = pickle.loads(pickle.dumps(sweep))
+        received = pickle.loads(pickle.dumps(sweep))  # our own object, as the odometry process sends it
         assert received.raw_points.dtype == np.float64 and np.array_equal(received.raw_points, raw)
         assert np.array_equal(received.deskew_all(), sweep.deskew_all())
 

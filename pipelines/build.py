@@ -177,7 +177,7 @@ class BuildPipeline:
         alone ~0.7 s), matplotlib's at the very end, where everything waits for it."""
         import importlib
 
-        modules = ["faiss", "open3d", "gtsam"]
+        modules = ["scipy.spatial", "faiss", "open3d", "gtsam"]
         if self.report:
             modules += ["matplotlib.figure", "matplotlib.backends.backend_agg"]
         for name in modules:

@@ -1,9 +1,12 @@
-"""Rigid-body and point-cloud helpers (conventions in ``slam.types``)."""
+"""Rigid-body and point-cloud helpers (conventions in ``slam.types``).
+
+scipy is imported where it is needed: the odometry process, which only deskews, starts
+a quarter of a second sooner without it.
+"""
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 
 def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -25,12 +28,39 @@ def rotation_angle(pose: np.ndarray) -> float:
     return float(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
+def rotation_vector(rotation: np.ndarray) -> np.ndarray:
+    """(3,) axis times angle of a (3,3) rotation. Every scan deskews with one, where scipy's
+    ``Rotation`` costs a few hundred microseconds of overhead a call."""
+    cos = (np.trace(rotation) - 1.0) / 2.0
+    if cos < -0.99:  # near a half turn the antisymmetric part no longer tells the axis
+        from scipy.spatial.transform import Rotation
+
+        return Rotation.from_matrix(rotation).as_rotvec()
+    scaled_axis = 0.5 * np.array(
+        [rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0], rotation[1, 0] - rotation[0, 1]]
+    )  # sin(angle) * axis
+    sin = float(np.linalg.norm(scaled_axis))
+    if sin < 1e-12:
+        return scaled_axis
+    return scaled_axis * (np.arctan2(sin, cos) / sin)
+
+
+def rotation_matrices(rotation_vectors: np.ndarray) -> np.ndarray:
+    """(K,3,3) rotations of (K,3) axis-times-angle vectors (Rodrigues' formula)."""
+    angles = np.linalg.norm(rotation_vectors, axis=1)
+    safe = np.where(angles > 1e-12, angles, 1.0)
+    x, y, z = (rotation_vectors / safe[:, None]).T
+    zero = np.zeros_like(x)
+    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
+    sin, cos = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
+    return np.eye(3) + sin * skew + (1.0 - cos) * (skew @ skew)
+
+
 def relative_motion_at(delta: np.ndarray, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotations (K,3,3) and translations (K,3) of a constant-velocity motion ``delta``
     scaled to each fraction of its duration (first-order in translation: exact enough for
     the few centimetres a sweep covers)."""
-    rotvec = Rotation.from_matrix(delta[:3, :3]).as_rotvec()
-    rotations = Rotation.from_rotvec(np.outer(fractions, rotvec)).as_matrix()
+    rotations = rotation_matrices(np.outer(fractions, rotation_vector(delta[:3, :3])))
     translations = np.outer(fractions, delta[:3, 3])
     return rotations, translations
 
@@ -48,7 +78,7 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: flo
         return points
     fractions = np.asarray(times, dtype=np.float64) / period
     shifted = np.outer(fractions, delta[:3, 3])
-    rotvec = Rotation.from_matrix(delta[:3, :3]).as_rotvec()
+    rotvec = rotation_vector(delta[:3, :3])
     angle = float(np.linalg.norm(rotvec))
     if angle < 1e-12:
         return points + shifted
@@ -111,6 +141,8 @@ def interpolate_poses(
     if len(stamps) == 1:
         out[:] = poses[0]
         return out
+    from scipy.spatial.transform import Rotation, Slerp
+
     slerp = Slerp(stamps, Rotation.from_matrix(poses[:, :3, :3]))
     out[:, :3, :3] = slerp(query).as_matrix()
     for axis in range(3):

@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from slam.errors import InputError
 
@@ -13,6 +12,8 @@ from slam.errors import InputError
 def poses_to_tum_rows(stamps_ns: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """(K,) ns stamps and (K,4,4) poses -> (K,8) rows ``t x y z qx qy qz qw``."""
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    from scipy.spatial.transform import Rotation
+
     quats = Rotation.from_matrix(poses[:, :3, :3]).as_quat()
     return np.column_stack([np.asarray(stamps_ns, dtype=np.float64) * 1e-9, poses[:, :3, 3], quats])
 
@@ -53,6 +54,8 @@ def tum_rows_to_poses(rows: np.ndarray) -> np.ndarray:
     """(K,8) rows ``t x y z qx qy qz qw`` -> (K,4,4) poses (the inverse of poses_to_tum_rows)."""
     rows = np.asarray(rows, dtype=np.float64).reshape(-1, 8)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    from scipy.spatial.transform import Rotation
+
     poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:8]).as_matrix()
     poses[:, :3, 3] = rows[:, 1:4]
     return poses

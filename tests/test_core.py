@@ -66,6 +66,20 @@ def test_deskew_moves_points_to_the_stamp_frame() -> None:
     assert np.allclose(deskew(observed, times, delta, 0.1), world, atol=1e-9)
 
 
+def test_rotation_vectors_and_matrices_match_scipy_up_to_a_half_turn() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from slam.geometry import rotation_matrices, rotation_vector
+
+    rotations = Rotation.random(500, random_state=2)
+    tiny = Rotation.from_rotvec(np.random.default_rng(3).normal(size=(20, 3)) * 1e-9)
+    half_turn = Rotation.from_rotvec([[np.pi - 1e-6, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    for batch in (rotations, tiny, half_turn):
+        vectors = np.array([rotation_vector(m) for m in batch.as_matrix()])
+        assert np.allclose(vectors, batch.as_rotvec(), atol=1e-9)
+        assert np.allclose(rotation_matrices(vectors), batch.as_matrix(), atol=1e-12)
+
+
 def test_a_sweeps_sample_is_one_deskewed_point_per_raw_voxel() -> None:
     from slam.odometry import Sweep
 

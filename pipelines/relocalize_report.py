@@ -148,11 +148,14 @@ def write_relocalization_report(
     out_dir: str | Path, database, results, summary: dict, errors, database_path: Path | None = None
 ) -> Path:
     """Write ``out_dir/report.html`` and its PNGs; returns the page's path."""
+    from pipelines.report import figure_style
+
     start = time.perf_counter()
     out_dir = Path(out_dir)
     scratch = Path(tempfile.mkdtemp(prefix=".report-", dir=out_dir))
     try:
-        images = _figures(database, results, errors, scratch, database_path)
+        with figure_style():
+            images = _figures(database, results, errors, scratch, database_path)
         page = render_html(summary, results, images, time.perf_counter() - start)
         (scratch / REPORT_NAME).write_text(page, encoding="utf-8")
         for name in images.values():

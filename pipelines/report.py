@@ -309,6 +309,15 @@ def _figure(width: float, height: float, *, left: float = 0.9, right: float = 0.
     return fig
 
 
+def figure_style():
+    """The rcParams every report figure is drawn under (a context manager). Titles at a fixed
+    height: placing them automatically measured every tick label of the axes to find any
+    above them (there are none in ours), a fifth of a report's time."""
+    import matplotlib
+
+    return matplotlib.rc_context({"axes.titley": 1.0})
+
+
 def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, str]:
     """Write the PNGs into ``folder``; returns {key: file name}."""
     from matplotlib.collections import LineCollection
@@ -719,7 +728,8 @@ def write_report(
     except OSError as exc:
         raise InputError(f"cannot write the report into {out_dir}: {exc}") from None
     try:
-        images = _figures(build, facts, scratch)
+        with figure_style():
+            images = _figures(build, facts, scratch)
         page = render_html(build, facts, images, truth_source, time.perf_counter() - start)
         (scratch / REPORT_NAME).write_text(page, encoding="utf-8")
         for name in images.values():

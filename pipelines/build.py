@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import json
+import threading
 import time
 from collections import defaultdict
 from contextlib import contextmanager
@@ -132,7 +133,7 @@ class BuildPipeline:
             self.config.input.min_points,
         )
         with self._progress_bar() as advance, front_end:
-            self._import_later_stages()
+            importer = self._import_later_stages()
             for registered in front_end:
                 advance()
                 step = registered.step
@@ -159,6 +160,7 @@ class BuildPipeline:
                 keyframe.place = keyframe.place.thinned(kept_place_voxel)
                 with self.timer("loops"):
                     self.loops.extend(detector.add(keyframe))
+        importer.join()
         report = front_end.report
         self.timer.seconds["read"] += report.read_seconds
         self.timer.seconds["odometry"] += report.odometry_seconds
@@ -170,18 +172,28 @@ class BuildPipeline:
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
 
-    def _import_later_stages(self) -> None:
-        """Import the libraries of the later steps while the odometry process starts (about
-        a second until its first scan, which this process would only wait for) and fills
-        its queue: imported where they are first used, they cost their time again (open3d
-        alone ~0.7 s), matplotlib's at the very end, where everything waits for it."""
+    def _import_later_stages(self) -> threading.Thread:
+        """Import the libraries of the later steps in a thread, beside the first scans
+        (returns the thread). Imported where first used, they cost their time again (open3d
+        alone ~0.7 s), matplotlib's at the very end where everything waits for it; imported
+        before the first scan, they kept this process from taking the odometry's scans for
+        a second, and the odometry waited once its queue was full."""
         import importlib
 
         modules = ["scipy.spatial", "faiss", "open3d", "gtsam"]
         if self.report:
             modules += ["matplotlib.figure", "matplotlib.backends.backend_agg"]
-        for name in modules:
-            importlib.import_module(name)
+
+        def import_all() -> None:
+            for name in modules:
+                try:
+                    importlib.import_module(name)
+                except ImportError:
+                    return  # raised again, with its message, where the module is used
+
+        importer = threading.Thread(target=import_all, name="loopmap-imports", daemon=True)
+        importer.start()
+        return importer
 
     def _optimize(self) -> None:
         from slam.graph import optimize

@@ -227,9 +227,12 @@ def voxel_centroids(
 def crop_range(
     points: np.ndarray, max_range: float, *attributes: np.ndarray | None, min_range: float = 0.0
 ) -> tuple[np.ndarray, ...]:
-    """Keep the points whose distance to the origin lies in [min_range, max_range]."""
+    """Keep the points whose distance to the origin lies in [min_range, max_range] (the
+    arrays given, not copies, when that is all of them)."""
     squared = np.einsum("ij,ij->i", points, points)
     keep = squared <= max_range * max_range
     if min_range > 0:
         keep &= squared >= min_range * min_range
+    if keep.all():  # the common case, and copying every array for it a third of the cost
+        return (points, *attributes)
     return (points[keep], *(None if a is None else a[keep] for a in attributes))

@@ -218,9 +218,19 @@ def voxel_centroids(
         return (points, *attributes)
     order, starts = _voxel_groups(points, voxel_size)
     counts = np.diff(starts, append=len(order)).astype(np.float64)
-    means = [np.add.reduceat(points[order], starts) / counts[:, None]]
-    for a in attributes:
-        means.append(None if a is None else np.add.reduceat(a[order], starts) / counts)
+    # Sums by each point's voxel number: bincount reads the columns where they lie, where
+    # summing the sorted groups first gathered every point (a third slower, same sums).
+    sorted_voxel = np.zeros(len(order), dtype=np.intp)
+    sorted_voxel[starts[1:]] = 1
+    np.cumsum(sorted_voxel, out=sorted_voxel)
+    voxel = np.empty_like(sorted_voxel)
+    voxel[order] = sorted_voxel
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        return np.bincount(voxel, weights=values, minlength=len(starts)) / counts
+
+    means = [np.stack([mean(points[:, axis]) for axis in range(3)], axis=1)]
+    means += [None if a is None else mean(a) for a in attributes]
     return tuple(means)
 
 

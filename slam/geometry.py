@@ -206,7 +206,8 @@ def voxel_downsample(
         return (points, *attributes)
     order, starts = _voxel_groups(points, voxel_size)
     kept = np.sort(order[starts])
-    return (points[kept], *(None if a is None else a[kept] for a in attributes))
+    # take(): indexing the rows of an (N,3) array with [kept] is several times slower.
+    return (points.take(kept, axis=0), *(None if a is None else a.take(kept, axis=0) for a in attributes))
 
 
 def voxel_centroids(
@@ -239,10 +240,15 @@ def crop_range(
 ) -> tuple[np.ndarray, ...]:
     """Keep the points whose distance to the origin lies in [min_range, max_range] (the
     arrays given, not copies, when that is all of them)."""
-    squared = np.einsum("ij,ij->i", points, points)
+    squared = points[:, 0] * points[:, 0]
+    squared += points[:, 1] * points[:, 1]
+    squared += points[:, 2] * points[:, 2]
     keep = squared <= max_range * max_range
     if min_range > 0:
         keep &= squared >= min_range * min_range
     if keep.all():  # the common case, and copying every array for it a third of the cost
         return (points, *attributes)
-    return (points[keep], *(None if a is None else a[keep] for a in attributes))
+    # Rows taken by index (as in voxel_downsample): a boolean mask over the rows of an
+    # (N,3) array is 5x slower.
+    kept = np.flatnonzero(keep)
+    return (points.take(kept, axis=0), *(None if a is None else a.take(kept, axis=0) for a in attributes))

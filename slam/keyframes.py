@@ -48,12 +48,13 @@ class RecentPlacePoints:
 
     def add(self, points: np.ndarray, intensity: np.ndarray | None, travel: float) -> None:
         """Points (map frame) of a segment whose keyframe is ``travel`` metres along."""
-        keep = self._travel >= travel - self.length
+        keep = np.flatnonzero(self._travel >= travel - self.length)
         # The new points first: a voxel seen again takes the newer point and travel.
         keys = np.concatenate([voxel_keys(points, self.voxel_size), self._keys[keep]])
         _, first = np.unique(keys, return_index=True)
         self._keys = keys[first]
-        self._points = np.concatenate([points, self._points[keep]])[first]
+        # take(): indexing the rows of an (N,3) array with [rows] is several times slower.
+        self._points = np.concatenate([points, self._points.take(keep, axis=0)]).take(first, axis=0)
         self._travel = np.concatenate([np.full(len(points), travel), self._travel[keep]])[first]
         if intensity is None or self._intensity is None:
             self._intensity = None  # as a merged place: intensity only where every part has it
@@ -62,8 +63,8 @@ class RecentPlacePoints:
 
     def within(self, travel: float) -> tuple[np.ndarray, np.ndarray | None]:
         """(points, intensity) of the voxels seen within ``length`` metres before ``travel``."""
-        keep = self._travel >= travel - self.length
-        return self._points[keep], None if self._intensity is None else self._intensity[keep]
+        keep = np.flatnonzero(self._travel >= travel - self.length)
+        return self._points.take(keep, axis=0), None if self._intensity is None else self._intensity[keep]
 
 
 def _merge(parts: list[tuple[np.ndarray, np.ndarray | None]], voxel: float):

@@ -45,6 +45,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from slam.geometry import squared_norms
 from slam.types import Place
 
 BLOCKS = 4  # the paper's 4 x 4 grid of blocks per filter response
@@ -127,7 +128,7 @@ class CylindricalGabor:
         column = np.minimum(((azimuth + np.pi) / (2 * np.pi) * self.columns).astype(np.int64), self.columns - 1)
         row = np.minimum((height / np.pi * self.rows).astype(np.int64), self.rows - 1)
         voxel = row * self.columns + column
-        distance = np.einsum("ij,ij->i", points, points)
+        distance = squared_norms(points)
         # Sort by voxel, then by distance: the first point of each voxel run is its closest.
         order = np.lexsort((distance, voxel))
         first = order[np.r_[True, voxel[order][1:] != voxel[order][:-1]]]

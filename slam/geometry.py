@@ -235,14 +235,21 @@ def voxel_centroids(
     return tuple(means)
 
 
+def squared_norms(points: np.ndarray) -> np.ndarray:
+    """(N,) squared distance of each point to the origin, summed column by column: twice as
+    fast as ``einsum`` over the rows, several times a row-wise ``norm``."""
+    squared = points[:, 0] * points[:, 0]
+    squared += points[:, 1] * points[:, 1]
+    squared += points[:, 2] * points[:, 2]
+    return squared
+
+
 def crop_range(
     points: np.ndarray, max_range: float, *attributes: np.ndarray | None, min_range: float = 0.0
 ) -> tuple[np.ndarray, ...]:
     """Keep the points whose distance to the origin lies in [min_range, max_range] (the
     arrays given, not copies, when that is all of them)."""
-    squared = points[:, 0] * points[:, 0]
-    squared += points[:, 1] * points[:, 1]
-    squared += points[:, 2] * points[:, 2]
+    squared = squared_norms(points)
     keep = squared <= max_range * max_range
     if min_range > 0:
         keep &= squared >= min_range * min_range

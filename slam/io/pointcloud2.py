@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from slam.errors import InputError
+from slam.geometry import squared_norms
 from slam.types import Scan
 
 # sensor_msgs/PointField datatype constants -> numpy type characters (endianness added later).
@@ -226,8 +227,8 @@ def normalise_point_time(raw: np.ndarray, stamp_ns: int) -> tuple[np.ndarray, st
 def valid_point_mask(points: np.ndarray) -> np.ndarray:
     """Points that are measurements: finite and not exactly at the origin (no-return)."""
     # One squared norm flags both (inf and nan propagate; beyond 1e154 m it overflows, which
-    # no measurement reaches); reductions along the rows of an (N,3) array cost 3x as much.
-    squared = np.einsum("ij,ij->i", points, points)
+    # no measurement reaches).
+    squared = squared_norms(points)
     return np.isfinite(squared) & (squared > 0.0)
 
 

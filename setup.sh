@@ -40,3 +40,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   .venv/bin/python -m pip install -q -e ".[test]"
   echo "$want" > "$stamp"
 fi
+
+# pip byte-compiles what it installs, but not an editable checkout: where PYTHONDONTWRITEBYTECODE
+# is set (CI machines, containers) every `map` process would compile loopmap's sources again,
+# ~0.1 s each (measured in docs/benchmarks.md). Up-to-date files are skipped.
+.venv/bin/python -m compileall -q slam descriptors pipelines

@@ -12,8 +12,9 @@ import json
 import threading
 import time
 from collections import defaultdict
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,6 +22,9 @@ from slam.config import LoopmapConfig
 from slam.errors import InputError
 from slam.geometry import rotation_angle
 from slam.types import SourceInfo
+
+if TYPE_CHECKING:
+    from slam.odometry.process import OdometryProcess
 
 DEGENERACY_COLUMNS = (
     "scan_index", "stamp", "eig_min", "eig_max", "weak_x", "weak_y", "weak_z", "degenerate",
@@ -62,7 +66,11 @@ class BuildPipeline:
         progress: bool = True,
         report: bool = True,
         scan_range: tuple[int | None, int | None, int | None] | tuple[int | None, int | None] | None = None,
+        front_end: OdometryProcess | None = None,
     ) -> None:
+        """``front_end``: an odometry process the caller spawned early, so that its start
+        overlaps with the caller's own (the `map` command spawns it before loading the config);
+        by default the build spawns one when it starts tracking."""
         from descriptors import make_recognizer
         from pipelines.output import check_output_dir
         from slam.io import open_source
@@ -93,6 +101,7 @@ class BuildPipeline:
                 self.database_recognizers.append((name, make_recognizer(name)))
             except (KeyError, TypeError, ValueError) as exc:
                 raise InputError(f"database.recognizers: {exc}".replace("\n", " ")) from None
+        self.front_end = front_end
         self.timer = StageTimer()
         self.scan_stamps: list[int] = []
         self.scan_indices: list[int] = []
@@ -128,13 +137,16 @@ class BuildPipeline:
         # voxelize it coarser: keeping every place at full resolution was most of a long
         # build's memory.
         kept_place_voxel = min(self.config.loops.verification.voxel_size, self.config.database.place_voxel_size)
-        front_end = OdometryProcess(
-            self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
-            self.config.input.min_points,
-        )
-        with self._progress_bar() as advance, front_end:
+        front_end = self.front_end
+        with self._progress_bar() as advance, ExitStack() as owned:
+            if front_end is None:
+                front_end = owned.enter_context(OdometryProcess())
+            scans = front_end.scans(
+                self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
+                self.config.input.min_points,
+            )
             importer = self._import_later_stages()
-            for registered in front_end:
+            for registered in scans:
                 advance()
                 step = registered.step
                 if step is None:

@@ -61,7 +61,11 @@ def build(
     step: Optional[int] = typer.Option(None, "--step", help="map every STEP-th scan from --start"),
 ) -> None:
     """Build a corrected map from a LiDAR bag: odometry, loop closure, pose graph."""
-    with _user_errors():
+    from slam.odometry.process import OdometryProcess
+
+    # Spawned first: its imports (~0.4 s) then overlap with loading the config and checking
+    # the input here, instead of following them.
+    with _user_errors(), OdometryProcess() as front_end:
         from pipelines.build import BuildPipeline, default_output_dir
 
         overrides: dict = {}
@@ -75,7 +79,7 @@ def build(
         out_dir = out or default_output_dir(path)
         summary = BuildPipeline(
             path, resolved, out_dir, ground_truth=gt, force=force, progress=not quiet, report=report,
-            scan_range=(start, stop, step),
+            scan_range=(start, stop, step), front_end=front_end,
         ).run()
         if not quiet:
             _print_build_summary(summary, out_dir)

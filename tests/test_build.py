@@ -178,15 +178,15 @@ def test_odometry_process_streams_what_odometry_in_this_process_computes(real_da
     # min_points above some scans' counts: those come through as skipped, in order.
     counts = {scan.index: len(scan.points) for scan in ScanWindow(open_source(bag), 5, 25)}
     threshold = sorted(counts.values())[3]
-    with OdometryProcess(bag, None, (5, 25), config, min_points=1) as front_end:
-        streamed = list(front_end)
+    with OdometryProcess() as front_end:
+        streamed = list(front_end.scans(bag, None, (5, 25), config, min_points=1))
     assert [r.index for r in streamed] == [index for index, _ in expected]
     for registered, (_, step) in zip(streamed, expected):
         assert np.array_equal(registered.step.pose, step.pose)
         assert np.array_equal(registered.step.points, step.points)
     assert front_end.report.odometry_seconds > 0
-    with OdometryProcess(bag, None, (5, 25), config, min_points=threshold) as front_end:
-        skipped = [r.index for r in front_end if r.step is None]
+    with OdometryProcess() as front_end:
+        skipped = [r.index for r in front_end.scans(bag, None, (5, 25), config, min_points=threshold) if r.step is None]
     assert skipped == sorted(index for index, count in counts.items() if count < threshold)
 
 
@@ -199,11 +199,11 @@ def test_odometry_process_raises_the_childs_errors(real_data: Path, tmp_path: Pa
 
     config = load_config("default").odometry
     with pytest.raises(InputError, match="nowhere"):
-        with OdometryProcess(tmp_path / "nowhere.mcap", None, None, config, 1) as front_end:
-            list(front_end)
+        with OdometryProcess() as front_end:
+            list(front_end.scans(tmp_path / "nowhere.mcap", None, None, config, 1))
     with pytest.raises(RuntimeError, match="odometry process failed"):
-        with OdometryProcess(real_data / "balm_ouster" / "bag", None, None, None, 1) as front_end:  # type: ignore[arg-type]
-            list(front_end)
+        with OdometryProcess() as front_end:
+            list(front_end.scans(real_data / "balm_ouster" / "bag", None, None, None, 1))  # type: ignore[arg-type]
 
 
 def test_a_failing_recognizer_stops_the_build_and_writes_nothing(real_data: Path, tmp_path: Path) -> None:
@@ -240,7 +240,8 @@ def test_the_odometry_process_ends_when_its_parent_is_killed_after_the_last_scan
             "from slam.odometry.process import OdometryProcess\n"
             "if __name__ == '__main__':\n"
             "    config = load_config('default', {'odometry': {'max_threads': 1}}).odometry\n"
-            f"    with OdometryProcess({str(real_data / 'balm_ouster' / 'bag')!r}, None, (0, 12), config, 1) as f:\n"
+            "    with OdometryProcess() as f:\n"
+            f"        f.scans({str(real_data / 'balm_ouster' / 'bag')!r}, None, (0, 12), config, 1)\n"
             "        print(f._process.pid, flush=True)\n"
             "        time.sleep(120)\n"
         )],
@@ -250,12 +251,58 @@ def test_the_odometry_process_ends_when_its_parent_is_killed_after_the_last_scan
     time.sleep(8.0)  # 12 scans read, registered and queued: fewer than the queue holds
     os.kill(parent.pid, signal.SIGKILL)
     parent.wait()
-    deadline = time.monotonic() + 15
-    status = Path(f"/proc/{child}/status")
-    while time.monotonic() < deadline and status.exists() and "Z" not in status.read_text().split("State:")[1][:4]:
+    assert _ends_within([child], 15), "odometry process outlived its killed parent"
+
+
+def test_the_odometry_process_ends_when_its_parent_dies_before_giving_it_an_input() -> None:
+    import os
+    import signal
+
+    parent = subprocess.Popen(
+        [sys.executable, "-c", (
+            "import time\n"
+            "from slam.odometry.process import OdometryProcess\n"
+            "if __name__ == '__main__':\n"
+            "    with OdometryProcess() as f:\n"
+            "        print(f._process.pid, flush=True)\n"
+            "        time.sleep(120)\n"
+        )],
+        stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+    )
+    child = int(parent.stdout.readline())
+    os.kill(parent.pid, signal.SIGKILL)
+    parent.wait()
+    assert _ends_within([child], 15), "odometry process waited for an input from a dead parent"
+
+
+def test_an_odometry_process_reads_one_input(real_data: Path) -> None:
+    import pytest
+
+    from slam.config import load_config
+    from slam.odometry.process import OdometryProcess
+
+    config = load_config("default", {"odometry": {"max_threads": 1}}).odometry
+    with OdometryProcess() as front_end:
+        assert len(list(front_end.scans(real_data / "balm_ouster" / "bag", None, (0, 3), config, 1))) == 3
+        with pytest.raises(RuntimeError, match="one input"):
+            front_end.scans(real_data / "balm_ouster" / "bag", None, (0, 3), config, 1)
+
+
+def _ends_within(pids: list[int], seconds: float) -> bool:
+    """True once none of ``pids`` runs (gone or a zombie) within ``seconds``."""
+    import time
+
+    def running(pid: int) -> bool:
+        status = Path(f"/proc/{pid}/status")
+        try:
+            return "Z" not in status.read_text().split("State:")[1][:4]
+        except FileNotFoundError:
+            return False
+
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline and any(running(pid) for pid in pids):
         time.sleep(0.2)
-    assert not status.exists() or "Z" in status.read_text().split("State:")[1][:4], \
-        "odometry process outlived its killed parent"
+    return not any(running(pid) for pid in pids)
 
 
 def test_the_odometry_process_ends_when_the_build_is_killed(real_data: Path, tmp_path: Path) -> None:
@@ -278,9 +325,4 @@ def test_the_odometry_process_ends_when_the_build_is_killed(real_data: Path, tmp
     time.sleep(2.0)  # it goes on filling the queue that nobody will empty
     os.kill(build.pid, signal.SIGKILL)
     build.wait()
-    deadline = time.monotonic() + 20
-    while time.monotonic() < deadline and any(Path(f"/proc/{pid}").exists() for pid in children):
-        time.sleep(0.2)
-    alive = [pid for pid in children if Path(f"/proc/{pid}/status").exists()
-             and "Z" not in (Path(f"/proc/{pid}/status").read_text().split("State:")[1][:4])]
-    assert not alive, f"odometry process {alive} outlived the killed build"
+    assert _ends_within(children, 20), f"odometry process {children} outlived the killed build"

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from slam.config import OdometryConfig
 from slam.geometry import MotionModel, crop_range, deskew, voxel_centroids, voxel_downsample
 from slam.types import Scan
+
+if TYPE_CHECKING:  # annotations only: `map build` spawns the odometry process before pydantic is imported
+    from slam.config import OdometryConfig
 
 
 class Sweep:

@@ -9,7 +9,10 @@ than doing both in turn). Here the front end runs in a spawned child process and
 registered scan over a bounded queue, so on two cores both halves run at once. Nothing
 downstream feeds back into odometry: the results are those of running both in turn.
 The child holds only the reader and the odometry's local map (~140 MiB) and is gone before
-the map assembly and the outputs.
+the map assembly and the outputs. It is spawned before it is told what to read, and imports its
+libraries meanwhile: `map build` spawns it first thing, so that its start overlaps with the
+parent's loading of the config and checking of the input (the first scan came 0.2 s sooner on
+hku_mb_livox).
 """
 
 from __future__ import annotations
@@ -75,6 +78,46 @@ def _wait_until_taken(out, parent: int) -> None:
         time.sleep(0.2)
 
 
+# What reading and registering need, imported by the process as soon as it is spawned: its
+# start then overlaps with the caller's (config, input checks) instead of following it.
+_PRELOADED = (
+    "numpy", "slam.io", "slam.odometry", "slam.odometry.gicp", "small_gicp",
+    "rosbags.highlevel", "rosbags.typesys.stores.ros2_humble",  # the definitions bags without their own get
+)
+
+
+def _preload() -> None:
+    import importlib
+
+    for name in _PRELOADED:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            pass  # raised again, with its message, where the module is used
+
+
+def _next_job(jobs, parent: int) -> tuple | None:
+    # None: the caller closed the process without giving it an input, or is gone.
+    while True:
+        try:
+            return jobs.get(timeout=1.0)
+        except queue.Empty:
+            if os.getppid() != parent:
+                return None
+
+
+def _serve(jobs, out, parent: int) -> None:
+    try:
+        _preload()
+        job = _next_job(jobs, parent)
+    except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
+        _put(out, ("crash", traceback.format_exc()), parent)
+        _wait_until_taken(out, parent)
+        return
+    if job is not None:
+        _run_front_end(out, *job, parent)
+
+
 def _run_front_end(
     out, input_path: str, topic: str | None, scan_range: tuple | None, config: OdometryConfig, min_points: int,
     parent: int,
@@ -113,27 +156,26 @@ def _run_front_end(
 
 
 class OdometryProcess:
-    """Iterate over the registered scans of ``input_path`` (opened as ``slam.io.open_source``
-    does, windowed by ``scan_range`` = (start, stop[, step])), read and registered in a child
-    process. An ``InputError`` of the child is raised again here with its message; any other
-    failure as a ``RuntimeError`` carrying the child's traceback. ``report`` is set once the
-    iteration has ended."""
+    """Reading and odometry of one input in a child process. The process is spawned on
+    entering the context and imports its libraries at once, so the caller can spawn it first
+    and prepare meanwhile; ``scans(...)`` then hands it the input.
 
-    def __init__(
-        self, input_path: str | Path, topic: str | None, scan_range: tuple | None,
-        config: OdometryConfig, min_points: int,
-    ) -> None:
+    An ``InputError`` of the child is raised again here with its message; any other failure
+    as a ``RuntimeError`` carrying the child's traceback."""
+
+    def __init__(self) -> None:
         import multiprocessing
 
         # Spawned, not forked: the parent may hold OpenMP and torch thread pools, which do not
         # survive a fork.
         context = multiprocessing.get_context("spawn")
+        self._jobs = context.Queue(maxsize=1)
         self._queue = context.Queue(maxsize=QUEUE_DEPTH)
         self._process = context.Process(
-            target=_run_front_end, name="loopmap-odometry", daemon=True,
-            args=(self._queue, str(input_path), topic, scan_range, config, min_points, os.getpid()),
+            target=_serve, name="loopmap-odometry", daemon=True, args=(self._jobs, self._queue, os.getpid()),
         )
-        self.report: FrontEndReport | None = None
+        self._given = False
+        self.report: FrontEndReport | None = None  # set once the scans have all been yielded
 
     def __enter__(self) -> "OdometryProcess":
         self._process.start()
@@ -143,7 +185,21 @@ class OdometryProcess:
         if self._process.is_alive():
             self._process.terminate()
         self._process.join()
+        self._jobs.close()
         self._queue.close()
+
+    def scans(
+        self, input_path: str | Path, topic: str | None, scan_range: tuple | None,
+        config: OdometryConfig, min_points: int,
+    ) -> Iterator[RegisteredScan]:
+        """The registered scans of ``input_path`` in order (opened as ``slam.io.open_source``
+        does, windowed by ``scan_range`` = (start, stop[, step])); the process reads from now
+        on, before the first scan is asked for."""
+        if self._given:
+            raise RuntimeError("an odometry process reads one input only")
+        self._given = True
+        self._jobs.put((str(input_path), topic, scan_range, config, min_points))
+        return self._stream()
 
     def _next_message(self) -> tuple:
         while True:
@@ -155,7 +211,7 @@ class OdometryProcess:
                         f"the odometry process ended without a word (exit code {self._process.exitcode})"
                     ) from None
 
-    def __iter__(self) -> Iterator[RegisteredScan]:
+    def _stream(self) -> Iterator[RegisteredScan]:
         while True:
             kind, payload = self._next_message()
             if kind == "scan":

@@ -185,8 +185,13 @@ class OdometryProcess:
         if self._process.is_alive():
             self._process.terminate()
         self._process.join()
-        self._jobs.close()
-        self._queue.close()
+        for channel in (self._jobs, self._queue):
+            channel.close()
+            channel.join_thread()
+        # Dropped here, their semaphores are released now: `map` leaves without the
+        # interpreter's teardown (pipelines.cli.main), and the resource tracker would then
+        # warn of them as leaked.
+        self._jobs = self._queue = None
 
     def scans(
         self, input_path: str | Path, topic: str | None, scan_range: tuple | None,

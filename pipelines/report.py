@@ -320,7 +320,7 @@ def figure_style():
 
 def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, str]:
     """Write the PNGs into ``folder``; returns {key: file name}."""
-    from matplotlib.collections import LineCollection
+    from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.ticker import MaxNLocator
 
     written: dict[str, str] = {}
@@ -378,11 +378,14 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
     ax_m, ax_deg = fig.subplots(2, 1, sharex=True)
     ax_m.plot(facts.keyframe_travel, facts.correction_m, color=COLOURS["optimized"], lw=1.3)
     ax_deg.plot(facts.keyframe_travel, facts.correction_deg, color=COLOURS["odometry"], lw=1.3)
-    for row in facts.loops:
-        if row.accepted:
-            for ax in (ax_m, ax_deg):
-                ax.axvline(facts.keyframe_travel[row.query_id], color=COLOURS["suspect" if row.suspect else "accepted"],
-                           lw=0.6, alpha=0.5)
+    accepted = [row for row in facts.loops if row.accepted]
+    if accepted:  # one collection per axes: an axvline per loop (43 on the orchard bag, twice) drew slowly
+        marks = [[(facts.keyframe_travel[row.query_id], 0.0), (facts.keyframe_travel[row.query_id], 1.0)]
+                 for row in accepted]
+        colours = [COLOURS["suspect" if row.suspect else "accepted"] for row in accepted]
+        for ax in (ax_m, ax_deg):
+            ax.add_collection(LineCollection(marks, colors=colours, linewidths=0.6, alpha=0.5,
+                                             transform=ax.get_xaxis_transform()), autolim=False)
     ax_m.set_ylabel("correction (m)")
     ax_deg.set_ylabel("correction (deg)")
     ax_deg.set_xlabel("distance travelled (m, odometry)")
@@ -439,9 +442,13 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
         ax_eig, ax_ratio = fig.subplots(2, 1, sharex=True)
         ax_eig.semilogy(deg["travel"], np.maximum(deg["eig_min"], 1e-12), color=COLOURS["optimized"], lw=1.0)
         ax_ratio.plot(deg["travel"], deg["ratio"], color=COLOURS["odometry"], lw=1.0)
-        for start, end in _stretches(deg["travel"], deg["degenerate"]):
-            for ax in (ax_eig, ax_ratio):
-                ax.axvspan(start, end, color=COLOURS["degenerate"], alpha=0.35, lw=0)
+        # One collection of bands per axes: one axvspan patch per stretch (58 on the orchard
+        # bag, twice) was a third of this figure's drawing.
+        bands = [[(start, 0.0), (end, 0.0), (end, 1.0), (start, 1.0)]
+                 for start, end in _stretches(deg["travel"], deg["degenerate"])]
+        for ax in (ax_eig, ax_ratio):
+            ax.add_collection(PolyCollection(bands, transform=ax.get_xaxis_transform(), facecolors=COLOURS["degenerate"],
+                                             alpha=0.35, linewidths=0), autolim=False)
         ax_eig.set_ylabel("smallest eigenvalue")
         ax_ratio.set_ylabel("eig_min / eig_max")
         ax_ratio.set_xlabel("distance travelled (m, odometry)")
@@ -477,10 +484,11 @@ def _map_figure(points: np.ndarray, trajectory: np.ndarray) -> Figure:
     shape = np.floor((high - low) / cell).astype(int) + 1
     ij = np.floor((xy - low) / cell).astype(int)
     flat = ij[:, 1] * shape[0] + ij[:, 0]
-    order = np.argsort(-points[:, 2], kind="stable")
-    cells, first = np.unique(flat[order], return_index=True)
-    image = np.full(shape[1] * shape[0], np.nan)
-    image[cells] = points[order[first], 2]
+    # The highest point per cell in one unbuffered pass: sorting the points by height for it
+    # took 0.1 s of the report on a 400 k-point map, this 6 ms.
+    image = np.full(shape[1] * shape[0], -np.inf)
+    np.maximum.at(image, flat, points[:, 2])
+    image[np.isneginf(image)] = np.nan
     image = image.reshape(shape[1], shape[0])
     vmin, vmax = np.nanpercentile(image, [2, 98])
     aspect = shape[1] / shape[0]

@@ -145,7 +145,7 @@ class BuildPipeline:
                 self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
                 self.config.input.min_points,
             )
-            importer = self._import_later_stages()
+            importer = self._import_in_background(["scipy.spatial", "faiss", "open3d", "gtsam"])
             for registered in scans:
                 advance()
                 step = registered.step
@@ -173,6 +173,11 @@ class BuildPipeline:
                 with self.timer("loops"):
                     self.loops.extend(detector.add(keyframe))
         importer.join()
+        # matplotlib (the report's, ~30 MiB) only now, beside the graph and the map: imported
+        # with the others it added to the build's peak memory, which is at the end of tracking.
+        self._report_importer = self._import_in_background(
+            ["matplotlib.figure", "matplotlib.backends.backend_agg"] if self.report else []
+        )
         report = front_end.report
         self.timer.seconds["read"] += report.read_seconds
         self.timer.seconds["odometry"] += report.odometry_seconds
@@ -184,17 +189,13 @@ class BuildPipeline:
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
 
-    def _import_later_stages(self) -> threading.Thread:
-        """Import the libraries of the later steps in a thread, beside the first scans
-        (returns the thread). Imported where first used, they cost their time again (open3d
-        alone ~0.7 s), matplotlib's at the very end where everything waits for it; imported
-        before the first scan, they kept this process from taking the odometry's scans for
-        a second, and the odometry waited once its queue was full."""
+    @staticmethod
+    def _import_in_background(modules: list[str]) -> threading.Thread:
+        """Import ``modules`` in a thread (returned, started), beside other work. Imported where
+        first used, they cost their time again (open3d alone ~0.7 s); imported before the
+        first scan, they kept this process from taking the odometry's scans for a second, and
+        the odometry waited once its queue was full."""
         import importlib
-
-        modules = ["scipy.spatial", "faiss", "open3d", "gtsam"]
-        if self.report:
-            modules += ["matplotlib.figure", "matplotlib.backends.backend_agg"]
 
         def import_all() -> None:
             for name in modules:
@@ -329,6 +330,7 @@ class BuildPipeline:
 
         from pipelines.report import write_report
 
+        self._report_importer.join()
         try:
             write_report(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path,
                          map_points=self.map_points)

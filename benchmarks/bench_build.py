@@ -4,7 +4,7 @@
 
 Prints scans/s of loopmap's whole pipeline (read, odometry, keyframes, loops, graph, map,
 outputs), of KISS-ICP alone (the `kiss-icp` package with its default config, reading the same
-same reader) and their ratio (target >= 0.8),
+bag with the same reader) and their ratio (target >= 0.8),
 plus ATE of both when --gt is given. Timings are wall clock on this machine.
 """
 
@@ -49,12 +49,18 @@ def main() -> None:
     from pipelines.build import BuildPipeline
     from slam.config import load_config
     from slam.evaluation import absolute_trajectory_error
+    from slam.odometry.process import OdometryProcess
     from slam.trajectory import read_tum
 
     config = load_config(args.config, {"input": {"topic": args.topic}} if args.topic else None)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        summary = BuildPipeline(args.bag, config, Path(tmp) / "out", ground_truth=args.gt, progress=False).run()
+        # As `map build` runs it: the odometry process spawned first, starting while the
+        # pipeline is set up.
+        with OdometryProcess() as front_end:
+            summary = BuildPipeline(
+                args.bag, config, Path(tmp) / "out", ground_truth=args.gt, progress=False, front_end=front_end,
+            ).run()
         loopmap_seconds = time.perf_counter() - start
     kiss_seconds, kiss_scans, kiss_stamps, kiss_poses = kiss_icp_alone(args.bag, args.topic)
 

@@ -195,16 +195,9 @@ class BuildPipeline:
         first used, they cost their time again (open3d alone ~0.7 s); imported before the
         first scan, they kept this process from taking the odometry's scans for a second, and
         the odometry waited once its queue was full."""
-        import importlib
+        from slam import preload_modules
 
-        def import_all() -> None:
-            for name in modules:
-                try:
-                    importlib.import_module(name)
-                except ImportError:
-                    return  # raised again, with its message, where the module is used
-
-        importer = threading.Thread(target=import_all, name="loopmap-imports", daemon=True)
+        importer = threading.Thread(target=preload_modules, args=(modules,), name="loopmap-imports", daemon=True)
         importer.start()
         return importer
 

@@ -9,3 +9,16 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 __version__ = "0.1.0"
+
+
+def preload_modules(names: list[str] | tuple[str, ...]) -> None:
+    """Import ``names`` now, ahead of the work that uses them (in a process or thread that
+    would otherwise wait); one that cannot be imported is skipped, to raise with its message
+    where it is used."""
+    import importlib
+
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            continue

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Iterator
 
 from slam.config import OdometryConfig
+from slam import preload_modules
 from slam.errors import InputError
 from slam.odometry import OdometryStep
 
@@ -86,16 +87,6 @@ _PRELOADED = (
 )
 
 
-def _preload() -> None:
-    import importlib
-
-    for name in _PRELOADED:
-        try:
-            importlib.import_module(name)
-        except ImportError:
-            pass  # raised again, with its message, where the module is used
-
-
 def _next_job(jobs, parent: int) -> tuple | None:
     # None: the caller closed the process without giving it an input, or is gone.
     while True:
@@ -108,7 +99,7 @@ def _next_job(jobs, parent: int) -> tuple | None:
 
 def _serve(jobs, out, parent: int) -> None:
     try:
-        _preload()
+        preload_modules(_PRELOADED)
         job = _next_job(jobs, parent)
     except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
         _put(out, ("crash", traceback.format_exc()), parent)

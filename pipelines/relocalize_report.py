@@ -40,7 +40,7 @@ def map_points(database, database_path: Path | None = None, voxel: float = MAP_V
 
 
 def _figures(database, results, errors, folder: Path, database_path: Path | None = None) -> dict[str, str]:
-    from pipelines.report import _figure, _map_figure
+    from pipelines.report import _figure, _map_figure, save_png
 
     images = {}
     keyframes = database.poses[:, :3, 3]
@@ -63,7 +63,7 @@ def _figures(database, results, errors, folder: Path, database_path: Path | None
         ax.set_title(f"query path over the map ({int(localized.sum())} of {len(results)} scans localized)")
         ax.legend(loc="upper right", fontsize=8)
         images["map"] = f"{IMAGE_PREFIX}map.png"
-        fig.savefig(folder / images["map"], dpi=110)
+        save_png(fig, folder / images["map"], dpi=110)
 
     scans = np.array([r.index for r in results])
     rows = 3 if errors is not None else 2
@@ -87,7 +87,7 @@ def _figures(database, results, errors, folder: Path, database_path: Path | None
         axes[2].set_ylabel("error (m)")
     axes[-1].set_xlabel("query scan")
     images["timeline"] = f"{IMAGE_PREFIX}timeline.png"
-    fig.savefig(folder / images["timeline"], dpi=110)
+    save_png(fig, folder / images["timeline"], dpi=110)
     return images
 
 

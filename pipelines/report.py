@@ -309,6 +309,12 @@ def _figure(width: float, height: float, *, left: float = 0.9, right: float = 0.
     return fig
 
 
+def save_png(fig: Figure, path: Path, dpi: int) -> None:
+    """Write ``fig`` as a PNG, deflated lightly: Pillow's default level spent 0.1 s of a
+    report's 0.6 s on it, for files 10 % smaller."""
+    fig.savefig(path, dpi=dpi, pil_kwargs={"compress_level": 1})
+
+
 def figure_style():
     """The rcParams every report figure is drawn under (a context manager). Titles at a fixed
     height: placing them automatically measured every tick label of the axes to find any
@@ -327,7 +333,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
 
     def save(fig: Figure, key: str) -> None:
         name = f"{IMAGE_PREFIX}{key}.png"
-        fig.savefig(folder / name, dpi=100)
+        save_png(fig, folder / name, dpi=100)
         written[key] = name
 
     optimized = build.optimized[1][:, :3, 3]

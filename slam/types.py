@@ -55,11 +55,17 @@ class Place:
     scan_indices: list[int] = field(default_factory=list)
 
     def thinned(self, voxel_size: float) -> "Place":
-        """The same place with one point per ``voxel_size`` voxel."""
+        """The same place with one point per ``voxel_size`` voxel, stored as float32: what a
+        build keeps of each place once it is described (ICP verification and map.db read it
+        back as float64; a few micrometres of rounding are far below their voxels), half the
+        memory of the longest builds' largest holding after the map segments."""
         from slam.geometry import voxel_downsample
 
         points, intensity = voxel_downsample(self.points, voxel_size, self.intensity)
-        return Place(self.keyframe_id, self.stamp_ns, points, intensity, list(self.scan_indices))
+        return Place(
+            self.keyframe_id, self.stamp_ns, points.astype(np.float32),
+            None if intensity is None else intensity.astype(np.float32), list(self.scan_indices),
+        )
 
 
 @dataclass

@@ -145,7 +145,10 @@ class BuildPipeline:
                 self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
                 self.config.input.min_points,
             )
-            importer = self._import_in_background(["scipy.spatial", "faiss", "open3d", "gtsam"])
+            importer = self._import_in_background(
+                ["scipy.spatial", "faiss", "open3d", "gtsam"]
+                + (["matplotlib.figure", "matplotlib.backends.backend_agg"] if self.report else [])
+            )
             for registered in scans:
                 advance()
                 step = registered.step
@@ -173,11 +176,6 @@ class BuildPipeline:
                 with self.timer("loops"):
                     self.loops.extend(detector.add(keyframe))
         importer.join()
-        # matplotlib (the report's, ~30 MiB) only now, beside the graph and the map: imported
-        # with the others it added to the build's peak memory, which is at the end of tracking.
-        self._report_importer = self._import_in_background(
-            ["matplotlib.figure", "matplotlib.backends.backend_agg"] if self.report else []
-        )
         report = front_end.report
         self.timer.seconds["read"] += report.read_seconds
         self.timer.seconds["odometry"] += report.odometry_seconds
@@ -323,7 +321,6 @@ class BuildPipeline:
 
         from pipelines.report import write_report
 
-        self._report_importer.join()
         try:
             write_report(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path,
                          map_points=self.map_points)

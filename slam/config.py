@@ -45,6 +45,10 @@ class GicpConfig(_Section):
     screening_iterations: int = Field(
         10, ge=1, description="iterations that compare the yaw hypotheses before the best is registered in full"
     )
+    register_every: int = Field(
+        1, ge=1,
+        description="register every n-th scan while the motion is smooth; the scans between get interpolated poses",
+    )
 
 
 class OdometryConfig(_Section):
@@ -97,6 +101,12 @@ class VerificationConfig(_Section):
     max_range: float = Field(40.0, gt=0, description="only place points this close take part (m)")
     max_correspondence: float = Field(
         2.0, gt=0, description="first (coarsest) ICP stage (m); later stages halve it"
+    )
+    # 1e-6 ran most stages to their 20 iterations for sub-millimetre changes: 1e-4 verifies
+    # orchard-summer's 117 candidates in 8.2 instead of 10.0 s with the same loops and ATE
+    # (docs/benchmarks.md).
+    convergence: float = Field(
+        1e-4, gt=0, description="an ICP stage ends when fitness and RMSE change by less than this (relative)"
     )
     inlier_distance: float | None = Field(None, gt=0, description="default: the voxel size")
     min_fitness: float = Field(

@@ -72,7 +72,9 @@ def align_clouds(src, tgt, initial: np.ndarray, config: VerificationConfig) -> A
     while True:
         result = register(
             src, tgt, distance, transform, estimation,
-            reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=20),
+            reg.ICPConvergenceCriteria(
+                relative_fitness=config.convergence, relative_rmse=config.convergence, max_iteration=20,
+            ),
         )
         transform = np.asarray(result.transformation)
         if distance <= config.inlier_distance:

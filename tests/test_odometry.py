@@ -6,7 +6,7 @@ The corridor is a simulated office floor with 120 m long corridors, pillars and 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +16,7 @@ from slam.config import load_config
 from slam.evaluation import absolute_trajectory_error
 from slam.graph import odometry_covariance
 from slam.io import open_source
-from slam.odometry import make_odometry
+from slam.odometry import IntervalRegistration, make_odometry
 from slam.odometry.degeneracy import OdometryUncertainty, covariance_shape, scan_constraint
 from slam.trajectory import read_tum
 
@@ -123,3 +123,49 @@ def test_covariance_shape_of_an_isotropic_hessian_is_the_identity() -> None:
     capped = covariance_shape(np.diag([1.0, 1.0, 1.0, 1e-9, 1.0, 1.0]), max_inflation=400.0)
     assert capped[3, 3] == pytest.approx(400.0)
 
+
+
+def _interval_run(scans: list, every: int) -> list:
+    odometry = IntervalRegistration(make_odometry(load_config("indoor").odometry), every, min_points=100)
+    steps = []
+    for scan in scans:
+        steps += odometry.add(scan)
+    return steps + odometry.finish()
+
+
+def test_every_scan_registered_is_plain_registration(corridor: Path, gicp_run: Run) -> None:
+    steps = _interval_run(list(open_source(corridor / "bag")), every=1)
+    assert [scan.stamp_ns for scan, _ in steps] == list(gicp_run.stamps)
+    assert np.allclose(np.stack([step.pose for _, step in steps]), gicp_run.poses, atol=1e-6)
+
+
+def test_scans_left_unregistered_get_poses_between_their_neighbours(corridor: Path, gicp_run: Run) -> None:
+    scans = list(open_source(corridor / "bag"))
+    steps = _interval_run(scans, every=2)
+    assert [scan.index for scan, _ in steps] == [scan.index for scan in scans]
+    registered = np.array([step.information is not None for _, step in steps])
+    registered[0] = True  # the first scan starts the map: registered, with nothing to register to
+    # The robot drives smoothly: nearly every second scan is left out, never two in a row.
+    assert 0.45 < 1.0 - registered.mean() <= 0.5
+    assert not np.any(~registered[1:] & ~registered[:-1])
+    assert registered[-1]  # the last scan waited for nothing: it was registered at the end
+    poses = np.stack([step.pose for _, step in steps])
+    for k in np.flatnonzero(~registered):
+        before, here, after = poses[k - 1, :3, 3], poses[k, :3, 3], poses[k + 1, :3, 3]
+        span = np.linalg.norm(after - before)
+        assert np.linalg.norm(here - before) <= span + 1e-9 and np.linalg.norm(here - after) <= span + 1e-9
+    ground_truth = read_tum(corridor / "ground_truth.tum")
+    every_scan = absolute_trajectory_error((gicp_run.stamps, gicp_run.poses), ground_truth).rmse
+    interval = absolute_trajectory_error((np.array([scan.stamp_ns for scan, _ in steps]), poses), ground_truth).rmse
+    assert interval < 1.5 * every_scan + 0.02
+
+
+def test_scans_without_points_keep_their_place_among_waiting_scans(corridor: Path) -> None:
+    scans = [scan for _, scan in zip(range(40), open_source(corridor / "bag"))]
+    empty = {20, 21, 39}  # 39: the end comes while a scan waits and an empty one follows it
+    scans = [replace(scan, points=scan.points[:10], intensity=None, ring=None, time=None) if scan.index in empty
+             else scan for scan in scans]
+    steps = _interval_run(scans, every=2)
+    assert [scan.index for scan, _ in steps] == [scan.index for scan in scans]
+    assert {scan.index for scan, step in steps if step is None} == empty
+    assert steps[38][1].information is not None  # the newest scan with points, registered at the end

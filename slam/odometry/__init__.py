@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from slam.geometry import MotionModel, crop_range, deskew, voxel_centroids, voxel_downsample
+from slam.geometry import MotionModel, crop_range, deskew, scaled_motion, voxel_centroids, voxel_downsample
 from slam.types import Scan
 
 if TYPE_CHECKING:  # annotations only: `map build` spawns the odometry process before pydantic is imported
@@ -143,3 +143,78 @@ def make_odometry(config: OdometryConfig) -> Odometry:
 
         return GicpOdometry(config)
     raise ValueError(f"unknown odometry backend {config.backend!r}")
+
+
+class IntervalRegistration:
+    """The scans in order in, each with its odometry step out, in the same order.
+
+    Registering to the local map is most of the odometry's cost, and on a vehicle moving
+    smoothly it can run at a fraction of the scan rate (as LOAM maps at 1 Hz from 10 Hz
+    scans). With ``every`` > 1 a scan is left unregistered when the one before registered from
+    the constant-velocity guess, and at most ``every`` - 1 in a row: it waits for the next
+    registered scan and gets the pose between the two at its stamp, its sweep deskewed with
+    the same recent motion as a registered one, and no registration Hessian. ``every`` = 1
+    registers every scan (any backend); more needs one with ``leave_out``, ``register_sweep`` and ``smooth``
+    (the GICP backend). A scan with fewer than ``min_points`` points gets no step (None).
+    """
+
+    def __init__(self, odometry: Odometry, every: int, min_points: int) -> None:
+        self.odometry = odometry
+        self.every = every
+        if every > 1:
+            # The deskewing velocity is averaged over the same time as when every scan is
+            # registered (fewer registered scans): over four scans' poses it lagged in turns,
+            # and the orchard's odometry ATE rose 0.0169 -> 0.0214 m instead of 0.0177 m.
+            motion = odometry.sweeps.motion
+            motion.window = max(2, round(motion.window / every))
+        self.min_points = min_points
+        self._last: tuple[int, np.ndarray] | None = None  # stamp and pose of the last registered scan
+        self._waiting: list[tuple[Scan, Sweep | None]] = []  # sweep None: too few points
+        self._left_out = 0
+
+    def add(self, scan: Scan) -> list[tuple[Scan, OdometryStep | None]]:
+        """The scans whose steps are known now: this one, or none (it waits), or those that
+        waited for it and then it."""
+        if len(scan.points) < self.min_points:
+            if self._waiting:
+                self._waiting.append((scan, None))
+                return []
+            return [(scan, None)]
+        if self.every == 1:
+            return [(scan, self.odometry.register(scan))]
+        if self._last is not None and self._left_out < self.every - 1 and self.odometry.smooth:
+            self._waiting.append((scan, self.odometry.leave_out(scan)))
+            self._left_out += 1
+            return []
+        return self._register(scan, self.odometry.sweeps.prepare(scan))
+
+    def finish(self) -> list[tuple[Scan, OdometryStep | None]]:
+        """The scans still waiting at the end: the newest with points is registered."""
+        registrable = [i for i, (_, sweep) in enumerate(self._waiting) if sweep is not None]
+        if not registrable:
+            waiting, self._waiting = self._waiting, []
+            return [(scan, None) for scan, _ in waiting]
+        newest = registrable[-1]
+        scan, sweep = self._waiting[newest]
+        after = self._waiting[newest + 1:]
+        self._waiting = self._waiting[:newest]
+        return self._register(scan, sweep) + [(late, None) for late, _ in after]
+
+    def _register(self, scan: Scan, sweep: Sweep) -> list[tuple[Scan, OdometryStep | None]]:
+        step = self.odometry.register_sweep(scan.stamp_ns, sweep)
+        ready: list[tuple[Scan, OdometryStep | None]] = []
+        if self._waiting:
+            start_ns, start_pose = self._last
+            motion = np.linalg.inv(start_pose) @ step.pose
+            span = scan.stamp_ns - start_ns
+            for waiting, waiting_sweep in self._waiting:
+                if waiting_sweep is None:
+                    ready.append((waiting, None))
+                    continue
+                pose = start_pose @ scaled_motion(motion, (waiting.stamp_ns - start_ns) / span)
+                ready.append((waiting, OdometryStep(pose=pose, sweep=waiting_sweep)))
+        ready.append((scan, step))
+        self._last = (scan.stamp_ns, step.pose)
+        self._waiting = []
+        self._left_out = 0
+        return ready

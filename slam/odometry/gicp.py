@@ -17,8 +17,8 @@ from collections import deque
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.geometry import yaw_rotation
-from slam.odometry import OdometryStep, SweepPreparer
+from slam.geometry import scaled_motion, yaw_rotation
+from slam.odometry import OdometryStep, Sweep, SweepPreparer
 from slam.types import Scan
 
 
@@ -33,9 +33,14 @@ class GicpOdometry:
         self.local_map.set_lru(horizon=gicp.map_horizon, clear_cycle=10)
         self.threads = config.max_threads or os.cpu_count() or 1
         self.pose = np.eye(4)
-        self.delta = np.eye(4)
-        self.sweeps = SweepPreparer(config)
+        self.delta = np.eye(4)  # motion between the last two registered scans ...
+        self._last_steps = 1  # ... which were this many scans apart
+        self._left_out = 0  # scans left unregistered since the last registered one
         self._started = False
+        self.sweeps = SweepPreparer(config)
+        # Whether the last scan registered from the constant-velocity guess: the motion is
+        # smooth enough to interpolate over a scan left unregistered (IntervalRegistration).
+        self.smooth = False
         self.hypotheses_tried = 0
         # Inlier shares of the last scans: what "explains the scan well" means in this scene.
         self._recent_inliers: deque[float] = deque(maxlen=20)
@@ -75,15 +80,35 @@ class GicpOdometry:
         return share(result), result
 
     def register(self, scan: Scan) -> OdometryStep:
+        return self.register_sweep(scan.stamp_ns, self.sweeps.prepare(scan))
+
+    def leave_out(self, scan: Scan) -> Sweep:
+        """The scan's sweep, prepared as for registering it, when it is left unregistered
+        (IntervalRegistration): the next guess then spans the scans left out too."""
+        self._left_out += 1
+        return self.sweeps.prepare(scan)
+
+    def _constant_velocity_guess(self) -> np.ndarray:
+        # The last motion per scan interval, over the intervals since the last registered
+        # scan. Counted in scans, not seconds: bags of keyframes (hku_mb) have uneven stamps
+        # but even travel between them.
+        steps = self._left_out + 1
+        if steps == self._last_steps:
+            return self.pose @ self.delta
+        return self.pose @ scaled_motion(self.delta, steps / self._last_steps)
+
+    def register_sweep(self, stamp_ns: int, sweep: Sweep) -> OdometryStep:
+        """Register a sweep ``self.sweeps`` prepared (``register`` does both)."""
         cfg = self.config
-        sweep = self.sweeps.prepare(scan)
         source = self._source(sweep)
         information = None
+        self.smooth = False
         if self._started and source.size() > 0:
             typical = float(np.median(self._recent_inliers)) if self._recent_inliers else 1.0
             good_enough = cfg.gicp.hypothesis_inlier_ratio * typical
             # Cheapest first: constant velocity; then standing still; then turned in yaw.
-            best = self._best_of(source, [self.pose @ self.delta])
+            best = self._best_of(source, [self._constant_velocity_guess()])
+            self.smooth = best[0] >= good_enough
             if best[0] < good_enough:
                 best = max(best, self._best_of(source, [self.pose]), key=lambda item: item[0])
             if best[0] < good_enough:
@@ -94,8 +119,10 @@ class GicpOdometry:
             new_pose = best[1].T_target_source
             information = np.asarray(best[1].H)
             self.delta = np.linalg.inv(self.pose) @ new_pose
+            self._last_steps = self._left_out + 1
             self.pose = new_pose
         self._started = True
+        self._left_out = 0
         self.local_map.insert(source, self.pose)
-        self.sweeps.record(scan.stamp_ns, self.pose)
+        self.sweeps.record(stamp_ns, self.pose)
         return OdometryStep(pose=self.pose.copy(), sweep=sweep, information=information)

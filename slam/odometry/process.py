@@ -115,14 +115,15 @@ def _run_front_end(
 ) -> None:
     try:
         from slam.io import open_source
-        from slam.odometry import make_odometry
+        from slam.odometry import IntervalRegistration, make_odometry
 
         source = open_source(input_path, topic=topic, scan_range=scan_range)
         if config.max_threads == 0:
             # "All cores" less the one the build process keeps busy with the places: threads
             # beyond the free cores only wait for each other (measured in docs/benchmarks.md).
             config = config.model_copy(update={"max_threads": max(1, (os.cpu_count() or 1) - 1)})
-        odometry = make_odometry(config)
+        every = config.gicp.register_every if config.backend == "gicp" else 1
+        odometry = IntervalRegistration(make_odometry(config), every, min_points)
         report = FrontEndReport()
         scans = iter(source)
         while True:
@@ -130,13 +131,12 @@ def _run_front_end(
             scan = next(scans, None)
             read = time.perf_counter()
             report.read_seconds += read - start
+            ready = odometry.add(scan) if scan is not None else odometry.finish()
+            report.odometry_seconds += time.perf_counter() - read
+            for done, step in ready:
+                _put(out, ("scan", RegisteredScan(done.index, done.stamp_ns, step)), parent)
             if scan is None:
                 break
-            step = None
-            if len(scan.points) >= min_points:
-                step = odometry.register(scan)
-                report.odometry_seconds += time.perf_counter() - read
-            _put(out, ("scan", RegisteredScan(scan.index, scan.stamp_ns, step)), parent)
         report.warnings = list(source.info.warnings)
         _put(out, ("end", report), parent)
     except InputError as exc:

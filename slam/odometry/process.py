@@ -18,6 +18,7 @@ hku_mb_livox).
 from __future__ import annotations
 
 import os
+import pickle
 import queue
 import time
 import traceback
@@ -134,7 +135,11 @@ def _run_front_end(
             ready = odometry.add(scan) if scan is not None else odometry.finish()
             report.odometry_seconds += time.perf_counter() - read
             for done, step in ready:
-                _put(out, ("scan", RegisteredScan(done.index, done.stamp_ns, step)), parent)
+                # Pickled here rather than by the queue's feeder thread: a full queue then
+                # holds the float32 bytes (``Sweep.__getstate__``), not 64 sweeps of float64
+                # arrays, ~30 MiB less at the build's peak, when tracking ends.
+                registered = pickle.dumps(RegisteredScan(done.index, done.stamp_ns, step), pickle.HIGHEST_PROTOCOL)
+                _put(out, ("scan", registered), parent)
             if scan is None:
                 break
         report.warnings = list(source.info.warnings)
@@ -211,7 +216,7 @@ class OdometryProcess:
         while True:
             kind, payload = self._next_message()
             if kind == "scan":
-                yield payload
+                yield pickle.loads(payload)
             elif kind == "end":
                 self.report = payload
                 return

@@ -143,7 +143,7 @@ class BuildPipeline:
                 front_end = owned.enter_context(OdometryProcess())
             scans = front_end.scans(
                 self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
-                self.config.input.min_points,
+                self.config.input.min_points, sweep_voxel=self.tracker.sweep_voxel_size,
             )
             importer = self._import_in_background(
                 ["scipy.spatial", "faiss", "open3d", "gtsam"]

@@ -153,11 +153,16 @@ class KeyframeTracker:
                 self._pending = [_merge(self._pending, self.map_voxel_size)]
         return keyframe
 
+    @property
+    def sweep_voxel_size(self) -> float:
+        """The finest voxel this tracker keeps (segments at the map voxel, places at the place
+        voxel): a sweep is deskewed at that sample (``Sweep.deskewed_sample``)."""
+        return min(self.map_voxel_size, self.config.place_voxel_size)
+
     def add_sweep(self, scan_index: int, stamp_ns: int, pose: np.ndarray, sweep: Sweep) -> Keyframe | None:
-        """``add_scan`` for an odometry sweep, deskewed at the finest voxel this tracker keeps
-        (segments at the map voxel, places at the place voxel) instead of point by point."""
-        voxel = min(self.map_voxel_size, self.config.place_voxel_size)
-        return self.add_scan(scan_index, stamp_ns, pose, *sweep.deskewed_sample(voxel))
+        """``add_scan`` for an odometry sweep, deskewed at ``sweep_voxel_size`` instead of
+        point by point."""
+        return self.add_scan(scan_index, stamp_ns, pose, *sweep.deskewed_sample(self.sweep_voxel_size))
 
     def finish(self) -> None:
         """Close the last segment (call once, after the last scan)."""

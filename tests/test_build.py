@@ -190,6 +190,41 @@ def test_odometry_process_streams_what_odometry_in_this_process_computes(real_da
     assert skipped == sorted(index for index, count in counts.items() if count < threshold)
 
 
+def test_odometry_process_deskews_for_a_consumer_that_falls_behind(real_data: Path) -> None:
+    import pickle
+    import time
+
+    import pytest
+
+    from slam.config import load_config
+    from slam.io import open_source
+    from slam.io.source import ScanWindow
+    from slam.odometry import make_odometry
+    from slam.odometry.process import OdometryProcess
+
+    bag = real_data / "balm_ouster" / "bag"
+    config = load_config("default", {"odometry": {"max_threads": 1}}).odometry
+    here = make_odometry(config)
+    voxel = 0.1
+    expected = [here.register(scan).sweep.deskewed_sample(voxel) for scan in ScanWindow(open_source(bag), 0, 16)]
+    kept = []
+    with OdometryProcess(queue_depth=4) as front_end:
+        for registered in front_end.scans(bag, None, (0, 16), config, 1, sweep_voxel=voxel):
+            time.sleep(0.3)  # slower than registering: the queue fills
+            kept.append(registered.step.sweep._sample is not None)
+            points, intensity = registered.step.sweep.deskewed_sample(voxel)
+            assert np.array_equal(points, expected[len(kept) - 1][0])
+            assert np.array_equal(intensity, expected[len(kept) - 1][1])
+    # The first scans came while the queue was filling; later ones were sampled by the process.
+    assert not kept[0] and sum(kept) >= 8
+    sampled = registered.step.sweep
+    with pytest.raises(RuntimeError, match="sample only"):
+        sampled.deskewed_sample(0.2)
+    with pytest.raises(RuntimeError, match="sample only"):
+        sampled.points
+    assert np.array_equal(pickle.loads(pickle.dumps(sampled)).deskewed_sample(voxel)[0], expected[-1][0])
+
+
 def test_odometry_process_raises_the_childs_errors(real_data: Path, tmp_path: Path) -> None:
     import pytest
 

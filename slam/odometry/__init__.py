@@ -30,6 +30,7 @@ class Sweep:
         self._motion = motion
         self._period = period
         self._deskewed: np.ndarray | None = None
+        self._sample: tuple[float, np.ndarray, np.ndarray | None] | None = None  # see keep_sample
 
     def _deskew(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         if times is None:
@@ -43,7 +44,7 @@ class Sweep:
         state = dict(self.__dict__)
         if self._deskewed is not None:
             state["raw_points"] = state["_times"] = None
-        else:
+        elif self.raw_points is not None:
             single = self.raw_points.astype(np.float32)
             if np.array_equal(single, self.raw_points):
                 state["raw_points"] = single
@@ -54,8 +55,17 @@ class Sweep:
             state["raw_points"] = state["raw_points"].astype(np.float64)
         self.__dict__.update(state)
 
+    def keep_sample(self, voxel_size: float) -> None:
+        """Compute ``deskewed_sample(voxel_size)`` now and keep only that: all the keyframes
+        take of a sweep. The odometry process does this for the build process when that
+        falls behind (``slam.odometry.process``); the points are the same either way."""
+        self._sample = (voxel_size, *self.deskewed_sample(voxel_size))
+        self.raw_points = self.intensity = self._times = self._deskewed = None
+
     def deskew_all(self) -> np.ndarray:
         """(N,3) every point, deskewed (computed once, on the first call or use of ``points``)."""
+        if self.raw_points is None and self._deskewed is None:
+            raise RuntimeError(f"this sweep keeps its {self._sample[0]} m sample only (keep_sample)")
         if self._deskewed is None:
             self._deskewed = self._deskew(self.raw_points, self._times)
         return self._deskewed
@@ -69,6 +79,11 @@ class Sweep:
         its intensity: the scan at that resolution for a fraction of deskewing every point
         (a voxel's points are a few centimetres of sweep apart, so its grid is that of the
         deskewed points but for those)."""
+        if self._sample is not None:
+            kept_voxel, points, intensity = self._sample
+            if voxel_size != kept_voxel:
+                raise RuntimeError(f"this sweep keeps its {kept_voxel} m sample only, not {voxel_size} m")
+            return points, intensity
         if self._deskewed is not None or self._times is None:
             return voxel_downsample(self.points, voxel_size, self.intensity)
         points, intensity, times = voxel_downsample(self.raw_points, voxel_size, self.intensity, self._times)

@@ -110,9 +110,17 @@ def _serve(jobs, out, parent: int) -> None:
         _run_front_end(out, *job, parent)
 
 
+def _falling_behind(out, behind_at: int) -> bool:
+    """Whether the consumer has left ``behind_at`` scans untaken (half the queue)."""
+    try:
+        return out.qsize() >= behind_at
+    except NotImplementedError:  # macOS has no sem_getvalue
+        return False
+
+
 def _run_front_end(
     out, input_path: str, topic: str | None, scan_range: tuple | None, config: OdometryConfig, min_points: int,
-    parent: int,
+    sweep_voxel: float | None, behind_at: int, parent: int,
 ) -> None:
     try:
         from slam.io import open_source
@@ -135,6 +143,10 @@ def _run_front_end(
             ready = odometry.add(scan) if scan is not None else odometry.finish()
             report.odometry_seconds += time.perf_counter() - read
             for done, step in ready:
+                if step is not None and sweep_voxel is not None and _falling_behind(out, behind_at):
+                    # The consumer is the slower half: deskew its sample here, with time that
+                    # would otherwise be spent waiting for room in the queue.
+                    step.sweep.keep_sample(sweep_voxel)
                 # Pickled here rather than by the queue's feeder thread: a full queue then
                 # holds the float32 bytes (``Sweep.__getstate__``), not 64 sweeps of float64
                 # arrays, ~30 MiB less at the build's peak, when tracking ends.
@@ -159,14 +171,15 @@ class OdometryProcess:
     An ``InputError`` of the child is raised again here with its message; any other failure
     as a ``RuntimeError`` carrying the child's traceback."""
 
-    def __init__(self) -> None:
+    def __init__(self, queue_depth: int = QUEUE_DEPTH) -> None:
         import multiprocessing
 
         # Spawned, not forked: the parent may hold OpenMP and torch thread pools, which do not
         # survive a fork.
         context = multiprocessing.get_context("spawn")
         self._jobs = context.Queue(maxsize=1)
-        self._queue = context.Queue(maxsize=QUEUE_DEPTH)
+        self._queue = context.Queue(maxsize=queue_depth)
+        self._queue_depth = queue_depth
         self._process = context.Process(
             target=_serve, name="loopmap-odometry", daemon=True, args=(self._jobs, self._queue, os.getpid()),
         )
@@ -191,15 +204,18 @@ class OdometryProcess:
 
     def scans(
         self, input_path: str | Path, topic: str | None, scan_range: tuple | None,
-        config: OdometryConfig, min_points: int,
+        config: OdometryConfig, min_points: int, sweep_voxel: float | None = None,
     ) -> Iterator[RegisteredScan]:
         """The registered scans of ``input_path`` in order (opened as ``slam.io.open_source``
         does, windowed by ``scan_range`` = (start, stop[, step])); the process reads from now
-        on, before the first scan is asked for."""
+        on, before the first scan is asked for. With ``sweep_voxel``, the only
+        ``Sweep.deskewed_sample`` the caller takes, the process computes that sample itself
+        (``Sweep.keep_sample``) whenever the caller falls behind it."""
         if self._given:
             raise RuntimeError("an odometry process reads one input only")
         self._given = True
-        self._jobs.put((str(input_path), topic, scan_range, config, min_points))
+        behind_at = max(1, self._queue_depth // 2)
+        self._jobs.put((str(input_path), topic, scan_range, config, min_points, sweep_voxel, behind_at))
         return self._stream()
 
     def _next_message(self) -> tuple:

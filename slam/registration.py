@@ -80,16 +80,31 @@ def align_clouds(src, tgt, initial: np.ndarray, config: VerificationConfig) -> A
         if distance <= config.inlier_distance:
             break
         distance = max(distance / 2.0, float(config.inlier_distance))
-    evaluation = reg.evaluate_registration(src, tgt, float(config.inlier_distance), transform)
-    correspondences = len(evaluation.correspondence_set)
-    information = np.asarray(
-        reg.get_information_matrix_from_point_clouds(src, tgt, float(config.inlier_distance), transform)
-    )
-    information = information / max(correspondences, 1)
+    if distance != config.inlier_distance:  # a first stage tighter than the inlier distance
+        result = reg.evaluate_registration(src, tgt, float(config.inlier_distance), transform)
+    # The last stage ran at the inlier distance and Open3D scores its result at its final
+    # transform: its fitness, RMSE and correspondences are those of evaluating it again (to
+    # the last bit, tested), which with the information matrix cost two more KD-trees of the
+    # target per candidate.
+    pairs = np.asarray(result.correspondence_set)
+    information = point_information(np.asarray(tgt.points)[pairs[:, 1]]) / max(len(pairs), 1)
     return Alignment(
         transform=transform,
-        fitness=float(evaluation.fitness),
-        rmse=float(evaluation.inlier_rmse),
-        correspondences=correspondences,
+        fitness=float(result.fitness),
+        rmse=float(result.inlier_rmse),
+        correspondences=len(pairs),
         information=information,
     )
+
+
+def point_information(targets: np.ndarray) -> np.ndarray:
+    """(6,6) sum of GᵀG over the matched target points t, G = [-[t]x | I] (rotation then
+    translation): Open3D's ``get_information_matrix_from_point_clouds``, in closed form from
+    the points' count, sum and second moments."""
+    sums = targets.sum(axis=0)
+    information = np.zeros((6, 6))
+    information[:3, :3] = np.eye(3) * float(np.einsum("ij,ij->", targets, targets)) - targets.T @ targets
+    information[:3, 3:] = [[0.0, -sums[2], sums[1]], [sums[2], 0.0, -sums[0]], [-sums[1], sums[0], 0.0]]
+    information[3:, :3] = information[:3, 3:].T
+    information[3:, 3:] = np.eye(3) * len(targets)
+    return information

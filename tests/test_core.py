@@ -284,6 +284,19 @@ def test_place_alignment_recovers_the_real_registration_pair(real_data: Path) ->
     assert np.linalg.norm(result.transform[:3, 3] - truth[:3, 3]) < 0.15
     assert result.fitness > 0.5
     assert np.allclose(result.information, result.information.T)
+    # The scores come from ICP's last stage, the information matrix from a closed form: both
+    # as Open3D evaluates the final transform itself.
+    from slam.registration import prepare_cloud
+
+    reg = o3d.pipelines.registration
+    src, tgt = prepare_cloud(source, ver), prepare_cloud(target, ver)
+    distance = float(ver.inlier_distance)
+    evaluation = reg.evaluate_registration(src, tgt, distance, result.transform)
+    assert result.fitness == evaluation.fitness
+    assert result.correspondences == len(evaluation.correspondence_set)
+    assert result.rmse == pytest.approx(evaluation.inlier_rmse, rel=1e-12)
+    information = np.asarray(reg.get_information_matrix_from_point_clouds(src, tgt, distance, result.transform))
+    assert np.allclose(result.information, information / result.correspondences, rtol=1e-10, atol=0)
 
 
 def test_ate_of_a_known_perturbation() -> None:

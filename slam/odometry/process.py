@@ -232,6 +232,7 @@ class OdometryProcess:
         while True:
             kind, payload = self._next_message()
             if kind == "scan":
+                # The bytes of our own child, pickled where the queue would have pickled them.
                 yield pickle.loads(payload)
             elif kind == "end":
                 self.report = payload

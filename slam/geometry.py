@@ -45,6 +45,12 @@ def rotation_vector(rotation: np.ndarray) -> np.ndarray:
     return scaled_axis * (np.arctan2(sin, cos) / sin)
 
 
+def skew_matrix(vector: np.ndarray) -> np.ndarray:
+    """(3,3) [v]x, the cross product with ``vector`` as a matrix: [v]x @ u = v x u."""
+    x, y, z = vector
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
 def rotation_matrices(rotation_vectors: np.ndarray) -> np.ndarray:
     """(K,3,3) rotations of (K,3) axis-times-angle vectors (Rodrigues' formula)."""
     angles = np.linalg.norm(rotation_vectors, axis=1)
@@ -83,7 +89,7 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: flo
     if angle < 1e-12:
         return points + shifted
     axis = rotvec / angle
-    skew = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    skew = skew_matrix(axis)
     theta = fractions * angle
     cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
     along = np.outer(points @ axis, axis)

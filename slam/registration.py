@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from slam.config import VerificationConfig
-from slam.geometry import crop_range
+from slam.geometry import crop_range, skew_matrix
 
 
 @dataclass
@@ -104,7 +104,7 @@ def point_information(targets: np.ndarray) -> np.ndarray:
     sums = targets.sum(axis=0)
     information = np.zeros((6, 6))
     information[:3, :3] = np.eye(3) * float(np.einsum("ij,ij->", targets, targets)) - targets.T @ targets
-    information[:3, 3:] = [[0.0, -sums[2], sums[1]], [sums[2], 0.0, -sums[0]], [-sums[1], sums[0], 0.0]]
+    information[:3, 3:] = skew_matrix(sums)
     information[3:, :3] = information[:3, 3:].T
     information[3:, 3:] = np.eye(3) * len(targets)
     return information

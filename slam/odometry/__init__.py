@@ -185,7 +185,6 @@ class IntervalRegistration:
         self.min_points = min_points
         self._last: tuple[int, np.ndarray] | None = None  # stamp and pose of the last registered scan
         self._waiting: list[tuple[Scan, Sweep | None]] = []  # sweep None: too few points
-        self._left_out = 0
 
     def add(self, scan: Scan) -> list[tuple[Scan, OdometryStep | None]]:
         """The scans whose steps are known now: this one, or none (it waits), or those that
@@ -197,9 +196,9 @@ class IntervalRegistration:
             return [(scan, None)]
         if self.every == 1:
             return [(scan, self.odometry.register(scan))]
-        if self._last is not None and self._left_out < self.every - 1 and self.odometry.smooth:
+        left_out = sum(sweep is not None for _, sweep in self._waiting)
+        if self._last is not None and left_out < self.every - 1 and self.odometry.smooth:
             self._waiting.append((scan, self.odometry.leave_out(scan)))
-            self._left_out += 1
             return []
         return self._register(scan, self.odometry.sweeps.prepare(scan))
 
@@ -231,5 +230,4 @@ class IntervalRegistration:
         ready.append((scan, step))
         self._last = (scan.stamp_ns, step.pose)
         self._waiting = []
-        self._left_out = 0
         return ready

@@ -27,24 +27,41 @@ class Alignment:
     information: np.ndarray
 
 
-def _cloud(points: np.ndarray, voxel: float, normal_radius: float, with_covariances: bool):
+def _search(config: VerificationConfig):
     import open3d as o3d
 
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    cloud = cloud.voxel_down_sample(voxel)
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=20)
-    cloud.estimate_normals(search)
-    if with_covariances:
-        cloud.estimate_covariances(search)
-    return cloud
+    return o3d.geometry.KDTreeSearchParamHybrid(radius=3 * float(config.voxel_size), max_nn=20)
 
 
 def prepare_cloud(points: np.ndarray, config: VerificationConfig):
-    """An Open3D cloud ready for ``align_clouds``: cropped to ``max_range``, voxelized, with
-    normals (and covariances for GICP). Preparing is most of an alignment's cost, so callers
-    that align one cloud many times (relocalization) prepare it once."""
-    voxel = float(config.voxel_size)
-    return _cloud(crop_range(points, config.max_range)[0], voxel, 3 * voxel, config.method == "gicp")
+    """An Open3D cloud for ``align_clouds``: cropped to ``max_range`` and voxelized.
+
+    The surface estimates a method needs (normals of the target for point-to-plane,
+    covariances of both for GICP) are added by ``align_clouds`` the first time a cloud is
+    used in that role, and kept: a loop query is only ever a source, and its normals
+    would be most of its preparation (orchard-summer: 117 of 156 clouds).
+    Callers that align one cloud many times (relocalization) prepare it once."""
+    import open3d as o3d
+
+    cropped = crop_range(points, config.max_range)[0]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(cropped, dtype=np.float64)))
+    return cloud.voxel_down_sample(float(config.voxel_size))
+
+
+def ensure_normals(cloud, config: VerificationConfig):
+    """The cloud, with normals estimated once at the verification scale."""
+    if not cloud.has_normals():
+        cloud.estimate_normals(_search(config))
+    return cloud
+
+
+def _ready_for_alignment(src, tgt, config: VerificationConfig) -> None:
+    if config.method == "gicp":
+        for cloud in (src, tgt):
+            if not cloud.has_covariances():
+                cloud.estimate_covariances(_search(config))
+    else:
+        ensure_normals(tgt, config)
 
 
 def align_places(
@@ -58,6 +75,7 @@ def align_clouds(src, tgt, initial: np.ndarray, config: VerificationConfig) -> A
     """``align_places`` on clouds made by ``prepare_cloud``."""
     import open3d as o3d
 
+    _ready_for_alignment(src, tgt, config)
     reg = o3d.pipelines.registration
     if config.method == "gicp":
         estimation = reg.TransformationEstimationForGeneralizedICP()

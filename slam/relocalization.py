@@ -34,7 +34,7 @@ from slam.config import LoopmapConfig, RelocalizationConfig, VerificationConfig
 from slam.database import MapDatabase
 from slam.errors import InputError
 from slam.geometry import rotation_angle, yaw_rotation
-from slam.registration import align_clouds, prepare_cloud
+from slam.registration import align_clouds, ensure_normals, prepare_cloud
 from slam.types import Place, Scan
 
 LOCALIZED, LOST = "localized", "lost"
@@ -328,7 +328,7 @@ class _QueryCloud:
 
     def __init__(self, place: Place, verification: VerificationConfig, horizontal_normal_z: float) -> None:
         self.place = place
-        self.cloud = prepare_cloud(place.points, verification)
+        self.cloud = ensure_normals(prepare_cloud(place.points, verification), verification)
         upright = np.abs(np.asarray(self.cloud.normals)[:, 2]) < horizontal_normal_z
         indices = np.nonzero(upright)[0]
         self.structure = self.cloud.select_by_index(indices)

@@ -343,3 +343,30 @@ def test_assemble_map_in_chunks_keeps_one_point_per_voxel_of_the_whole() -> None
     cells = lambda p: {tuple(c) for c in np.floor(p / 0.5).astype(int)}  # noqa: E731
     assert len(chunked) == len(whole) == len(cells(chunked)) and cells(chunked) == cells(whole)
     assert len(chunked_intensity) == len(chunked)
+
+
+@pytest.mark.parametrize("method", ["point-to-plane", "gicp"])
+def test_alignment_estimates_only_the_surfaces_its_method_uses(real_data: Path, method: str) -> None:
+    """A loop query is only ever a source: point-to-plane leaves it without normals (most of a
+    place's preparation), and the alignment is the same as from a source that has them."""
+    import open3d as o3d
+
+    from slam.registration import align_clouds, ensure_normals, prepare_cloud
+
+    pair = real_data / "registration_pair"
+    target = np.asarray(o3d.io.read_point_cloud(str(pair / "target.ply")).points)
+    source = np.asarray(o3d.io.read_point_cloud(str(pair / "source.ply")).points)
+    truth = np.loadtxt(pair / "T_target_source.txt")
+    ver = load_config("default", {"loops": {"verification": {"method": method}}}).loops.verification
+    src, tgt = prepare_cloud(source, ver), prepare_cloud(target, ver)
+    lean = align_clouds(src, tgt, truth, ver)
+    assert src.has_normals() is False
+    assert tgt.has_normals() is (method == "point-to-plane")
+    assert src.has_covariances() is tgt.has_covariances() is (method == "gicp")
+    full = align_clouds(
+        ensure_normals(prepare_cloud(source, ver), ver), ensure_normals(prepare_cloud(target, ver), ver), truth, ver
+    )
+    # Open3D's threaded sums differ in the last bits from one run to the next, normals or not.
+    assert np.allclose(lean.transform, full.transform, rtol=0, atol=1e-9)
+    assert lean.fitness == pytest.approx(full.fitness, abs=1e-9)
+    assert lean.rmse == pytest.approx(full.rmse, abs=1e-9)

@@ -2,7 +2,9 @@
 
 The steps run in a fixed order, each visible in ``BuildPipeline.run``:
 read + odometry + keyframes + loop detection (one streaming pass over the scans), pose-graph
-optimization, trajectory correction, map assembly, writing the outputs.
+optimization, trajectory correction, writing the trajectories and loops, map assembly, writing
+the map, map.db and the summary, and the report (its figures drawn meanwhile, see
+``pipelines.report.ReportWriter``).
 """
 
 from __future__ import annotations
@@ -113,13 +115,22 @@ class BuildPipeline:
 
     # -- the steps, in order -------------------------------------------------------------
     def run(self) -> dict:
+        from pipelines.output import staged_output_dir
+
         start = time.perf_counter()
         self._track()
         self._optimize()
         self._correct_trajectory()
-        self._assemble_map()
-        self.wall_time = time.perf_counter() - start
-        self._write_outputs()
+        with staged_output_dir(self.out_dir, self.force) as staging, ExitStack() as report_context:
+            self._write_trajectories_and_loops(staging)
+            # The report's figures but the map's are drawn by a forked copy of this process
+            # while this one assembles the map and writes it and map.db.
+            report = report_context.enter_context(self._start_report(staging)) if self.report else None
+            self._assemble_map()
+            self.wall_time = time.perf_counter() - start
+            self._write_map_and_summary(staging)
+            if report is not None:
+                self._finish_report(report)
         return self.summary
 
     def _track(self) -> None:
@@ -231,33 +242,34 @@ class BuildPipeline:
         # need the places only, and the segments are the largest thing the build holds.
         self.tracker.segments.clear()
 
-    def _write_outputs(self) -> None:
-        from pipelines.output import staged_output_dir
+    def _write_trajectories_and_loops(self, staging: Path) -> None:
+        """The outputs known once the graph is optimized: all the report reads but the map
+        and the summary."""
         from slam.graph import write_g2o
-        from slam.mapping import write_ply
         from slam.trajectory import write_tum
 
         stamps = np.array(self.scan_stamps)
         keyframes = self.tracker.keyframes
-        with staged_output_dir(self.out_dir, self.force) as staging, self.timer("writing"):
-            write_ply(staging / "map.ply", self.map_points, self.map_intensity)
-            write_tum(staging / "trajectory.tum", stamps, self.optimized_poses)
-            write_tum(staging / "odometry.tum", stamps, self.odometry_poses)
-            write_tum(staging / "keyframes.tum", np.array([kf.stamp_ns for kf in keyframes]), self.graph.poses)
-            self._write_loops(staging / "loops.csv")
-            write_g2o(
-                staging / "graph.g2o", self.graph.poses, self.keyframe_odometry, self.loops,
-                self.config.graph, self.config.loops.verification, self.odometry_shapes,
-            )
-            self._write_degeneracy(staging / "degeneracy.csv")
-            with self.timer("database"):
-                self._write_database(staging / "map.db")
-            (staging / "config.yaml").write_text(self.config.to_yaml())
-            self.summary = self._summary()
-            (staging / "summary.json").write_text(json.dumps(self.summary, indent=2) + "\n")
-            self._write_loop_details(staging / "loops_detail.json")
-            if self.report:
-                self._write_report(staging)
+        write_tum(staging / "trajectory.tum", stamps, self.optimized_poses)
+        write_tum(staging / "odometry.tum", stamps, self.odometry_poses)
+        write_tum(staging / "keyframes.tum", np.array([kf.stamp_ns for kf in keyframes]), self.graph.poses)
+        self._write_loops(staging / "loops.csv")
+        write_g2o(
+            staging / "graph.g2o", self.graph.poses, self.keyframe_odometry, self.loops,
+            self.config.graph, self.config.loops.verification, self.odometry_shapes,
+        )
+        self._write_degeneracy(staging / "degeneracy.csv")
+        self._write_loop_details(staging / "loops_detail.json")
+        (staging / "config.yaml").write_text(self.config.to_yaml())
+
+    def _write_map_and_summary(self, staging: Path) -> None:
+        from slam.mapping import write_ply
+
+        write_ply(staging / "map.ply", self.map_points, self.map_intensity)
+        with self.timer("database"):
+            self._write_database(staging / "map.db")
+        self.summary = self._summary()
+        (staging / "summary.json").write_text(json.dumps(self.summary, indent=2) + "\n")
 
     # -- helpers ---------------------------------------------------------------------------
     def _write_database(self, path: Path) -> None:
@@ -314,19 +326,43 @@ class BuildPipeline:
                     int(edge.accepted), edge.reason,
                 ])
 
-    def _write_report(self, staging: Path) -> None:
-        # The report is derived from the other outputs: a failure in it must not throw away
-        # the map (`map report OUT_DIR` can write it again).
-        import sys
-
-        from pipelines.report import write_report
+    # The report is derived from the other outputs: a failure in it must not throw away the
+    # map (`map report OUT_DIR` can write it again).
+    @contextmanager
+    def _start_report(self, staging: Path):
+        """A ``ReportWriter`` drawing all figures but the map's in the background, or None
+        when it could not start (said on stderr)."""
+        from pipelines.report import FIGURES, ReportWriter
 
         try:
-            write_report(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path,
-                         map_points=self.map_points)
+            writer = ReportWriter(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path,
+                                  summary={})
         except Exception as exc:  # noqa: BLE001
-            print(f"warning: report.html not written ({type(exc).__name__}: {exc}); "
-                  f"run `map report {self.out_dir}`", file=sys.stderr)
+            self._report_failed(exc)
+            yield None
+            return
+        with writer:
+            try:
+                writer.draw_in_background(tuple(key for key in FIGURES if key != "map"))
+            except Exception as exc:  # noqa: BLE001
+                self._report_failed(exc)
+                yield None
+                return
+            yield writer
+
+    def _finish_report(self, writer) -> None:
+        try:
+            writer.complete(self.summary, self.map_points)
+            writer.draw(("map",))
+            writer.finish()
+        except Exception as exc:  # noqa: BLE001
+            self._report_failed(exc)
+
+    def _report_failed(self, exc: Exception) -> None:
+        import sys
+
+        print(f"warning: report.html not written ({type(exc).__name__}: {exc}); "
+              f"run `map report {self.out_dir}`", file=sys.stderr)
 
     def _write_loop_details(self, path: Path) -> None:
         """What the report needs beyond loops.csv, row for row: the measured relative pose of

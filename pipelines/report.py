@@ -40,6 +40,8 @@ SUSPECT_WEIGHT = 0.5
 TRUE_LOOP_M = 2.0
 FALSE_LOOP_M = 3.0
 MAP_IMAGE_PIXELS = 900
+# The report's figures, by key (file report_<key>.png), in the order the page shows them.
+FIGURES = ("top_view", "map", "drift", "loop_residuals", "errors", "degeneracy")
 
 COLOURS = {
     "odometry": "#e07b00", "optimized": "#1f5fbf", "truth": "#222222",
@@ -107,21 +109,26 @@ class ReportFacts:
 
 # -- reading ---------------------------------------------------------------------------
 
-def load_build_output(folder: str | Path, map_points: np.ndarray | None = None) -> BuildOutput:
-    """Read what the report needs from a `map build` output folder (``map_points``: the map
-    the caller still holds, which spares re-reading ``map.ply``)."""
+def load_build_output(
+    folder: str | Path, map_points: np.ndarray | None = None, summary: dict | None = None,
+) -> BuildOutput:
+    """Read what the report needs from a `map build` output folder. ``map_points`` and
+    ``summary``: what the caller (the build) still holds, which spares re-reading ``map.ply``
+    and lets the report start before the summary is written."""
     from slam.trajectory import read_tum
 
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"not a folder: {folder}")
-    missing = [name for name in REQUIRED_FILES if not (folder / name).is_file()]
+    required = [name for name in REQUIRED_FILES if summary is None or name != "summary.json"]
+    missing = [name for name in required if not (folder / name).is_file()]
     if missing:
         raise InputError(f"{folder} is not a `map build` output: missing {', '.join(missing)}")
-    try:
-        summary = json.loads((folder / "summary.json").read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{folder / 'summary.json'} is not valid JSON: {exc}") from None
+    if summary is None:
+        try:
+            summary = json.loads((folder / "summary.json").read_text())
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{folder / 'summary.json'} is not valid JSON: {exc}") from None
     with open(folder / "loops.csv", newline="") as f:
         loops = list(csv.DictReader(f))
     details = None
@@ -324,8 +331,9 @@ def figure_style():
     return matplotlib.rc_context({"axes.titley": 1.0})
 
 
-def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, str]:
-    """Write the PNGs into ``folder``; returns {key: file name}."""
+def _figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[str, ...] = FIGURES) -> dict[str, str]:
+    """Write the PNGs of ``keys`` (those the build's outputs have data for) into ``folder``;
+    returns {key: file name}."""
     from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.ticker import MaxNLocator
 
@@ -341,94 +349,97 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
     keyframes = build.keyframes[1][:, :3, 3]
 
     # Top view: trajectories, loop edges, degenerate stretches.
-    span = np.ptp(np.vstack([optimized[:, :2], odometry[:, :2]]), axis=0) + 2.0
-    fig = _figure(9, float(np.clip(8.0 * span[1] / span[0] + 1.8, 4.0, 10.0)), bottom=1.2)
-    ax = fig.subplots()
-    ax.plot(odometry[:, 0], odometry[:, 1], color=COLOURS["odometry"], lw=1.2, label="odometry")
-    ax.plot(optimized[:, 0], optimized[:, 1], color=COLOURS["optimized"], lw=1.2, label="optimized")
-    if facts.truth is not None:
-        aligned = np.linalg.inv(facts.truth["optimized"].ate.alignment) @ facts.truth["truth_poses"]
-        ax.plot(aligned[:, 0, 3], aligned[:, 1, 3], "--", color=COLOURS["truth"], lw=1.0,
-                label="ground truth (aligned to optimized)")
-    if facts.degeneracy is not None and facts.degeneracy["degenerate"].any():
-        where = facts.degeneracy["positions"][facts.degeneracy["degenerate"]]
-        ax.scatter(where[:, 0], where[:, 1], s=30, color=COLOURS["degenerate"], alpha=0.6,
-                   label="degenerate scans", zorder=1)
-    for kind, colour, width, alpha in (("rejected", COLOURS["rejected"], 0.5, 0.35),
-                                       ("accepted", COLOURS["accepted"], 1.4, 0.9)):
-        segments = [
-            keyframes[[row.query_id, row.match_id], :2] for row in facts.loops
-            if (row.accepted == (kind == "accepted")) and not row.suspect
-        ]
-        if segments:
-            ax.add_collection(LineCollection(segments, colors=colour, linewidths=width, alpha=alpha, zorder=3))
-        ax.plot([], [], color=colour, lw=width, label=f"{kind} loop candidates" if kind == "rejected" else "accepted loops")
-    suspects = [keyframes[[row.query_id, row.match_id], :2] for row in facts.loops if row.suspect]
-    if suspects:
-        ax.add_collection(LineCollection(suspects, colors=COLOURS["suspect"], linewidths=2.0, zorder=4))
-        ax.plot([], [], color=COLOURS["suspect"], lw=2.0, label="suspect loops")
-    ax.plot(*optimized[0, :2], "o", color="black", ms=5, label="start")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title("top view (map frame = first scan); loops drawn between optimized keyframes")
-    fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=4, fontsize=8, frameon=False)
-    ax.grid(alpha=0.3)
-    save(fig, "top_view")
+    if "top_view" in keys:
+        span = np.ptp(np.vstack([optimized[:, :2], odometry[:, :2]]), axis=0) + 2.0
+        fig = _figure(9, float(np.clip(8.0 * span[1] / span[0] + 1.8, 4.0, 10.0)), bottom=1.2)
+        ax = fig.subplots()
+        ax.plot(odometry[:, 0], odometry[:, 1], color=COLOURS["odometry"], lw=1.2, label="odometry")
+        ax.plot(optimized[:, 0], optimized[:, 1], color=COLOURS["optimized"], lw=1.2, label="optimized")
+        if facts.truth is not None:
+            aligned = np.linalg.inv(facts.truth["optimized"].ate.alignment) @ facts.truth["truth_poses"]
+            ax.plot(aligned[:, 0, 3], aligned[:, 1, 3], "--", color=COLOURS["truth"], lw=1.0,
+                    label="ground truth (aligned to optimized)")
+        if facts.degeneracy is not None and facts.degeneracy["degenerate"].any():
+            where = facts.degeneracy["positions"][facts.degeneracy["degenerate"]]
+            ax.scatter(where[:, 0], where[:, 1], s=30, color=COLOURS["degenerate"], alpha=0.6,
+                       label="degenerate scans", zorder=1)
+        for kind, colour, width, alpha in (("rejected", COLOURS["rejected"], 0.5, 0.35),
+                                           ("accepted", COLOURS["accepted"], 1.4, 0.9)):
+            segments = [
+                keyframes[[row.query_id, row.match_id], :2] for row in facts.loops
+                if (row.accepted == (kind == "accepted")) and not row.suspect
+            ]
+            if segments:
+                ax.add_collection(LineCollection(segments, colors=colour, linewidths=width, alpha=alpha, zorder=3))
+            ax.plot([], [], color=colour, lw=width, label=f"{kind} loop candidates" if kind == "rejected" else "accepted loops")
+        suspects = [keyframes[[row.query_id, row.match_id], :2] for row in facts.loops if row.suspect]
+        if suspects:
+            ax.add_collection(LineCollection(suspects, colors=COLOURS["suspect"], linewidths=2.0, zorder=4))
+            ax.plot([], [], color=COLOURS["suspect"], lw=2.0, label="suspect loops")
+        ax.plot(*optimized[0, :2], "o", color="black", ms=5, label="start")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title("top view (map frame = first scan); loops drawn between optimized keyframes")
+        fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=4, fontsize=8, frameon=False)
+        ax.grid(alpha=0.3)
+        save(fig, "top_view")
 
-    if build.map_points is not None and len(build.map_points):
+    if "map" in keys and build.map_points is not None and len(build.map_points):
         save(_map_figure(build.map_points, optimized), "map")
 
     # Correction per keyframe along the path, loops marked where they were closed.
-    fig = _figure(9, 5.5)
-    ax_m, ax_deg = fig.subplots(2, 1, sharex=True)
-    ax_m.plot(facts.keyframe_travel, facts.correction_m, color=COLOURS["optimized"], lw=1.3)
-    ax_deg.plot(facts.keyframe_travel, facts.correction_deg, color=COLOURS["odometry"], lw=1.3)
-    accepted = [row for row in facts.loops if row.accepted]
-    if accepted:  # one collection per axes: an axvline per loop (43 on the orchard bag, twice) drew slowly
-        marks = [[(facts.keyframe_travel[row.query_id], 0.0), (facts.keyframe_travel[row.query_id], 1.0)]
-                 for row in accepted]
-        colours = [COLOURS["suspect" if row.suspect else "accepted"] for row in accepted]
+    if "drift" in keys:
+        fig = _figure(9, 5.5)
+        ax_m, ax_deg = fig.subplots(2, 1, sharex=True)
+        ax_m.plot(facts.keyframe_travel, facts.correction_m, color=COLOURS["optimized"], lw=1.3)
+        ax_deg.plot(facts.keyframe_travel, facts.correction_deg, color=COLOURS["odometry"], lw=1.3)
+        accepted = [row for row in facts.loops if row.accepted]
+        if accepted:  # one collection per axes: an axvline per loop (43 on the orchard bag, twice) drew slowly
+            marks = [[(facts.keyframe_travel[row.query_id], 0.0), (facts.keyframe_travel[row.query_id], 1.0)]
+                     for row in accepted]
+            colours = [COLOURS["suspect" if row.suspect else "accepted"] for row in accepted]
+            for ax in (ax_m, ax_deg):
+                ax.add_collection(LineCollection(marks, colors=colours, linewidths=0.6, alpha=0.5,
+                                                 transform=ax.get_xaxis_transform()), autolim=False)
+        ax_m.set_ylabel("correction (m)")
+        ax_deg.set_ylabel("correction (deg)")
+        ax_deg.set_xlabel("distance travelled (m, odometry)")
+        ax_m.set_title("correction applied per keyframe (optimized vs odometry); vertical lines: accepted loops")
         for ax in (ax_m, ax_deg):
-            ax.add_collection(LineCollection(marks, colors=colours, linewidths=0.6, alpha=0.5,
-                                             transform=ax.get_xaxis_transform()), autolim=False)
-    ax_m.set_ylabel("correction (m)")
-    ax_deg.set_ylabel("correction (deg)")
-    ax_deg.set_xlabel("distance travelled (m, odometry)")
-    ax_m.set_title("correction applied per keyframe (optimized vs odometry); vertical lines: accepted loops")
-    for ax in (ax_m, ax_deg):
-        ax.grid(alpha=0.3)
-    save(fig, "drift")
-
-    with_residual = [row for row in facts.loops if row.accepted and np.isfinite(row.before_m)]
-    if with_residual:
-        fig = _figure(9, 3.6, top=0.5)
-        ax_m, ax_deg = fig.subplots(1, 2)
-        labels = np.arange(len(with_residual))
-        for ax, before, after, unit, threshold in (
-            (ax_m, [r.before_m for r in with_residual], [r.after_m for r in with_residual], "m", SUSPECT_TRANSLATION_M),
-            (ax_deg, [r.before_deg for r in with_residual], [r.after_deg for r in with_residual], "deg",
-             SUSPECT_ROTATION_DEG),
-        ):
-            ax.plot(labels, before, "o", color=COLOURS["odometry"], ms=4, label="before (odometry)")
-            ax.plot(labels, after, "s", color=COLOURS["optimized"], ms=4, label="after optimization")
-            flagged = [i for i, r in enumerate(with_residual) if r.suspect]
-            if flagged:
-                ax.plot(flagged, np.array(after)[flagged], "x", color=COLOURS["suspect"], ms=9, mew=2, label="suspect")
-            # The suspect threshold only where the residuals come near it: it would flatten them.
-            if max(before + after) > threshold / 2:
-                ax.axhline(threshold, color=COLOURS["suspect"], lw=0.8, ls=":", label="suspect above")
-            ax.set_ylim(bottom=0)
-            ax.set_xlim(-0.5, len(with_residual) - 0.5)
-            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-            ax.set_xlabel("accepted loop (in order)")
-            ax.set_ylabel(f"residual ({unit})")
             ax.grid(alpha=0.3)
-        ax_m.legend(fontsize=7, loc="best")
-        fig.suptitle("loop residual: measured relative pose vs the trajectory's", fontsize=10)
-        save(fig, "loop_residuals")
+        save(fig, "drift")
 
-    if facts.truth is not None:
+    if "loop_residuals" in keys:
+        with_residual = [row for row in facts.loops if row.accepted and np.isfinite(row.before_m)]
+        if with_residual:
+            fig = _figure(9, 3.6, top=0.5)
+            ax_m, ax_deg = fig.subplots(1, 2)
+            labels = np.arange(len(with_residual))
+            for ax, before, after, unit, threshold in (
+                (ax_m, [r.before_m for r in with_residual], [r.after_m for r in with_residual], "m", SUSPECT_TRANSLATION_M),
+                (ax_deg, [r.before_deg for r in with_residual], [r.after_deg for r in with_residual], "deg",
+                 SUSPECT_ROTATION_DEG),
+            ):
+                ax.plot(labels, before, "o", color=COLOURS["odometry"], ms=4, label="before (odometry)")
+                ax.plot(labels, after, "s", color=COLOURS["optimized"], ms=4, label="after optimization")
+                flagged = [i for i, r in enumerate(with_residual) if r.suspect]
+                if flagged:
+                    ax.plot(flagged, np.array(after)[flagged], "x", color=COLOURS["suspect"], ms=9, mew=2, label="suspect")
+                # The suspect threshold only where the residuals come near it: it would flatten them.
+                if max(before + after) > threshold / 2:
+                    ax.axhline(threshold, color=COLOURS["suspect"], lw=0.8, ls=":", label="suspect above")
+                ax.set_ylim(bottom=0)
+                ax.set_xlim(-0.5, len(with_residual) - 0.5)
+                ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+                ax.set_xlabel("accepted loop (in order)")
+                ax.set_ylabel(f"residual ({unit})")
+                ax.grid(alpha=0.3)
+            ax_m.legend(fontsize=7, loc="best")
+            fig.suptitle("loop residual: measured relative pose vs the trajectory's", fontsize=10)
+            save(fig, "loop_residuals")
+
+    if "errors" in keys and facts.truth is not None:
         fig = _figure(9, 3.8)
         ax = fig.subplots()
         for name in ("odometry", "optimized"):
@@ -442,7 +453,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path) -> dict[str, 
         ax.legend(fontsize=8)
         save(fig, "errors")
 
-    if facts.degeneracy is not None:
+    if "degeneracy" in keys and facts.degeneracy is not None:
         deg = facts.degeneracy
         fig = _figure(9, 4.8)
         ax_eig, ax_ratio = fig.subplots(2, 1, sharex=True)
@@ -721,39 +732,144 @@ def write_report(
     written first and the page last, each through a temporary name, so a failure never
     leaves a page pointing at missing images.
     """
-    from slam.trajectory import read_trajectory
+    with ReportWriter(out_dir, ground_truth, ground_truth_path, map_points) as writer:
+        writer.draw(FIGURES)
+        return writer.finish()
 
-    start = time.perf_counter()
-    out_dir = Path(out_dir)
-    build = load_build_output(out_dir, map_points)
-    truth_source = None
-    if ground_truth is None:
-        recorded = (build.summary.get("ground_truth") or {}).get("path")
-        if recorded and Path(recorded).is_file():
-            ground_truth = Path(recorded)
-    if isinstance(ground_truth, (str, Path)):
-        truth_source = str(ground_truth)
-        ground_truth = read_trajectory(ground_truth)
-    elif ground_truth is not None:
-        truth_source = str(ground_truth_path) if ground_truth_path is not None else "given to map build"
-    facts = compute_facts(build, ground_truth)
-    try:
-        scratch = Path(tempfile.mkdtemp(prefix=".report-", dir=out_dir))
-    except OSError as exc:
-        raise InputError(f"cannot write the report into {out_dir}: {exc}") from None
+
+class ReportWriter:
+    """``write_report`` in steps, for a build that has more to write meanwhile: the figures
+    can be drawn in a forked copy of the process (``draw_in_background``), and the summary
+    and the map can be handed in late, before ``finish`` writes the page.
+
+    Used as a context manager: leaving it without ``finish`` leaves nothing behind."""
+
+    def __init__(
+        self,
+        out_dir: str | Path,
+        ground_truth: tuple[np.ndarray, np.ndarray] | str | Path | None = None,
+        ground_truth_path: str | Path | None = None,
+        map_points: np.ndarray | None = None,
+        summary: dict | None = None,
+    ) -> None:
+        from slam.trajectory import read_trajectory
+
+        self._start = time.perf_counter()
+        self.out_dir = Path(out_dir)
+        self.build = load_build_output(self.out_dir, map_points, summary)
+        self.truth_source = None
+        if ground_truth is None:
+            recorded = (self.build.summary.get("ground_truth") or {}).get("path")
+            if recorded and Path(recorded).is_file():
+                ground_truth = Path(recorded)
+        if isinstance(ground_truth, (str, Path)):
+            self.truth_source = str(ground_truth)
+            ground_truth = read_trajectory(ground_truth)
+        elif ground_truth is not None:
+            self.truth_source = str(ground_truth_path) if ground_truth_path is not None else "given to map build"
+        self.facts = compute_facts(self.build, ground_truth)
+        try:
+            self._scratch = Path(tempfile.mkdtemp(prefix=".report-", dir=self.out_dir))
+        except OSError as exc:
+            raise InputError(f"cannot write the report into {self.out_dir}: {exc}") from None
+        self.images: dict[str, str] = {}
+        self._background: _BackgroundFigures | None = None
+
+    def __enter__(self) -> "ReportWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._background is not None:
+            self._background.cancel()
+        for leftover in self._scratch.iterdir():
+            leftover.unlink()
+        self._scratch.rmdir()
+
+    def complete(self, summary: dict, map_points: np.ndarray | None) -> None:
+        """Hand in what the caller had not yet when the writer started: the summary (for
+        the page) and the map (for the map figure)."""
+        self.build.summary = summary
+        self.build.map_points = map_points
+
+    def draw(self, keys: tuple[str, ...]) -> None:
+        """Draw the figures of ``keys`` here and now."""
+        with figure_style():
+            self.images.update(_figures(self.build, self.facts, self._scratch, keys))
+
+    def draw_in_background(self, keys: tuple[str, ...]) -> None:
+        """Draw the figures of ``keys`` in a forked copy of this process, which has the data
+        without a copy, while this one goes on; ``finish`` collects them. Where fork is not
+        the platform's way (macOS, Windows), they are drawn here at once."""
+        import sys
+
+        if not sys.platform.startswith("linux"):
+            self.draw(keys)
+            return
+        self._background = _BackgroundFigures(self, keys)
+
+    def finish(self) -> Path:
+        """Collect the background figures, write the page, move it all into ``out_dir``."""
+        if self._background is not None:
+            self.images.update(self._background.result())
+            self._background = None
+        ordered = {key: self.images[key] for key in FIGURES if key in self.images}
+        page = render_html(self.build, self.facts, ordered, self.truth_source, time.perf_counter() - self._start)
+        (self._scratch / REPORT_NAME).write_text(page, encoding="utf-8")
+        for name in ordered.values():
+            os.replace(self._scratch / name, self.out_dir / name)
+        for stale in self.out_dir.glob(f"{IMAGE_PREFIX}*.png"):
+            if stale.name not in ordered.values():
+                stale.unlink()
+        os.replace(self._scratch / REPORT_NAME, self.out_dir / REPORT_NAME)
+        return self.out_dir / REPORT_NAME
+
+
+class _BackgroundFigures:
+    """Figures drawn by a forked child, which answers with the files it wrote or with why it
+    could not. Forked, not spawned: the child needs the build's data and matplotlib, both
+    already in this process; it runs neither OpenMP nor torch, whose thread pools a fork
+    does not carry over."""
+
+    # A child that neither answers nor dies in this time is stuck: the figures are then
+    # drawn here instead.
+    TIMEOUT_S = 300.0
+
+    def __init__(self, writer: ReportWriter, keys: tuple[str, ...]) -> None:
+        import multiprocessing
+
+        self._writer, self._keys = writer, keys
+        context = multiprocessing.get_context("fork")
+        self._answer, reply = context.Pipe(duplex=False)
+        self._process = context.Process(target=_draw_and_reply, args=(writer, keys, reply),
+                                        name="loopmap-report", daemon=True)
+        self._process.start()
+        reply.close()
+
+    def result(self) -> dict[str, str]:
+        try:
+            answered = self._answer.poll(self.TIMEOUT_S)
+            kind, payload = self._answer.recv() if answered else ("stuck", None)
+        except EOFError:  # died without a word (killed)
+            kind, payload = "gone", None
+        self.cancel()
+        if kind == "error":
+            raise RuntimeError(payload)
+        if kind != "images":
+            with figure_style():
+                return _figures(self._writer.build, self._writer.facts, self._writer._scratch, self._keys)
+        return payload
+
+    def cancel(self) -> None:
+        if self._process.is_alive():
+            self._process.terminate()
+        self._process.join()
+        self._answer.close()
+
+
+def _draw_and_reply(writer: ReportWriter, keys: tuple[str, ...], reply) -> None:
     try:
         with figure_style():
-            images = _figures(build, facts, scratch)
-        page = render_html(build, facts, images, truth_source, time.perf_counter() - start)
-        (scratch / REPORT_NAME).write_text(page, encoding="utf-8")
-        for name in images.values():
-            os.replace(scratch / name, out_dir / name)
-        for stale in out_dir.glob(f"{IMAGE_PREFIX}*.png"):
-            if stale.name not in images.values():
-                stale.unlink()
-        os.replace(scratch / REPORT_NAME, out_dir / REPORT_NAME)
-    finally:
-        for leftover in scratch.iterdir():
-            leftover.unlink()
-        scratch.rmdir()
-    return out_dir / REPORT_NAME
+            images = _figures(writer.build, writer.facts, writer._scratch, keys)
+        reply.send(("images", images))
+    except BaseException as exc:  # noqa: BLE001 -- told to the parent, which raises it
+        reply.send(("error", f"{type(exc).__name__}: {exc}"))

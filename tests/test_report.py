@@ -212,6 +212,77 @@ def test_degeneracy_is_plotted_when_the_build_wrote_it(orchard_build, tmp_path: 
     assert "report_errors.png" in page.images
 
 
+def _report_copy(out: Path, tmp_path: Path, name: str) -> Path:
+    copy = tmp_path / name
+    copy.mkdir()
+    for path in out.iterdir():
+        if not path.name.startswith("report"):
+            shutil.copy(path, copy)
+    return copy
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="figures are drawn in a fork on Linux only")
+def test_figures_drawn_in_a_fork_are_those_drawn_in_process(orchard_build, tmp_path: Path) -> None:
+    """`map build` draws the report's figures in a forked copy of itself while it writes the
+    map: the page and its images are the same as `map report` draws in one process."""
+    from pipelines.report import FIGURES, ReportWriter
+
+    sim, out = orchard_build
+    here, forked = _report_copy(out, tmp_path, "here"), _report_copy(out, tmp_path, "forked")
+    write_report(here)
+    with ReportWriter(forked) as writer:
+        writer.draw_in_background(FIGURES)
+        assert writer._background is not None and writer._background._process.pid is not None
+        writer.finish()
+    images = sorted(path.name for path in here.glob("report_*.png"))
+    assert len(images) >= 5 and images == sorted(path.name for path in forked.glob("report_*.png"))
+    for name in images:
+        assert (here / name).read_bytes() == (forked / name).read_bytes(), name
+    assert [path.name for path in forked.iterdir() if path.name.startswith(".report-")] == []
+    _check_page(forked)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="figures are drawn in a fork on Linux only")
+def test_a_fork_that_dies_or_fails_leaves_no_broken_report(orchard_build, tmp_path: Path, monkeypatch) -> None:
+    """A fork killed before it answers (out of memory) gets its figures drawn in the build
+    process instead; one whose drawing raised fails the report with the fork's error."""
+    import os
+
+    import pipelines.report as report
+    from pipelines.report import FIGURES, ReportWriter
+
+    _, out = orchard_build
+    parent = os.getpid()
+    draw = report._figures
+
+    def dies_in_the_fork(*args, **kwargs):
+        if os.getpid() != parent:
+            os._exit(9)
+        return draw(*args, **kwargs)
+
+    monkeypatch.setattr(report, "_figures", dies_in_the_fork)
+    killed = _report_copy(out, tmp_path, "killed")
+    with ReportWriter(killed) as writer:
+        writer.draw_in_background(FIGURES)
+        writer.finish()
+    page, _ = _check_page(killed)
+    assert "report_top_view.png" in page.images and "report_map.png" in page.images
+
+    def fails_in_the_fork(*args, **kwargs):
+        if os.getpid() != parent:
+            raise ValueError("no room for a figure")
+        return draw(*args, **kwargs)
+
+    monkeypatch.setattr(report, "_figures", fails_in_the_fork)
+    failed = _report_copy(out, tmp_path, "failed")
+    with ReportWriter(failed) as writer:
+        writer.draw_in_background(FIGURES)
+        with pytest.raises(RuntimeError, match="ValueError: no room for a figure"):
+            writer.finish()
+    assert sorted(path.name for path in failed.iterdir()) == sorted(path.name for path in killed.iterdir()
+                                                                     if not path.name.startswith("report"))
+
+
 # -- the real balm bag --------------------------------------------------------------------
 
 def test_balm_build_report_renders_without_ground_truth(balm_build: Path) -> None:

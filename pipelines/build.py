@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from slam import release_freed_memory
 from slam.config import LoopmapConfig
 from slam.errors import InputError
 from slam.geometry import rotation_angle
@@ -116,30 +117,33 @@ class BuildPipeline:
     # -- the steps, in order -------------------------------------------------------------
     def run(self) -> dict:
         from pipelines.output import staged_output_dir
+        from slam.odometry.process import OdometryProcess
 
         start = time.perf_counter()
-        self._track()
-        self._optimize()
-        self._correct_trajectory()
-        with staged_output_dir(self.out_dir, self.force) as staging, ExitStack() as report_context:
-            self._write_trajectories_and_loops(staging)
-            # The report's figures but the map's are drawn by a forked copy of this process
-            # while this one assembles the map and writes it and map.db.
-            report = report_context.enter_context(self._start_report(staging)) if self.report else None
-            self._assemble_map()
-            self.wall_time = time.perf_counter() - start
-            self._write_map_and_summary(staging)
-            if report is not None:
-                self._finish_report(report)
+        with ExitStack() as owned:
+            front_end = self.front_end or owned.enter_context(OdometryProcess())
+            self._track(front_end)
+            self._optimize()
+            self._correct_trajectory()
+            with staged_output_dir(self.out_dir, self.force) as staging, ExitStack() as report_context:
+                self._write_trajectories_and_loops(staging)
+                self._assemble_map()
+                self.wall_time = time.perf_counter() - start
+                # The report's figures but the map's are drawn by the odometry process, done
+                # with the scans, while this one writes the map and map.db. Not before the
+                # map is assembled: the two processes' memory would then peak together.
+                report = report_context.enter_context(self._start_report(staging, front_end)) if self.report else None
+                self._write_map_and_summary(staging)
+                if report is not None:
+                    self._finish_report(report)
         return self.summary
 
-    def _track(self) -> None:
+    def _track(self, front_end: OdometryProcess) -> None:
         """One pass over the scans: reading and odometry in a process of their own
         (``slam.odometry.process``), keyframes, places and loop candidates here, at once."""
         from slam.keyframes import KeyframeTracker
         from slam.loops import LoopDetector
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
-        from slam.odometry.process import OdometryProcess
 
         uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
         self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
@@ -148,17 +152,16 @@ class BuildPipeline:
         # voxelize it coarser: keeping every place at full resolution was most of a long
         # build's memory.
         kept_place_voxel = min(self.config.loops.verification.voxel_size, self.config.database.place_voxel_size)
-        front_end = self.front_end
-        with self._progress_bar() as advance, ExitStack() as owned:
-            if front_end is None:
-                front_end = owned.enter_context(OdometryProcess())
+        # The report's figures are drawn by the odometry process after the scans.
+        report_modules = ("pipelines.report", "matplotlib.figure", "matplotlib.backends.backend_agg")
+        with self._progress_bar() as advance:
             scans = front_end.scans(
                 self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
                 self.config.input.min_points, sweep_voxel=self.tracker.sweep_voxel_size,
+                then_import=report_modules if self.report else (),
             )
             importer = self._import_in_background(
-                ["scipy.spatial", "faiss", "open3d", "gtsam"]
-                + (["matplotlib.figure", "matplotlib.backends.backend_agg"] if self.report else [])
+                ["scipy.spatial", "faiss", "open3d", "gtsam"] + (list(report_modules[1:]) if self.report else [])
             )
             for registered in scans:
                 advance()
@@ -239,8 +242,10 @@ class BuildPipeline:
                 self.tracker.segments, self.graph.poses, self.config.mapping.voxel_size
             )
         # The segments are in the map now; the outputs still to write (map.db, the report)
-        # need the places only, and the segments are the largest thing the build holds.
+        # need the places only, and the segments are the largest thing the build holds:
+        # handed back, not only freed, as the odometry process draws the report meanwhile.
         self.tracker.segments.clear()
+        release_freed_memory()
 
     def _write_trajectories_and_loops(self, staging: Path) -> None:
         """The outputs known once the graph is optimized: all the report reads but the map
@@ -329,8 +334,8 @@ class BuildPipeline:
     # The report is derived from the other outputs: a failure in it must not throw away the
     # map (`map report OUT_DIR` can write it again).
     @contextmanager
-    def _start_report(self, staging: Path):
-        """A ``ReportWriter`` drawing all figures but the map's in the background, or None
+    def _start_report(self, staging: Path, front_end: OdometryProcess):
+        """A ``ReportWriter`` whose figures but the map's the odometry process draws, or None
         when it could not start (said on stderr)."""
         from pipelines.report import FIGURES, ReportWriter
 
@@ -342,12 +347,7 @@ class BuildPipeline:
             yield None
             return
         with writer:
-            try:
-                writer.draw_in_background(tuple(key for key in FIGURES if key != "map"))
-            except Exception as exc:  # noqa: BLE001
-                self._report_failed(exc)
-                yield None
-                return
+            writer.draw_elsewhere(tuple(key for key in FIGURES if key != "map"), front_end.call)
             yield writer
 
     def _finish_report(self, writer) -> None:

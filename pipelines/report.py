@@ -14,6 +14,7 @@ import html
 import json
 import os
 import re
+import shutil
 import tempfile
 import time
 from collections import Counter
@@ -739,8 +740,8 @@ def write_report(
 
 class ReportWriter:
     """``write_report`` in steps, for a build that has more to write meanwhile: the figures
-    can be drawn in a forked copy of the process (``draw_in_background``), and the summary
-    and the map can be handed in late, before ``finish`` writes the page.
+    can be drawn by another process (``draw_elsewhere``), and the summary and the map can be
+    handed in late (``complete``), before ``finish`` writes the page.
 
     Used as a context manager: leaving it without ``finish`` leaves nothing behind."""
 
@@ -773,17 +774,14 @@ class ReportWriter:
         except OSError as exc:
             raise InputError(f"cannot write the report into {self.out_dir}: {exc}") from None
         self.images: dict[str, str] = {}
-        self._background: _BackgroundFigures | None = None
+        self._elsewhere: tuple[tuple[str, ...], object] | None = None  # (keys, pending call)
 
     def __enter__(self) -> "ReportWriter":
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._background is not None:
-            self._background.cancel()
-        for leftover in self._scratch.iterdir():
-            leftover.unlink()
-        self._scratch.rmdir()
+        # ignore_errors: a process drawing elsewhere may still be writing into it.
+        shutil.rmtree(self._scratch, ignore_errors=True)
 
     def complete(self, summary: dict, map_points: np.ndarray | None) -> None:
         """Hand in what the caller had not yet when the writer started: the summary (for
@@ -793,25 +791,32 @@ class ReportWriter:
 
     def draw(self, keys: tuple[str, ...]) -> None:
         """Draw the figures of ``keys`` here and now."""
-        with figure_style():
-            self.images.update(_figures(self.build, self.facts, self._scratch, keys))
+        self.images.update(draw_figures(self.build, self.facts, self._scratch, keys))
 
-    def draw_in_background(self, keys: tuple[str, ...]) -> None:
-        """Draw the figures of ``keys`` in a forked copy of this process, which has the data
-        without a copy, while this one goes on; ``finish`` collects them. Where fork is not
-        the platform's way (macOS, Windows), they are drawn here at once."""
-        import sys
-
-        if not sys.platform.startswith("linux"):
-            self.draw(keys)
-            return
-        self._background = _BackgroundFigures(self, keys)
+    def draw_elsewhere(self, keys: tuple[str, ...], call) -> None:
+        """Have ``call(draw_figures, ...)`` draw the figures of ``keys`` (another process's
+        ``call``, as ``slam.odometry.process.OdometryProcess.call``, returning something
+        with a ``result()``); ``finish`` collects them, or draws them here if that failed."""
+        try:
+            self._elsewhere = keys, call(draw_figures, self.build, self.facts, self._scratch, keys)
+        except Exception:  # noqa: BLE001 -- a process gone: drawn here at the end instead
+            self._elsewhere = keys, None
 
     def finish(self) -> Path:
-        """Collect the background figures, write the page, move it all into ``out_dir``."""
-        if self._background is not None:
-            self.images.update(self._background.result())
-            self._background = None
+        """Collect the figures drawn elsewhere, write the page, move it all into ``out_dir``."""
+        if self._elsewhere is not None:
+            keys, pending = self._elsewhere
+            self._elsewhere = None
+            drawn = None
+            if pending is not None:
+                try:
+                    drawn = pending.result()
+                except Exception:  # noqa: BLE001 -- drawn here instead, which raises if the figures are at fault
+                    drawn = None
+            if drawn is None:
+                self.draw(keys)
+            else:
+                self.images.update(drawn)
         ordered = {key: self.images[key] for key in FIGURES if key in self.images}
         page = render_html(self.build, self.facts, ordered, self.truth_source, time.perf_counter() - self._start)
         (self._scratch / REPORT_NAME).write_text(page, encoding="utf-8")
@@ -824,52 +829,8 @@ class ReportWriter:
         return self.out_dir / REPORT_NAME
 
 
-class _BackgroundFigures:
-    """Figures drawn by a forked child, which answers with the files it wrote or with why it
-    could not. Forked, not spawned: the child needs the build's data and matplotlib, both
-    already in this process; it runs neither OpenMP nor torch, whose thread pools a fork
-    does not carry over."""
-
-    # A child that neither answers nor dies in this time is stuck: the figures are then
-    # drawn here instead.
-    TIMEOUT_S = 300.0
-
-    def __init__(self, writer: ReportWriter, keys: tuple[str, ...]) -> None:
-        import multiprocessing
-
-        self._writer, self._keys = writer, keys
-        context = multiprocessing.get_context("fork")
-        self._answer, reply = context.Pipe(duplex=False)
-        self._process = context.Process(target=_draw_and_reply, args=(writer, keys, reply),
-                                        name="loopmap-report", daemon=True)
-        self._process.start()
-        reply.close()
-
-    def result(self) -> dict[str, str]:
-        try:
-            answered = self._answer.poll(self.TIMEOUT_S)
-            kind, payload = self._answer.recv() if answered else ("stuck", None)
-        except EOFError:  # died without a word (killed)
-            kind, payload = "gone", None
-        self.cancel()
-        if kind == "error":
-            raise RuntimeError(payload)
-        if kind != "images":
-            with figure_style():
-                return _figures(self._writer.build, self._writer.facts, self._writer._scratch, self._keys)
-        return payload
-
-    def cancel(self) -> None:
-        if self._process.is_alive():
-            self._process.terminate()
-        self._process.join()
-        self._answer.close()
-
-
-def _draw_and_reply(writer: ReportWriter, keys: tuple[str, ...], reply) -> None:
-    try:
-        with figure_style():
-            images = _figures(writer.build, writer.facts, writer._scratch, keys)
-        reply.send(("images", images))
-    except BaseException as exc:  # noqa: BLE001 -- told to the parent, which raises it
-        reply.send(("error", f"{type(exc).__name__}: {exc}"))
+def draw_figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[str, ...]) -> dict[str, str]:
+    """The figures of ``keys`` drawn into ``folder``, {key: file name}: what
+    ``ReportWriter.draw_elsewhere`` has another process run."""
+    with figure_style():
+        return _figures(build, facts, folder, keys)

@@ -22,3 +22,17 @@ def preload_modules(names: list[str] | tuple[str, ...]) -> None:
             importlib.import_module(name)
         except ImportError:
             continue
+
+
+def release_freed_memory() -> None:
+    """Collect garbage and hand the heap's free pages back to the system (glibc's
+    ``malloc_trim``): numpy arrays of a few hundred kB are freed into the heap, where they
+    stay resident until then. A no-op where the C library is not glibc."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass

@@ -323,6 +323,31 @@ def test_an_odometry_process_reads_one_input(real_data: Path) -> None:
             front_end.scans(real_data / "balm_ouster" / "bag", None, (0, 3), config, 1)
 
 
+def test_the_odometry_process_runs_the_callers_calls_after_its_scans(real_data: Path) -> None:
+    """Done with the scans, the process frees its local map and runs what the build hands it
+    (the report's figures): results come back, and a call's error is raised here by name."""
+    import math
+    import os
+
+    import pytest
+
+    from slam.config import load_config
+    from slam.odometry.process import OdometryProcess
+
+    config = load_config("default", {"odometry": {"max_threads": 1}}).odometry
+    with OdometryProcess() as front_end:
+        scans = front_end.scans(real_data / "balm_ouster" / "bag", None, (0, 3), config, 1, then_import=("json",))
+        assert len(list(scans)) == 3
+        assert front_end.call(os.getpid).result() == front_end._process.pid != os.getpid()
+        assert front_end.call(math.hypot, 3.0, 4.0).result() == 5.0
+        with pytest.raises(RuntimeError, match="ValueError: math domain error"):
+            front_end.call(math.sqrt, -1.0).result()
+        assert front_end.call(sorted, [2, 1]).result() == [1, 2]  # still serving after an error
+        front_end._process.kill()
+        with pytest.raises(RuntimeError, match="ended without a word"):
+            front_end.call(os.getpid).result()
+
+
 def _ends_within(pids: list[int], seconds: float) -> bool:
     """True once none of ``pids`` runs (gone or a zombie) within ``seconds``."""
     import time

@@ -221,66 +221,47 @@ def _report_copy(out: Path, tmp_path: Path, name: str) -> Path:
     return copy
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="figures are drawn in a fork on Linux only")
-def test_figures_drawn_in_a_fork_are_those_drawn_in_process(orchard_build, tmp_path: Path) -> None:
-    """`map build` draws the report's figures in a forked copy of itself while it writes the
-    map: the page and its images are the same as `map report` draws in one process."""
+def test_figures_drawn_by_the_odometry_process_are_those_drawn_here(orchard_build, tmp_path: Path) -> None:
+    """`map build` has the odometry process, done with the scans, draw the report's figures
+    while it writes the map: the page and its images are those `map report` draws alone."""
     from pipelines.report import FIGURES, ReportWriter
-
-    sim, out = orchard_build
-    here, forked = _report_copy(out, tmp_path, "here"), _report_copy(out, tmp_path, "forked")
-    write_report(here)
-    with ReportWriter(forked) as writer:
-        writer.draw_in_background(FIGURES)
-        assert writer._background is not None and writer._background._process.pid is not None
-        writer.finish()
-    images = sorted(path.name for path in here.glob("report_*.png"))
-    assert len(images) >= 5 and images == sorted(path.name for path in forked.glob("report_*.png"))
-    for name in images:
-        assert (here / name).read_bytes() == (forked / name).read_bytes(), name
-    assert [path.name for path in forked.iterdir() if path.name.startswith(".report-")] == []
-    _check_page(forked)
-
-
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="figures are drawn in a fork on Linux only")
-def test_a_fork_that_dies_or_fails_leaves_no_broken_report(orchard_build, tmp_path: Path, monkeypatch) -> None:
-    """A fork killed before it answers (out of memory) gets its figures drawn in the build
-    process instead; one whose drawing raised fails the report with the fork's error."""
-    import os
-
-    import pipelines.report as report
-    from pipelines.report import FIGURES, ReportWriter
+    from slam.odometry.process import OdometryProcess
 
     _, out = orchard_build
-    parent = os.getpid()
-    draw = report._figures
+    here, elsewhere = _report_copy(out, tmp_path, "here"), _report_copy(out, tmp_path, "elsewhere")
+    write_report(here)
+    calls = []
+    with OdometryProcess() as worker, ReportWriter(elsewhere) as writer:
+        def call(function, *arguments):
+            calls.append(function.__name__)
+            return worker.call(function, *arguments)
 
-    def dies_in_the_fork(*args, **kwargs):
-        if os.getpid() != parent:
-            os._exit(9)
-        return draw(*args, **kwargs)
-
-    monkeypatch.setattr(report, "_figures", dies_in_the_fork)
-    killed = _report_copy(out, tmp_path, "killed")
-    with ReportWriter(killed) as writer:
-        writer.draw_in_background(FIGURES)
+        writer.draw_elsewhere(FIGURES, call)
         writer.finish()
-    page, _ = _check_page(killed)
-    assert "report_top_view.png" in page.images and "report_map.png" in page.images
+    assert calls == ["draw_figures"]
+    images = sorted(path.name for path in here.glob("report_*.png"))
+    assert len(images) >= 5 and images == sorted(path.name for path in elsewhere.glob("report_*.png"))
+    for name in images:
+        assert (here / name).read_bytes() == (elsewhere / name).read_bytes(), name
+    assert [path.name for path in elsewhere.iterdir() if path.name.startswith(".report-")] == []
+    _check_page(elsewhere)
 
-    def fails_in_the_fork(*args, **kwargs):
-        if os.getpid() != parent:
-            raise ValueError("no room for a figure")
-        return draw(*args, **kwargs)
 
-    monkeypatch.setattr(report, "_figures", fails_in_the_fork)
-    failed = _report_copy(out, tmp_path, "failed")
-    with ReportWriter(failed) as writer:
-        writer.draw_in_background(FIGURES)
-        with pytest.raises(RuntimeError, match="ValueError: no room for a figure"):
-            writer.finish()
-    assert sorted(path.name for path in failed.iterdir()) == sorted(path.name for path in killed.iterdir()
-                                                                     if not path.name.startswith("report"))
+def test_figures_are_drawn_here_when_the_other_process_is_gone(orchard_build, tmp_path: Path) -> None:
+    """An odometry process killed (for memory) before it answered: the build process draws
+    the figures itself, and the report is whole."""
+    from pipelines.report import FIGURES, ReportWriter
+    from slam.odometry.process import OdometryProcess
+
+    _, out = orchard_build
+    folder = _report_copy(out, tmp_path, "gone")
+    with OdometryProcess() as worker, ReportWriter(folder) as writer:
+        worker._process.kill()
+        worker._process.join()
+        writer.draw_elsewhere(FIGURES, worker.call)
+        writer.finish()
+    page, _ = _check_page(folder)
+    assert {"report_top_view.png", "report_map.png", "report_drift.png"} <= set(page.images)
 
 
 # -- the real balm bag --------------------------------------------------------------------

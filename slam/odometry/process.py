@@ -8,8 +8,9 @@ the keyframe stage took 7 s beside odometry instead of 1 s alone, and the build 
 than doing both in turn). Here the front end runs in a spawned child process and hands each
 registered scan over a bounded queue, so on two cores both halves run at once. Nothing
 downstream feeds back into odometry: the results are those of running both in turn.
-The child holds only the reader and the odometry's local map (~140 MiB) and is gone before
-the map assembly and the outputs. It is spawned before it is told what to read, and imports its
+The child holds only the reader and the odometry's local map (~140 MiB); after the last scan
+it hands that memory back and runs the caller's calls (``OdometryProcess.call``: the build's
+report figures, on the core the odometry leaves free). It is spawned before it is told what to read, and imports its
 libraries meanwhile: `map build` spawns it first thing, so that its start overlaps with the
 parent's loading of the config and checking of the input (the first scan came 0.2 s sooner on
 hku_mb_livox).
@@ -24,10 +25,10 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 from slam.config import OdometryConfig
-from slam import preload_modules
+from slam import preload_modules, release_freed_memory
 from slam.errors import InputError
 from slam.odometry import OdometryStep
 
@@ -101,13 +102,31 @@ def _next_job(jobs, parent: int) -> tuple | None:
 def _serve(jobs, out, parent: int) -> None:
     try:
         preload_modules(_PRELOADED)
-        job = _next_job(jobs, parent)
     except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
         _put(out, ("crash", traceback.format_exc()), parent)
         _wait_until_taken(out, parent)
         return
-    if job is not None:
-        _run_front_end(out, *job, parent)
+    while (job := _next_job(jobs, parent)) is not None:
+        kind, *arguments = job
+        if kind == "scans":
+            *arguments, then_import = arguments
+            _run_front_end(out, *arguments, parent)
+            # The process stays for the caller's calls: its local map, freed, is handed back
+            # (its resident memory counts with the build's).
+            release_freed_memory()
+            preload_modules(then_import)
+        else:
+            _run_call(out, *arguments, parent)
+    _wait_until_taken(out, parent)
+
+
+def _run_call(out, function, arguments: tuple, parent: int) -> None:
+    try:
+        result = function(*arguments)
+    except BaseException as exc:  # noqa: BLE001 -- told to the parent, which raises it
+        _put(out, ("call-error", f"{type(exc).__name__}: {exc}"), parent)
+        return
+    _put(out, ("result", result), parent)
 
 
 def _falling_behind(out, behind_at: int) -> bool:
@@ -160,7 +179,6 @@ def _run_front_end(
         _put(out, ("input-error", str(exc)), parent)
     except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
         _put(out, ("crash", traceback.format_exc()), parent)
-    _wait_until_taken(out, parent)
 
 
 class OdometryProcess:
@@ -195,6 +213,9 @@ class OdometryProcess:
             self._process.terminate()
         self._process.join()
         for channel in (self._jobs, self._queue):
+            # With the process gone, a job still in the pipe (a call's arguments beyond the
+            # pipe's buffer) would keep the feeder thread writing forever: drop it.
+            channel.cancel_join_thread()
             channel.close()
             channel.join_thread()
         # Dropped here, their semaphores are released now: `map` leaves without the
@@ -205,18 +226,29 @@ class OdometryProcess:
     def scans(
         self, input_path: str | Path, topic: str | None, scan_range: tuple | None,
         config: OdometryConfig, min_points: int, sweep_voxel: float | None = None,
+        then_import: tuple[str, ...] = (),
     ) -> Iterator[RegisteredScan]:
         """The registered scans of ``input_path`` in order (opened as ``slam.io.open_source``
         does, windowed by ``scan_range`` = (start, stop[, step])); the process reads from now
         on, before the first scan is asked for. With ``sweep_voxel``, the only
         ``Sweep.deskewed_sample`` the caller takes, the process computes that sample itself
-        (``Sweep.keep_sample``) whenever the caller falls behind it."""
+        (``Sweep.keep_sample``) whenever the caller falls behind it. After the last scan the
+        process frees its local map and imports ``then_import``, for the calls to come."""
         if self._given:
             raise RuntimeError("an odometry process reads one input only")
         self._given = True
         behind_at = max(1, self._queue_depth // 2)
-        self._jobs.put((str(input_path), topic, scan_range, config, min_points, sweep_voxel, behind_at))
+        self._jobs.put(
+            ("scans", str(input_path), topic, scan_range, config, min_points, sweep_voxel, behind_at, then_import)
+        )
         return self._stream()
+
+    def call(self, function: Callable, *arguments) -> "PendingCall":
+        """Run ``function(*arguments)`` in the process once it is done with the scans (both
+        pickled; a function by its module and name): the caller's own work after the scans,
+        on the core the odometry leaves free. The result is ``PendingCall.result()``."""
+        self._jobs.put(("call", function, arguments))
+        return PendingCall(self)
 
     def _next_message(self) -> tuple:
         while True:
@@ -227,6 +259,14 @@ class OdometryProcess:
                     raise RuntimeError(
                         f"the odometry process ended without a word (exit code {self._process.exitcode})"
                     ) from None
+
+    def _result(self):
+        kind, payload = self._next_message()
+        if kind == "call-error":
+            raise RuntimeError(payload)
+        if kind != "result":
+            raise RuntimeError(f"the odometry process answered a call with {kind!r}")
+        return payload
 
     def _stream(self) -> Iterator[RegisteredScan]:
         while True:
@@ -241,3 +281,14 @@ class OdometryProcess:
                 raise InputError(payload)
             else:
                 raise RuntimeError(f"the odometry process failed:\n{payload}")
+
+
+class PendingCall:
+    """A call handed to an ``OdometryProcess``; ``result()`` waits for it, and raises a
+    ``RuntimeError`` with the call's error, or when the process ended without answering."""
+
+    def __init__(self, process: OdometryProcess) -> None:
+        self._process = process
+
+    def result(self):
+        return self._process._result()

@@ -209,13 +209,15 @@ class OdometryProcess:
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._process.is_alive():
+        gone = not self._process.is_alive()
+        if not gone:
             self._process.terminate()
         self._process.join()
+        if gone:
+            # It died before taking every job: one still in the pipe (a call's arguments,
+            # beyond the pipe's buffer) would keep the feeder thread writing forever.
+            self._jobs.cancel_join_thread()
         for channel in (self._jobs, self._queue):
-            # With the process gone, a job still in the pipe (a call's arguments beyond the
-            # pipe's buffer) would keep the feeder thread writing forever: drop it.
-            channel.cancel_join_thread()
             channel.close()
             channel.join_thread()
         # Dropped here, their semaphores are released now: `map` leaves without the

@@ -10,10 +10,10 @@ registered scan over a bounded queue, so on two cores both halves run at once. N
 downstream feeds back into odometry: the results are those of running both in turn.
 The child holds only the reader and the odometry's local map (~140 MiB); after the last scan
 it hands that memory back and runs the caller's calls (``OdometryProcess.call``: the build's
-report figures, on the core the odometry leaves free). It is spawned before it is told what to read, and imports its
-libraries meanwhile: `map build` spawns it first thing, so that its start overlaps with the
-parent's loading of the config and checking of the input (the first scan came 0.2 s sooner on
-hku_mb_livox).
+report figures, on the core the odometry leaves free). It is spawned before it is told what
+to read, and imports its libraries meanwhile: `map build` spawns it first thing, so that its
+start overlaps with the parent's loading of the config and checking of the input (the first
+scan came 0.2 s sooner on hku_mb_livox).
 """
 
 from __future__ import annotations

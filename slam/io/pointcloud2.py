@@ -197,17 +197,25 @@ def normalise_point_time(raw: np.ndarray, stamp_ns: int) -> tuple[np.ndarray, st
     if raw.dtype.kind in "iu":
         return raw.astype(np.float64) * 1e-9, "integer nanoseconds relative to the header stamp"
     values = raw.astype(np.float64)
-    finite = values[np.isfinite(values)]
+    finite_mask = np.isfinite(values)
+    # The common all-finite message is read in place: no copy of its finite values.
+    finite = values if finite_mask.all() else values[finite_mask]
     if finite.size == 0:
         return values, "seconds relative to the header stamp"
-    span = float(finite.max() - finite.min())
+    lowest, highest = float(finite.min()), float(finite.max())
+    span = highest - lowest
     units = ((1.0, "seconds"), (1e-3, "milliseconds"), (1e-6, "microseconds"))
     scale, unit = next(
         ((s, u) for s, u in units if span * s <= MAX_SWEEP_DURATION_S), (1e-9, "nanoseconds")
     )
-    typical = float(np.median(finite)) * scale
+    # The median lies between the extremes: when both are within a sweep of zero, so is it,
+    # and the sort it takes is spared (a quarter of reading a message's times).
+    if max(abs(lowest), abs(highest)) * scale <= MAX_SWEEP_DURATION_S:
+        typical = 0.0
+    else:
+        typical = float(np.median(finite)) * scale
     if abs(typical) <= MAX_SWEEP_DURATION_S:
-        return values * scale, f"{unit} relative to the header stamp"
+        return (values if scale == 1.0 else values * scale), f"{unit} relative to the header stamp"
 
     stamp_sec, stamp_nsec = divmod(int(stamp_ns), 1_000_000_000)
     if abs(typical - (stamp_sec + stamp_nsec * 1e-9)) <= MAX_SWEEP_DURATION_S:
@@ -218,7 +226,7 @@ def normalise_point_time(raw: np.ndarray, stamp_ns: int) -> tuple[np.ndarray, st
         if raw.dtype.itemsize < 8:
             how += " (float32 cannot resolve absolute times: expect coarse per-point times)"
         return relative * scale, how
-    earliest = float(finite.min())
+    earliest = lowest
     return (values - earliest) * scale, (
         f"{unit} on a clock unrelated to the header stamp, made relative to the earliest point"
     )

@@ -152,17 +152,16 @@ class BuildPipeline:
         # voxelize it coarser: keeping every place at full resolution was most of a long
         # build's memory.
         kept_place_voxel = min(self.config.loops.verification.voxel_size, self.config.database.place_voxel_size)
-        # The report's figures are drawn by the odometry process after the scans.
-        report_modules = ("pipelines.report", "matplotlib.figure", "matplotlib.backends.backend_agg")
+        # Both processes draw report figures: the odometry process after its scans, this one
+        # the map's.
+        matplotlib = ("matplotlib.figure", "matplotlib.backends.backend_agg") if self.report else ()
         with self._progress_bar() as advance:
             scans = front_end.scans(
                 self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
                 self.config.input.min_points, sweep_voxel=self.tracker.sweep_voxel_size,
-                then_import=report_modules if self.report else (),
+                then_import=("pipelines.report", *matplotlib) if self.report else (),
             )
-            importer = self._import_in_background(
-                ["scipy.spatial", "faiss", "open3d", "gtsam"] + (list(report_modules[1:]) if self.report else [])
-            )
+            importer = self._import_in_background(["scipy.spatial", "faiss", "open3d", "gtsam", *matplotlib])
             for registered in scans:
                 advance()
                 step = registered.step

@@ -328,6 +328,7 @@ def test_the_odometry_process_runs_the_callers_calls_after_its_scans(real_data: 
     (the report's figures): results come back, and a call's error is raised here by name."""
     import math
     import os
+    import pickle
 
     import pytest
 
@@ -343,6 +344,9 @@ def test_the_odometry_process_runs_the_callers_calls_after_its_scans(real_data: 
         with pytest.raises(RuntimeError, match="ValueError: math domain error"):
             front_end.call(math.sqrt, -1.0).result()
         assert front_end.call(sorted, [2, 1]).result() == [1, 2]  # still serving after an error
+        with pytest.raises((pickle.PicklingError, AttributeError, TypeError)):
+            front_end.call(sorted, [lambda: 0])  # unpicklable: raised here, not lost in a queue
+        assert front_end.call(sorted, [3, 1]).result() == [1, 3]
         front_end._process.kill()
         with pytest.raises(RuntimeError, match="ended without a word"):
             front_end.call(os.getpid).result()

@@ -120,9 +120,12 @@ def _serve(jobs, out, parent: int) -> None:
     _wait_until_taken(out, parent)
 
 
-def _run_call(out, function, arguments: tuple, parent: int) -> None:
+def _run_call(out, call: bytes, parent: int) -> None:
+    # Unpickled and pickled here, not by the queues' feeder threads: one that fails there is
+    # only printed, and the caller would wait for an answer forever.
     try:
-        result = function(*arguments)
+        function, arguments = pickle.loads(call)  # the bytes of our own parent
+        result = pickle.dumps(function(*arguments), pickle.HIGHEST_PROTOCOL)
     except BaseException as exc:  # noqa: BLE001 -- told to the parent, which raises it
         _put(out, ("call-error", f"{type(exc).__name__}: {exc}"), parent)
         return
@@ -248,8 +251,9 @@ class OdometryProcess:
     def call(self, function: Callable, *arguments) -> "PendingCall":
         """Run ``function(*arguments)`` in the process once it is done with the scans (both
         pickled; a function by its module and name): the caller's own work after the scans,
-        on the core the odometry leaves free. The result is ``PendingCall.result()``."""
-        self._jobs.put(("call", function, arguments))
+        on the core the odometry leaves free. The result is ``PendingCall.result()``; what
+        cannot be pickled raises here."""
+        self._jobs.put(("call", pickle.dumps((function, arguments), pickle.HIGHEST_PROTOCOL)))
         return PendingCall(self)
 
     def _next_message(self) -> tuple:
@@ -268,7 +272,7 @@ class OdometryProcess:
             raise RuntimeError(payload)
         if kind != "result":
             raise RuntimeError(f"the odometry process answered a call with {kind!r}")
-        return payload
+        return pickle.loads(payload)  # the bytes of our own child
 
     def _stream(self) -> Iterator[RegisteredScan]:
         while True:

@@ -512,7 +512,10 @@ def _map_figure(points: np.ndarray, trajectory: np.ndarray) -> Figure:
     aspect = shape[1] / shape[0]
     fig = _figure(9, float(np.clip(9 * aspect, 3.5, 11)), right=0.2)
     ax = fig.subplots()
+    # Nearest-neighbour resampling of the heights before colouring them is the same image as
+    # of their colours, which matplotlib picks when it shrinks one: 0.21 -> 0.08 s (hku_mb).
     shown = ax.imshow(image, origin="lower", cmap="viridis", vmin=vmin, vmax=vmax, interpolation="nearest",
+                      interpolation_stage="data",
                       extent=(low[0], low[0] + shape[0] * cell, low[1], low[1] + shape[1] * cell))
     ax.plot(trajectory[:, 0], trajectory[:, 1], color="red", lw=0.7, alpha=0.8, label="optimized trajectory")
     fig.colorbar(shown, ax=ax, label="highest point (m)", shrink=0.8)

@@ -49,7 +49,7 @@ def main() -> None:
     from pipelines.build import BuildPipeline
     from slam.config import load_config
     from slam.evaluation import absolute_trajectory_error
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
     from slam.trajectory import read_tum
 
     config = load_config(args.config, {"input": {"topic": args.topic}} if args.topic else None)

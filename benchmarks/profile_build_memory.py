@@ -4,7 +4,7 @@ pipeline holds when tracking ends.
     .venv/bin/python benchmarks/profile_build_memory.py BAG --config orchard
 
 Runs BuildPipeline in this process, samples its RSS (with that of its odometry process,
-``slam.odometry.process``) every 0.1 s and attributes each sample to
+``slam.odometry_process``) every 0.1 s and attributes each sample to
 the step running (`_track`, `_optimize`, `_correct_trajectory`, `_assemble_map`,
 `_write_outputs`, the report); after `_track` it sums the bytes of the numpy arrays reachable
 from the pipeline's attributes, per attribute. Prints JSON.

@@ -27,7 +27,7 @@ from slam.geometry import rotation_angle
 from slam.types import SourceInfo
 
 if TYPE_CHECKING:
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
 DEGENERACY_COLUMNS = (
     "scan_index", "stamp", "eig_min", "eig_max", "weak_x", "weak_y", "weak_z", "degenerate",
@@ -117,7 +117,7 @@ class BuildPipeline:
     # -- the steps, in order -------------------------------------------------------------
     def run(self) -> dict:
         from pipelines.output import staged_output_dir
-        from slam.odometry.process import OdometryProcess
+        from slam.odometry_process import OdometryProcess
 
         start = time.perf_counter()
         with ExitStack() as owned:
@@ -140,7 +140,7 @@ class BuildPipeline:
 
     def _track(self, front_end: OdometryProcess) -> None:
         """One pass over the scans: reading and odometry in a process of their own
-        (``slam.odometry.process``), keyframes, places and loop candidates here, at once."""
+        (``slam.odometry_process``), keyframes, places and loop candidates here, at once."""
         from slam.keyframes import KeyframeTracker
         from slam.loops import LoopDetector
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint

@@ -61,7 +61,7 @@ def build(
     step: Optional[int] = typer.Option(None, "--step", help="map every STEP-th scan from --start"),
 ) -> None:
     """Build a corrected map from a LiDAR bag: odometry, loop closure, pose graph."""
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
     # Spawned first: its imports (~0.4 s) then overlap with loading the config and checking
     # the input here, instead of following them.
@@ -479,30 +479,7 @@ def version() -> None:
     typer.echo(slam.__version__)
 
 
-def main() -> None:
-    """The `map` program: the command, then an exit without the interpreter's teardown.
-
-    Every command has closed its files and renamed its outputs into place when it returns;
-    what the teardown would still do is unload the libraries, which took 0.4-0.5 s after
-    `map build` (open3d, gtsam, faiss, matplotlib; measured in docs/benchmarks.md). Errors
-    that escape a command (bugs) leave the normal way, with their traceback."""
-    import os
-
-    try:
-        app()
-        code = 0
-    except SystemExit as done:
-        code = done.code
-    if isinstance(code, str):  # sys.exit("message")
-        print(code, file=sys.stderr)
-        code = 1
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a closed pipe (`map dump-config | head -1`)
-            pass
-    os._exit(code or 0)
-
-
 if __name__ == "__main__":
+    from pipelines.__main__ import main
+
     main()

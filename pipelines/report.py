@@ -798,7 +798,7 @@ class ReportWriter:
 
     def draw_elsewhere(self, keys: tuple[str, ...], call) -> None:
         """Have ``call(draw_figures, ...)`` draw the figures of ``keys`` (another process's
-        ``call``, as ``slam.odometry.process.OdometryProcess.call``, returning something
+        ``call``, as ``slam.odometry_process.OdometryProcess.call``, returning something
         with a ``result()``); ``finish`` collects them, or draws them here if that failed."""
         try:
             self._elsewhere = keys, call(draw_figures, self.build, self.facts, self._scratch, keys)

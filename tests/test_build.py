@@ -163,12 +163,24 @@ def test_dump_config_resolves_derived_values() -> None:
     assert config["loops"]["exclude_recent"] == config["keyframes"]["place_length"] / 2
 
 
+def test_the_odometry_process_is_spawned_before_the_heavy_imports() -> None:
+    # `map build` imports the process's module to spawn it first thing, and the spawned
+    # process imports the program's main module again: neither may pull in numpy, pydantic
+    # or typer, whose import would delay the first scan.
+    probe = (
+        "import sys, slam.odometry_process, pipelines.__main__\n"
+        "print(sorted(m for m in ('numpy', 'pydantic', 'typer', 'slam.odometry') if m in sys.modules))"
+    )
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+    assert result.stdout.strip() == "[]"
+
+
 def test_odometry_process_streams_what_odometry_in_this_process_computes(real_data: Path) -> None:
     from slam.config import load_config
     from slam.io import open_source
     from slam.io.source import ScanWindow
     from slam.odometry import make_odometry
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
     bag = real_data / "balm_ouster" / "bag"
     # One thread: small_gicp's two-thread reductions differ in the last bit from run to run.
@@ -200,7 +212,7 @@ def test_odometry_process_deskews_for_a_consumer_that_falls_behind(real_data: Pa
     from slam.io import open_source
     from slam.io.source import ScanWindow
     from slam.odometry import make_odometry
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
     bag = real_data / "balm_ouster" / "bag"
     config = load_config("default", {"odometry": {"max_threads": 1}}).odometry
@@ -230,7 +242,7 @@ def test_odometry_process_raises_the_childs_errors(real_data: Path, tmp_path: Pa
 
     from slam.config import load_config
     from slam.errors import InputError
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
     config = load_config("default").odometry
     with pytest.raises(InputError, match="nowhere"):
@@ -272,7 +284,7 @@ def test_the_odometry_process_ends_when_its_parent_is_killed_after_the_last_scan
         [sys.executable, "-c", (
             "import sys, time\n"
             "from slam.config import load_config\n"
-            "from slam.odometry.process import OdometryProcess\n"
+            "from slam.odometry_process import OdometryProcess\n"
             "if __name__ == '__main__':\n"
             "    config = load_config('default', {'odometry': {'max_threads': 1}}).odometry\n"
             "    with OdometryProcess() as f:\n"
@@ -296,7 +308,7 @@ def test_the_odometry_process_ends_when_its_parent_dies_before_giving_it_an_inpu
     parent = subprocess.Popen(
         [sys.executable, "-c", (
             "import time\n"
-            "from slam.odometry.process import OdometryProcess\n"
+            "from slam.odometry_process import OdometryProcess\n"
             "if __name__ == '__main__':\n"
             "    with OdometryProcess() as f:\n"
             "        print(f._process.pid, flush=True)\n"
@@ -314,7 +326,7 @@ def test_an_odometry_process_reads_one_input(real_data: Path) -> None:
     import pytest
 
     from slam.config import load_config
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
     config = load_config("default", {"odometry": {"max_threads": 1}}).odometry
     with OdometryProcess() as front_end:
@@ -333,7 +345,7 @@ def test_the_odometry_process_runs_the_callers_calls_after_its_scans(real_data: 
     import pytest
 
     from slam.config import load_config
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
     config = load_config("default", {"odometry": {"max_threads": 1}}).odometry
     with OdometryProcess() as front_end:

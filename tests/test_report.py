@@ -225,7 +225,7 @@ def test_figures_drawn_by_the_odometry_process_are_those_drawn_here(orchard_buil
     """`map build` has the odometry process, done with the scans, draw the report's figures
     while it writes the map: the page and its images are those `map report` draws alone."""
     from pipelines.report import FIGURES, ReportWriter
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
     _, out = orchard_build
     here, elsewhere = _report_copy(out, tmp_path, "here"), _report_copy(out, tmp_path, "elsewhere")
@@ -251,7 +251,7 @@ def test_figures_are_drawn_here_when_the_other_process_is_gone(orchard_build, tm
     """An odometry process killed (for memory) before it answered: the build process draws
     the figures itself, and the report is whole."""
     from pipelines.report import FIGURES, ReportWriter
-    from slam.odometry.process import OdometryProcess
+    from slam.odometry_process import OdometryProcess
 
     _, out = orchard_build
     folder = _report_copy(out, tmp_path, "gone")

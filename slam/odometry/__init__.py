@@ -38,7 +38,7 @@ class Sweep:
         return deskew(points, times, self._motion, self._period)
 
     def __getstate__(self) -> dict:
-        # Sent to another process (``slam.odometry.process``): the raw points only when they
+        # Sent to another process (``slam.odometry_process``): the raw points only when they
         # are still to be deskewed, and as float32 when that loses nothing (drivers write
         # float32 coordinates): half the bytes through the pipe.
         state = dict(self.__dict__)
@@ -58,7 +58,7 @@ class Sweep:
     def keep_sample(self, voxel_size: float) -> None:
         """Compute ``deskewed_sample(voxel_size)`` now and keep only that: all the keyframes
         take of a sweep. The odometry process does this for the build process when that
-        falls behind (``slam.odometry.process``); the points are the same either way."""
+        falls behind (``slam.odometry_process``); the points are the same either way."""
         self._sample = (voxel_size, *self.deskewed_sample(voxel_size))
         self.raw_points = self.intensity = self._times = self._deskewed = None
 

@@ -25,12 +25,16 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import TYPE_CHECKING, Callable, Iterator
 
-from slam.config import OdometryConfig
 from slam import preload_modules, release_freed_memory
 from slam.errors import InputError
-from slam.odometry import OdometryStep
+
+if TYPE_CHECKING:
+    # Annotations only: importing this module must stay cheap (multiprocessing and little
+    # else), as `map build` imports it to spawn the process before anything else.
+    from slam.config import OdometryConfig
+    from slam.odometry import OdometryStep
 
 # How far registration may run ahead of the consumer, which bounds the scans in flight
 # (memory: ~0.5 MB each for a 20 k-point sweep). Verifying a loop candidate takes the build
@@ -84,7 +88,7 @@ def _wait_until_taken(out, parent: int) -> None:
 # What reading and registering need, imported by the process as soon as it is spawned: its
 # start then overlaps with the caller's (config, input checks) instead of following it.
 _PRELOADED = (
-    "numpy", "slam.io", "slam.odometry", "slam.odometry.gicp", "small_gicp",
+    "numpy", "slam.config", "slam.io", "slam.odometry", "slam.odometry.gicp", "small_gicp",
     "rosbags.highlevel", "rosbags.typesys.stores.ros2_humble",  # the definitions bags without their own get
 )
 
@@ -224,7 +228,7 @@ class OdometryProcess:
             channel.close()
             channel.join_thread()
         # Dropped here, their semaphores are released now: `map` leaves without the
-        # interpreter's teardown (pipelines.cli.main), and the resource tracker would then
+        # interpreter's teardown (pipelines.__main__.main), and the resource tracker would then
         # warn of them as leaked.
         self._jobs = self._queue = None
 

@@ -14,6 +14,12 @@ directory). Their trajectories are then read back and evaluated with loopmap's o
 (`slam.evaluation`: ATE after SE(3) alignment, KITTI-style RPE), and every accepted loop is
 checked against ground truth with one rule for all systems (see `judge_loops`).
 
+With ``--rounds 2`` every system runs twice per bag, the second time in the reverse order
+(loopmap, KISS-ICP, KISS-SLAM, KISS-SLAM short, then back): this machine's speed drifts by
+tens of percent within minutes, and in one pass the first system of a bag and the last run
+minutes apart. The reported wall and CPU times are the means of the rounds (which cancels
+a steady drift), the peak RSS the larger; every round's figures are in results.json.
+
 Writes WORK/results.json (every figure, the commands, machine, load averages), WORK/results.md
 (the tables of docs/benchmarks.md "Against peers") and one plot per bag, docs/img/peers_BAG.png.
 """
@@ -265,6 +271,25 @@ def run_system(
     return record
 
 
+def combine_rounds(records: list[dict]) -> dict:
+    """One record of a system's runs on a bag: the first run's outputs (evaluated), the mean
+    wall and CPU times, the largest peak RSS, and each run's own figures under "rounds"."""
+    if len(records) == 1:
+        return records[0]
+    failed = [r for r in records if r["rc"] != 0]
+    if failed:
+        return failed[0]
+    combined = dict(records[0])
+    for key in ("wall_s", "user_s", "system_s"):
+        combined[key] = round(float(np.mean([r[key] for r in records])), 2)
+    for key in ("peak_rss_mib", "peak_rss_tree_mib", "peak_rss_time_v_mib"):
+        combined[key] = max(r[key] for r in records)
+    combined["rounds"] = [
+        {k: r[k] for k in ("cwd", "wall_s", "user_s", "system_s", "peak_rss_mib", "load_before")} for r in records
+    ]
+    return combined
+
+
 # --- reading the outputs -------------------------------------------------------------------
 
 def peer_result_dir(run_dir: Path, system: str) -> Path:
@@ -432,6 +457,19 @@ def markdown_tables(results: list[dict], bags: dict[str, Bag]) -> str:
             f"{_f(r['scans_per_cpu_s'], 1)} | {_f(r['peak_rss_mib'], 0)} |"
         )
     lines += ["", ratio_table(results), "", target_table(results), ""]
+    if any("rounds" in r for r in results):
+        lines += [rounds_table(results), ""]
+    return "\n".join(lines)
+
+
+def rounds_table(results: list[dict]) -> str:
+    """Each round's wall time (s) per bag and system, in the order they ran."""
+    most = max(len(r.get("rounds", [])) for r in results)
+    lines = ["| bag | system | " + " | ".join(f"round {i + 1} wall s" for i in range(most)) + " |",
+             "|---|---|" + "---|" * most]
+    for r in results:
+        walls = [f"{run['wall_s']:.1f}" for run in r.get("rounds", [])]
+        lines.append(f"| {r['bag']} | {r['system']} | " + " | ".join(walls + ["–"] * (most - len(walls))) + " |")
     return "\n".join(lines)
 
 
@@ -510,6 +548,7 @@ def main() -> None:
     parser.add_argument("--venv", type=Path, default=PEERS_VENV, help="the peers' virtualenv (created if missing)")
     parser.add_argument("--plots", default=str(ROOT / "docs" / "img"), help="where peers_BAG.png go ('' for none)")
     parser.add_argument("--resume", action="store_true", help="reuse finished runs found in WORK/runs")
+    parser.add_argument("--rounds", type=int, default=1, help="runs per system and bag, every other one in reverse order")
     parser.add_argument("--short-splitting", type=float, default=SHORT_SPLITTING_M, help="kiss-slam-short's splitting_distance (m)")
     args = parser.parse_args()
 
@@ -533,15 +572,19 @@ def main() -> None:
     for name in names:
         bag = catalogue[name]
         prepare_bag(bag, map_cli)
+        rounds: dict[str, list[dict]] = {system: [] for system in systems}
+        for round_index in range(args.rounds):
+            for system in (systems if round_index % 2 == 0 else systems[::-1]):
+                run_dir = args.work / "runs" / name / (system if round_index == 0 else f"{system}.round{round_index + 1}")
+                previous = run_dir / "run.json"
+                if args.resume and previous.is_file() and json.loads(previous.read_text())["rc"] == 0:
+                    record = json.loads(previous.read_text())
+                else:
+                    print(f"[{name}] {system} ..." + (f" (round {round_index + 1})" if args.rounds > 1 else ""), flush=True)
+                    record = run_system(system, bag, run_dir, map_cli, args.venv, time_tool, args.short_splitting)
+                rounds[system].append(record)
         for system in systems:
-            run_dir = args.work / "runs" / name / system
-            previous = run_dir / "run.json"
-            if args.resume and previous.is_file() and json.loads(previous.read_text())["rc"] == 0:
-                record = json.loads(previous.read_text())
-            else:
-                print(f"[{name}] {system} ...", flush=True)
-                record = run_system(system, bag, run_dir, map_cli, args.venv, time_tool, args.short_splitting)
-            result = evaluate_run(record, bag)
+            result = evaluate_run(combine_rounds(rounds[system]), bag)
             results.append(result)
             shown = result.get("error") or f"ATE {result['evaluation']['ate_rmse_m']} m, {result['scans_per_s']} scans/s, {result['peak_rss_mib']} MiB, loops {result.get('loops', {}).get('accepted', '-')}/{result.get('loops', {}).get('false', '-')}"
             print(f"[{name}] {system}: {result['wall_s']} s, {shown}", flush=True)

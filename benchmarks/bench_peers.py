@@ -416,8 +416,13 @@ def evaluate_run(record: dict, bag: Bag) -> dict:
                 "scans", "keyframes", "candidates", "verified", "accepted_loops", "stage_seconds", "wall_seconds", "config_digest",
             )
         }
-        # Process wall minus the pipeline's own clock: interpreter start, imports, teardown.
-        out["startup_and_exit_s"] = round(record["wall_s"] - summary["wall_seconds"], 2)
+        # Process wall minus the pipeline's own clock: interpreter start, imports, teardown
+        # (averaged over the rounds, as the wall is).
+        own_clocks = [
+            run["wall_s"] - json.loads((Path(run["cwd"]) / "out" / "summary.json").read_text())["wall_seconds"]
+            for run in record.get("rounds", [record])
+        ]
+        out["startup_and_exit_s"] = round(float(np.mean(own_clocks)), 2)
         out["scans"] = summary["scans"]
         out["scans_per_s"] = round(summary["scans"] / record["wall_s"], 2)
         out["scans_per_cpu_s"] = round(summary["scans"] / out["cpu_s"], 2)

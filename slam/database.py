@@ -135,7 +135,7 @@ def quantize_places(
     kept, kept_intensity = [], []
     for points, intensity in zip(places, intensities):
         points = np.asarray(points)
-        thinned, thinned_intensity = voxel_downsample(points.astype(np.float64), voxel_size, intensity)
+        thinned, thinned_intensity = voxel_downsample(np.asarray(points, dtype=np.float64), voxel_size, intensity)
         if len(thinned) == len(points):
             # Already one point per voxel (a build's places are): the caller's points, not a
             # float64 copy of each place kept at once, which was the peak of a build's end.
@@ -149,7 +149,7 @@ def quantize_places(
     # Place by place: quantizing the concatenation made two float64 copies of every place
     # point at once, the largest allocation of a long build's last step.
     for index, thinned in enumerate(kept):
-        kept[index] = np.round(thinned.astype(np.float64) / quantum).astype(np.int16).reshape(-1, 3)
+        kept[index] = np.round(np.asarray(thinned, dtype=np.float64) / quantum).astype(np.int16).reshape(-1, 3)
     quantized = np.concatenate(kept) if kept else np.empty((0, 3), dtype=np.int16)
     intensity = None
     if kept and all(i is not None for i in kept_intensity):

@@ -123,6 +123,11 @@ class VerificationConfig(_Section):
     max_separation: float = Field(
         2.8, gt=0, description="a loop joins keyframes at most this far apart (m), by its ICP pose"
     )
+    separation_margin: float = Field(
+        0.5, ge=0,
+        description="ICP's first stage rejects a candidate when it confirms the initial guess (moves it less than "
+        "this, m) with the places this much further apart than max_separation; 0: always every stage",
+    )
     max_rotation_disagreement_deg: float = Field(30.0, gt=0)
     effective_points: int = Field(
         50, ge=1, description="independent correspondences assumed when scaling ICP information"

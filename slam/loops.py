@@ -202,7 +202,12 @@ class LoopDetector:
         # Odometry's guess first (cheap: it starts close); the descriptor's yaw only when that
         # fit is poor, which is when drift or a turned revisit put odometry off.
         source, target = self._prepared_cloud(query), self._prepared_cloud(match)
-        alignment = align_clouds(source, target, odometry_relative, ver)
+        # Most candidates in an orchard are the neighbouring aisle, where odometry and ICP's
+        # first stage agree that the places are a row apart: refining that only to reject it
+        # was 60 % of orchard-summer's verification time.
+        alignment = align_clouds(
+            source, target, odometry_relative, ver, give_up_beyond=ver.max_separation + ver.separation_margin
+        )
         if alignment.fitness < ver.min_fitness and edge.yaw is not None:
             from_yaw = align_clouds(source, target, yaw_rotation(edge.yaw), ver)
             alignment = max(alignment, from_yaw, key=lambda result: result.fitness)

@@ -71,8 +71,16 @@ def align_places(
     return align_clouds(prepare_cloud(source, config), prepare_cloud(target, config), initial, config)
 
 
-def align_clouds(src, tgt, initial: np.ndarray, config: VerificationConfig) -> Alignment:
-    """``align_places`` on clouds made by ``prepare_cloud``."""
+def align_clouds(
+    src, tgt, initial: np.ndarray, config: VerificationConfig, give_up_beyond: float | None = None,
+) -> Alignment:
+    """``align_places`` on clouds made by ``prepare_cloud``.
+
+    ``give_up_beyond`` (m): when the first stage ends with the two frames further apart than
+    this, within ``config.separation_margin`` of where it started, the finer stages are
+    skipped and that result is scored. The coarse stage has then confirmed what the initial
+    guess said, that the places are too far apart for a loop; the finer stages refine by
+    centimetres (docs/benchmarks.md)."""
     import open3d as o3d
 
     _ready_for_alignment(src, tgt, config)
@@ -87,6 +95,7 @@ def align_clouds(src, tgt, initial: np.ndarray, config: VerificationConfig) -> A
     distance = float(config.max_correspondence)
     # Halve the correspondence distance until it reaches the inlier distance: wide enough
     # first to pull in a revisit a few metres off, tight at the end to measure it.
+    first_stage, scored = True, False  # scored: the last stage ran at the inlier distance
     while True:
         result = register(
             src, tgt, distance, transform, estimation,
@@ -94,11 +103,18 @@ def align_clouds(src, tgt, initial: np.ndarray, config: VerificationConfig) -> A
                 relative_fitness=config.convergence, relative_rmse=config.convergence, max_iteration=20,
             ),
         )
-        transform = np.asarray(result.transformation)
+        start, transform = transform, np.asarray(result.transformation)
         if distance <= config.inlier_distance:
+            scored = distance == config.inlier_distance
             break
+        if first_stage and give_up_beyond is not None and (
+            np.linalg.norm(transform[:3, 3]) > give_up_beyond
+            and np.linalg.norm((np.linalg.inv(start) @ transform)[:3, 3]) < config.separation_margin
+        ):
+            break
+        first_stage = False
         distance = max(distance / 2.0, float(config.inlier_distance))
-    if distance != config.inlier_distance:  # a first stage tighter than the inlier distance
+    if not scored:  # a first stage tighter than the inlier distance, or given up after it
         result = reg.evaluate_registration(src, tgt, float(config.inlier_distance), transform)
     # The last stage ran at the inlier distance and Open3D scores its result at its final
     # transform: its fitness, RMSE and correspondences are those of evaluating it again (to

@@ -370,3 +370,51 @@ def test_alignment_estimates_only_the_surfaces_its_method_uses(real_data: Path, 
     assert np.allclose(lean.transform, full.transform, rtol=0, atol=1e-9)
     assert lean.fitness == pytest.approx(full.fitness, abs=1e-9)
     assert lean.rmse == pytest.approx(full.rmse, abs=1e-9)
+
+
+def _orchard_rows(centre_y: float, rng: np.random.Generator) -> np.ndarray:
+    """Points of trunks 1.5 m apart in rows 3.5 m apart, and the ground, within 12 m of
+    (0, centre_y), in a frame centred there: every aisle looks like the next."""
+    trunks = np.array([(x, y) for x in np.arange(-15, 15.1, 1.5) for y in np.arange(-17.5, 17.6, 3.5)])
+    angle = rng.uniform(0, 2 * np.pi, (len(trunks), 120))
+    height = rng.uniform(0, 2.5, (len(trunks), 120))
+    bark = np.stack([
+        trunks[:, :1] + 0.15 * np.cos(angle), trunks[:, 1:] + 0.15 * np.sin(angle), height,
+    ], axis=-1).reshape(-1, 3)
+    ground = np.column_stack([rng.uniform(-15, 15, (6000, 2)), np.zeros(6000)])
+    points = np.vstack([bark, ground]) + rng.normal(0, 0.02, (len(bark) + len(ground), 3))
+    points[:, 1] -= centre_y
+    return points[np.linalg.norm(points[:, :2], axis=1) < 12.0]
+
+
+def test_alignment_gives_up_after_its_first_stage_on_places_confirmed_too_far_apart() -> None:
+    """The neighbouring aisle: odometry puts the places a row apart and the coarse stage fits
+    them there. Refining that only to reject it is skipped; places within reach get every
+    stage."""
+    import open3d as o3d
+
+    from slam.registration import align_clouds, prepare_cloud
+
+    rng = np.random.default_rng(8)
+    ver = load_config("orchard").loops.verification
+    src, tgt = prepare_cloud(_orchard_rows(3.5, rng), ver), prepare_cloud(_orchard_rows(0.0, rng), ver)
+    beyond = ver.max_separation + ver.separation_margin
+    a_row_apart = _pose(0.0, 3.5, 0.0)
+    given_up = align_clouds(src, tgt, a_row_apart, ver, give_up_beyond=beyond)
+    every_stage = align_clouds(src, tgt, a_row_apart, ver)
+    reg = o3d.pipelines.registration
+    first_stage = reg.registration_icp(
+        src, tgt, float(ver.max_correspondence), a_row_apart, reg.TransformationEstimationPointToPlane(),
+        reg.ICPConvergenceCriteria(relative_fitness=ver.convergence, relative_rmse=ver.convergence, max_iteration=20),
+    )
+    assert np.allclose(given_up.transform, first_stage.transformation, rtol=0, atol=1e-9)
+    evaluation = reg.evaluate_registration(src, tgt, float(ver.inlier_distance), given_up.transform)
+    assert given_up.fitness == pytest.approx(evaluation.fitness, abs=1e-12) and given_up.fitness > 0.5
+    # The finer stages would have rejected it as well: the places stay a row apart.
+    for result in (given_up, every_stage):
+        assert np.linalg.norm(result.transform[:3, 3]) == pytest.approx(3.5, abs=0.2)
+    # Within reach of a loop, the limit changes nothing.
+    near = align_clouds(src, tgt, _pose(0.2, 0.4, 0.0), ver, give_up_beyond=beyond)
+    near_every_stage = align_clouds(src, tgt, _pose(0.2, 0.4, 0.0), ver)
+    assert np.linalg.norm(near.transform[:3, 3]) < 0.3
+    assert np.allclose(near.transform, near_every_stage.transform, rtol=0, atol=1e-9)

@@ -97,10 +97,16 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: flo
 
 
 def scaled_motion(motion: np.ndarray, fraction: float) -> np.ndarray:
-    """The (4,4) pose ``motion^fraction`` (first-order in translation, as ``relative_motion_at``)."""
-    rotations, translations = relative_motion_at(motion, np.array([fraction]))
+    """The (4,4) pose ``motion^fraction`` (first-order in translation, as ``relative_motion_at``).
+    One rotation by Rodrigues' formula: through ``rotation_matrices`` it took 130 us, and the
+    odometry process scales a motion two or three times a scan."""
     scaled = np.eye(4)
-    scaled[:3, :3], scaled[:3, 3] = rotations[0], translations[0]
+    scaled[:3, 3] = fraction * motion[:3, 3]
+    rotvec = rotation_vector(motion[:3, :3]) * fraction
+    angle = float(np.linalg.norm(rotvec))
+    if angle > 1e-12:
+        skew = skew_matrix(rotvec / angle)
+        scaled[:3, :3] += np.sin(angle) * skew + (1.0 - np.cos(angle)) * (skew @ skew)
     return scaled
 
 

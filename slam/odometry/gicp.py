@@ -12,6 +12,7 @@ which directions the scene constrains (the corridor problem) and feeds the pose 
 from __future__ import annotations
 
 import os
+import statistics
 from collections import deque
 
 import numpy as np
@@ -104,7 +105,8 @@ class GicpOdometry:
         information = None
         self.smooth = False
         if self._started and source.size() > 0:
-            typical = float(np.median(self._recent_inliers)) if self._recent_inliers else 1.0
+            # statistics, not numpy: 2 against 130 us for twenty numbers, every registered scan.
+            typical = statistics.median(self._recent_inliers) if self._recent_inliers else 1.0
             good_enough = cfg.gicp.hypothesis_inlier_ratio * typical
             # Cheapest first: constant velocity; then standing still; then turned in yaw.
             best = self._best_of(source, [self._constant_velocity_guess()])

@@ -6,8 +6,9 @@ the halves barely overlap: small_gicp and Open3D hold the GIL while they work, s
 thread doing the place work waited for the odometry at nearly every call (tried: on hku_mb
 the keyframe stage took 7 s beside odometry instead of 1 s alone, and the build was no faster
 than doing both in turn). Here the front end runs in a spawned child process and hands each
-registered scan over a bounded queue, so on two cores both halves run at once. Nothing
-downstream feeds back into odometry: the results are those of running both in turn.
+registered scan over a bounded queue (its arrays through shared memory, ``slam.shared_ring``),
+so on two cores both halves run at once. Nothing downstream feeds back into odometry: the
+results are those of running both in turn.
 The child holds only the reader and the odometry's local map (~140 MiB); after the last scan
 it hands that memory back and runs the caller's calls (``OdometryProcess.call``: the build's
 report figures, on the core the odometry leaves free). It is spawned before it is told what
@@ -29,6 +30,7 @@ from typing import TYPE_CHECKING, Callable, Iterator
 
 from slam import preload_modules, release_freed_memory
 from slam.errors import InputError
+from slam.shared_ring import SharedRing
 
 if TYPE_CHECKING:
     # Annotations only: importing this module must stay cheap (multiprocessing and little
@@ -41,6 +43,9 @@ if TYPE_CHECKING:
 # process a few hundred milliseconds, during which 16 scans were not enough to keep the
 # odometry going (measured in docs/benchmarks.md).
 QUEUE_DEPTH = 64
+# The shared memory the sweeps' arrays travel through (``slam.shared_ring``), which bounds
+# the scans in flight too: ~36 of orchard-summer's, ~24 of the indoor bag's.
+RING_BYTES = 16 << 20
 
 
 @dataclass
@@ -136,18 +141,29 @@ def _run_call(out, call: bytes, parent: int) -> None:
     _put(out, ("result", result), parent)
 
 
-def _falling_behind(out, behind_at: int) -> bool:
-    """Whether the consumer has left ``behind_at`` scans untaken (half the queue)."""
+def _falling_behind(out, ring: SharedRing, behind_at: int) -> bool:
+    """Whether the consumer has left ``behind_at`` scans (half the queue) or half the ring untaken."""
+    if ring.fill() >= 0.5:
+        return True
     try:
         return out.qsize() >= behind_at
     except NotImplementedError:  # macOS has no sem_getvalue
         return False
 
 
+def _wait_for_room(parent: int) -> None:
+    # The ring is full until the build process takes a scan, which it does within
+    # milliseconds, unless it is gone.
+    if os.getppid() != parent:
+        raise SystemExit(1)
+    time.sleep(0.0005)
+
+
 def _run_front_end(
     out, input_path: str, topic: str | None, scan_range: tuple | None, config: OdometryConfig, min_points: int,
-    sweep_voxel: float | None, behind_at: int, parent: int,
+    sweep_voxel: float | None, behind_at: int, ring_name: str, parent: int,
 ) -> None:
+    ring = SharedRing(name=ring_name)
     try:
         from slam.io import open_source
         from slam.odometry import IntervalRegistration, make_odometry
@@ -169,14 +185,15 @@ def _run_front_end(
             ready = odometry.add(scan) if scan is not None else odometry.finish()
             report.odometry_seconds += time.perf_counter() - read
             for done, step in ready:
-                if step is not None and sweep_voxel is not None and _falling_behind(out, behind_at):
+                if step is not None and sweep_voxel is not None and _falling_behind(out, ring, behind_at):
                     # The consumer is the slower half: deskew its sample here, with time that
                     # would otherwise be spent waiting for room in the queue.
                     step.sweep.keep_sample(sweep_voxel)
-                # Pickled here rather than by the queue's feeder thread: a full queue then
-                # holds the float32 bytes (``Sweep.__getstate__``), not 64 sweeps of float64
-                # arrays, ~30 MiB less at the build's peak, when tracking ends.
-                registered = pickle.dumps(RegisteredScan(done.index, done.stamp_ns, step), pickle.HIGHEST_PROTOCOL)
+                # Its arrays (float32 where that loses nothing, ``Sweep.__getstate__``) are
+                # written to the ring, the rest of the pickle goes through the queue.
+                registered = ring.put(
+                    RegisteredScan(done.index, done.stamp_ns, step), wait=lambda: _wait_for_room(parent)
+                )
                 _put(out, ("scan", registered), parent)
             if scan is None:
                 break
@@ -186,6 +203,8 @@ def _run_front_end(
         _put(out, ("input-error", str(exc)), parent)
     except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
         _put(out, ("crash", traceback.format_exc()), parent)
+    finally:
+        ring.close()
 
 
 class OdometryProcess:
@@ -209,6 +228,7 @@ class OdometryProcess:
             target=_serve, name="loopmap-odometry", daemon=True, args=(self._jobs, self._queue, os.getpid()),
         )
         self._given = False
+        self._ring: SharedRing | None = None  # while the scans stream
         self.report: FrontEndReport | None = None  # set once the scans have all been yielded
 
     def __enter__(self) -> "OdometryProcess":
@@ -229,8 +249,14 @@ class OdometryProcess:
             channel.join_thread()
         # Dropped here, their semaphores are released now: `map` leaves without the
         # interpreter's teardown (pipelines.__main__.main), and the resource tracker would then
-        # warn of them as leaked.
+        # warn of them as leaked (and of the ring, if the scans did not stream to their end).
         self._jobs = self._queue = None
+        self._close_ring()
+
+    def _close_ring(self) -> None:
+        if self._ring is not None:
+            self._ring.close(unlink=True)
+            self._ring = None
 
     def scans(
         self, input_path: str | Path, topic: str | None, scan_range: tuple | None,
@@ -247,9 +273,11 @@ class OdometryProcess:
             raise RuntimeError("an odometry process reads one input only")
         self._given = True
         behind_at = max(1, self._queue_depth // 2)
-        self._jobs.put(
-            ("scans", str(input_path), topic, scan_range, config, min_points, sweep_voxel, behind_at, then_import)
-        )
+        self._ring = SharedRing(RING_BYTES)
+        self._jobs.put((
+            "scans", str(input_path), topic, scan_range, config, min_points, sweep_voxel, behind_at,
+            self._ring.name, then_import,
+        ))
         return self._stream()
 
     def call(self, function: Callable, *arguments) -> "PendingCall":
@@ -282,10 +310,10 @@ class OdometryProcess:
         while True:
             kind, payload = self._next_message()
             if kind == "scan":
-                # The bytes of our own child, pickled where the queue would have pickled them.
-                yield pickle.loads(payload)
+                yield self._ring.take(*payload)  # the bytes of our own child
             elif kind == "end":
                 self.report = payload
+                self._close_ring()  # its pages counted in both processes' memory
                 return
             elif kind == "input-error":
                 raise InputError(payload)

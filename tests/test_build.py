@@ -197,9 +197,59 @@ def test_odometry_process_streams_what_odometry_in_this_process_computes(real_da
         assert np.array_equal(registered.step.pose, step.pose)
         assert np.array_equal(registered.step.points, step.points)
     assert front_end.report.odometry_seconds > 0
+    assert front_end._ring is None  # the sweeps' shared memory is gone once the scans are
     with OdometryProcess() as front_end:
         skipped = [r.index for r in front_end.scans(bag, None, (5, 25), config, min_points=threshold) if r.step is None]
     assert skipped == sorted(index for index, count in counts.items() if count < threshold)
+
+
+_RING_WRITER = """
+import json, sys
+import numpy as np
+from slam.shared_ring import SharedRing
+from multiprocessing import resource_tracker
+ring = SharedRing(name=sys.argv[1])
+# Not the reader's multiprocessing child, this process has a resource tracker of its own,
+# which would remove the segment when it exits.
+resource_tracker.unregister(ring._memory._name, "shared_memory")
+rng = np.random.default_rng(5)
+for i in range(120):
+    # 80 B (in the pickle), 40 kB, 320 kB and 800 kB (over half the ring: all in the pickle).
+    message = {"i": i, "big": rng.standard_normal((10, 5000, 40000, 100000)[i % 4]), "pose": np.eye(4) * i}
+    data, places = ring.put(message, wait=lambda: None)
+    print(data.hex(), json.dumps(places), flush=True)
+ring.close()
+"""
+
+
+def test_the_shared_ring_carries_arrays_to_another_process_in_order() -> None:
+    """Many more bytes than the ring holds, so the writer wraps around and waits for the
+    reader; arrays too large for the ring, and small ones, travel in the pickle instead."""
+    from multiprocessing import shared_memory
+
+    import pytest
+
+    from slam.shared_ring import SharedRing
+
+    ring = SharedRing(1 << 20)
+    writer = subprocess.Popen([sys.executable, "-c", _RING_WRITER, ring.name], stdout=subprocess.PIPE, text=True)
+    rng = np.random.default_rng(5)
+    through_ring = 0
+    for i, line in enumerate(writer.stdout):
+        data, places = line.split(" ", 1)
+        places = json.loads(places)
+        message = ring.take(bytes.fromhex(data), places)
+        expected = rng.standard_normal((10, 5000, 40000, 100000)[i % 4])
+        assert message["i"] == i and np.array_equal(message["big"], expected)
+        assert np.array_equal(message["pose"], np.eye(4) * i)
+        assert (places is None) == (i % 4 == 3) and (places == [] if i % 4 == 0 else True)
+        through_ring += sum(size for _, size in places or [])
+    assert writer.wait(timeout=60) == 0 and i == 119
+    assert through_ring > 10 * ring.capacity
+    name = ring.name
+    ring.close(unlink=True)
+    with pytest.raises(FileNotFoundError):
+        shared_memory.SharedMemory(name=name)
 
 
 def test_odometry_process_deskews_for_a_consumer_that_falls_behind(real_data: Path) -> None:

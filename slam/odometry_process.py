@@ -163,8 +163,9 @@ def _run_front_end(
     out, input_path: str, topic: str | None, scan_range: tuple | None, config: OdometryConfig, min_points: int,
     sweep_voxel: float | None, behind_at: int, ring_name: str, parent: int,
 ) -> None:
-    ring = SharedRing(name=ring_name)
+    ring: SharedRing | None = None
     try:
+        ring = SharedRing(name=ring_name)
         from slam.io import open_source
         from slam.odometry import IntervalRegistration, make_odometry
 
@@ -204,7 +205,8 @@ def _run_front_end(
     except BaseException:  # noqa: BLE001 -- told to the parent, which raises it
         _put(out, ("crash", traceback.format_exc()), parent)
     finally:
-        ring.close()
+        if ring is not None:
+            ring.close()
 
 
 class OdometryProcess:

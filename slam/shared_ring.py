@@ -2,10 +2,11 @@
 
 The odometry process hands every registered sweep to the build process (~0.45 MB of points,
 intensities and times on orchard-summer, ~0.7 MB indoor). Through a pipe each byte is copied
-four times (pickled, written, read, unpickled) with a system call per 64 kB; on two cores that
-cost each process 2-2.5 CPU-s on the indoor bag (docs/benchmarks.md). Here the arrays travel
-out of band (pickle protocol 5): the writer copies them into the ring and sends the small
-remainder of the pickle and the arrays' places over the queue; the reader copies them out.
+four times (pickled, written, read, unpickled) with a system call per 64 kB and a context
+switch each time the pipe fills (42 k in the odometry process on the indoor bag, 9 k through
+the ring; docs/benchmarks.md). Here the arrays travel out of band (pickle protocol 5): the
+writer copies them into the ring and sends the small remainder of the pickle and the arrays'
+places over the queue; the reader copies them out.
 
 One writer and one reader, messages taken in the order they were put. The first 8 bytes of
 the segment hold how far the reader has taken (an aligned int64 only the reader writes), the

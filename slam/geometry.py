@@ -51,24 +51,14 @@ def skew_matrix(vector: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
-def rotation_matrices(rotation_vectors: np.ndarray) -> np.ndarray:
-    """(K,3,3) rotations of (K,3) axis-times-angle vectors (Rodrigues' formula)."""
-    angles = np.linalg.norm(rotation_vectors, axis=1)
-    safe = np.where(angles > 1e-12, angles, 1.0)
-    x, y, z = (rotation_vectors / safe[:, None]).T
-    zero = np.zeros_like(x)
-    skew = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=1).reshape(-1, 3, 3)
-    sin, cos = np.sin(angles)[:, None, None], np.cos(angles)[:, None, None]
-    return np.eye(3) + sin * skew + (1.0 - cos) * (skew @ skew)
-
-
-def relative_motion_at(delta: np.ndarray, fractions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotations (K,3,3) and translations (K,3) of a constant-velocity motion ``delta``
-    scaled to each fraction of its duration (first-order in translation: exact enough for
-    the few centimetres a sweep covers)."""
-    rotations = rotation_matrices(np.outer(fractions, rotation_vector(delta[:3, :3])))
-    translations = np.outer(fractions, delta[:3, 3])
-    return rotations, translations
+def rotation_matrix(rotation_vector: np.ndarray) -> np.ndarray:
+    """(3,3) rotation of an axis-times-angle vector (Rodrigues' formula)."""
+    angle = float(np.linalg.norm(rotation_vector))
+    rotation = np.eye(3)
+    if angle > 1e-12:
+        skew = skew_matrix(rotation_vector / angle)
+        rotation += np.sin(angle) * skew + (1.0 - np.cos(angle)) * (skew @ skew)
+    return rotation
 
 
 def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: float) -> np.ndarray:
@@ -76,7 +66,7 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: flo
 
     ``delta`` is the pose of the sensor at ``period`` seconds after the stamp expressed in
     the frame at the stamp (constant-velocity model); a point taken at time ``t`` was seen
-    from ``delta^(t / period)`` — the same motion as ``relative_motion_at``, applied with
+    from ``delta^(t / period)`` — the same motion as ``scaled_motion``, applied with
     Rodrigues' formula to the points directly: building one 3x3 matrix per point cost a
     sixth of the odometry's time.
     """
@@ -97,16 +87,11 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: flo
 
 
 def scaled_motion(motion: np.ndarray, fraction: float) -> np.ndarray:
-    """The (4,4) pose ``motion^fraction`` (first-order in translation, as ``relative_motion_at``).
-    One rotation by Rodrigues' formula: through ``rotation_matrices`` it took 130 us, and the
-    odometry process scales a motion two or three times a scan."""
+    """The (4,4) pose ``motion^fraction`` of a constant-velocity motion (first-order in
+    translation: exact enough for the few centimetres a sweep covers)."""
     scaled = np.eye(4)
+    scaled[:3, :3] = rotation_matrix(rotation_vector(motion[:3, :3]) * fraction)
     scaled[:3, 3] = fraction * motion[:3, 3]
-    rotvec = rotation_vector(motion[:3, :3]) * fraction
-    angle = float(np.linalg.norm(rotvec))
-    if angle > 1e-12:
-        skew = skew_matrix(rotvec / angle)
-        scaled[:3, :3] += np.sin(angle) * skew + (1.0 - np.cos(angle)) * (skew @ skew)
     return scaled
 
 

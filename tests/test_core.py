@@ -59,17 +59,17 @@ def test_deskew_moves_points_to_the_stamp_frame() -> None:
     delta = _pose(1.0, 0.2, 0.1)  # motion over one 0.1 s sweep
     times = rng.uniform(0, 0.1, 500)
     # Each point observed from the pose at its own time (first order, as deskew assumes).
-    from slam.geometry import relative_motion_at
+    from slam.geometry import scaled_motion
 
-    rotations, translations = relative_motion_at(delta, times / 0.1)
-    observed = np.einsum("nji,nj->ni", rotations, world - translations)
+    poses = np.stack([scaled_motion(delta, t / 0.1) for t in times])
+    observed = np.einsum("nji,nj->ni", poses[:, :3, :3], world - poses[:, :3, 3])
     assert np.allclose(deskew(observed, times, delta, 0.1), world, atol=1e-9)
 
 
 def test_rotation_vectors_and_matrices_match_scipy_up_to_a_half_turn() -> None:
     from scipy.spatial.transform import Rotation
 
-    from slam.geometry import rotation_matrices, rotation_vector
+    from slam.geometry import rotation_matrix, rotation_vector
 
     rotations = Rotation.random(500, random_state=2)
     tiny = Rotation.from_rotvec(np.random.default_rng(3).normal(size=(20, 3)) * 1e-9)
@@ -77,7 +77,7 @@ def test_rotation_vectors_and_matrices_match_scipy_up_to_a_half_turn() -> None:
     for batch in (rotations, tiny, half_turn):
         vectors = np.array([rotation_vector(m) for m in batch.as_matrix()])
         assert np.allclose(vectors, batch.as_rotvec(), atol=1e-9)
-        assert np.allclose(rotation_matrices(vectors), batch.as_matrix(), atol=1e-12)
+        assert np.allclose(np.stack([rotation_matrix(v) for v in vectors]), batch.as_matrix(), atol=1e-12)
 
 
 def test_a_sweeps_sample_is_one_deskewed_point_per_raw_voxel() -> None:

@@ -204,7 +204,7 @@ class LoopDetector:
         source, target = self._prepared_cloud(query), self._prepared_cloud(match)
         # Most candidates in an orchard are the neighbouring aisle, where odometry and ICP's
         # first stage agree that the places are a row apart: refining that only to reject it
-        # was 60 % of orchard-summer's verification time.
+        # took 2.2 of orchard-summer's 7.2 s of verification.
         alignment = align_clouds(
             source, target, odometry_relative, ver, give_up_beyond=ver.max_separation + ver.separation_margin
         )

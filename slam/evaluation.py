@@ -213,3 +213,55 @@ def evaluate_trajectory(
     truth = gt[1][ate.gt_indices]
     rpe = relative_pose_error(aligned, truth, lengths_m)
     return TrajectoryEvaluation(align, ate, rpe, float(path_distances(truth)[-1]))
+
+
+# Issue 22's bound for a *wrong* loop: however close the two places are, a measured relative
+# pose this far from the true one bends the graph by more than the odometry errs between loops.
+WRONG_LOOP_M = 0.5
+WRONG_LOOP_DEG = 2.0
+
+
+@dataclass
+class LoopError:
+    """How far one loop's measured relative pose lies from the ground truth's."""
+
+    query_stamp_ns: int
+    match_stamp_ns: int
+    separation_m: float  # distance between the two places in the truth
+    translation_error_m: float
+    rotation_error_deg: float
+
+    def wrong(self, max_translation_m: float = WRONG_LOOP_M, max_rotation_deg: float = WRONG_LOOP_DEG) -> bool:
+        return self.translation_error_m > max_translation_m or self.rotation_error_deg > max_rotation_deg
+
+
+def loop_errors(loops: Sequence[tuple[int, int, np.ndarray]], gt: Trajectory) -> list[LoopError]:
+    """Each loop ``(query_stamp_ns, match_stamp_ns, measured)`` against the truth.
+
+    ``measured`` is the loop's relative pose as a (4,4) ``inv(X_match) @ X_query`` (what
+    loops_detail.json's ``measured`` and the graph's loop factors hold). The true one comes from
+    ``gt`` interpolated at both stamps (clamped at its ends); the error is
+    ``inv(true) @ measured``: its translation norm and rotation angle.
+    """
+    from slam.geometry import interpolate_poses, rotation_angle
+
+    stamps, poses = gt
+    origin = int(stamps[0])
+    seconds = (np.asarray(stamps, dtype=np.int64) - origin) * 1e-9
+    errors = []
+    for query_ns, match_ns, measured in loops:
+        query, match = interpolate_poses(seconds, poses, (np.array([query_ns, match_ns], dtype=np.int64) - origin) * 1e-9)
+        true_relative = np.linalg.inv(match) @ query
+        error = np.linalg.inv(true_relative) @ np.asarray(measured, dtype=np.float64)
+        errors.append(LoopError(
+            int(query_ns), int(match_ns), float(np.linalg.norm(true_relative[:3, 3])),
+            float(np.linalg.norm(error[:3, 3])), float(np.degrees(rotation_angle(error))),
+        ))
+    return errors
+
+
+def wrong_loops(
+    errors: Sequence[LoopError], max_translation_m: float = WRONG_LOOP_M, max_rotation_deg: float = WRONG_LOOP_DEG
+) -> list[LoopError]:
+    """The loops whose measurement misses the truth by more than either bound."""
+    return [e for e in errors if e.wrong(max_translation_m, max_rotation_deg)]

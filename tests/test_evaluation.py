@@ -200,3 +200,46 @@ def test_numbers_agree_with_evo_on_a_real_trajectory(real_data: Path, tmp_path: 
     ours = evaluate_trajectory(estimate, (stamps, poses)).rpe[0]
     theirs = evo("evo_rpe", "-d", "10", "-u", "m", "--all_pairs", "--pairs_from_reference", "-r", "trans_part")
     assert ours.translation_percent == pytest.approx(100 * theirs["mean"] / 10, rel=0.05)
+
+
+def _spinning_walk() -> tuple[np.ndarray, np.ndarray]:
+    """Walking along x at 1 m/s for 100 s while turning at 3.6 deg/s, poses every 0.5 s:
+    linear in position and in yaw, so interpolation between the poses is exact."""
+    stamps = np.arange(201, dtype=np.int64) * 500_000_000
+    poses = np.array([yaw_rotation(np.radians(3.6 * 0.5 * i)) for i in range(len(stamps))])
+    poses[:, 0, 3] = 0.5 * np.arange(len(stamps))
+    return stamps, poses
+
+
+def test_a_loop_is_wrong_when_its_measurement_misses_the_truth_by_half_a_metre_or_two_degrees() -> None:
+    from slam.evaluation import loop_errors, wrong_loops
+
+    stamps, poses = _spinning_walk()
+    truth = (stamps, poses)
+    # Query at 60.25 s (between two truth poses: interpolated), match at 30 s.
+    query_ns, match_ns = 60_250_000_000, 30_000_000_000
+    query = yaw_rotation(np.radians(3.6 * 60.25))
+    query[0, 3] = 60.25
+    true_relative = np.linalg.inv(poses[60]) @ query
+
+    def off(dx: float, dyaw_deg: float) -> np.ndarray:
+        nudge = yaw_rotation(np.radians(dyaw_deg))
+        nudge[0, 3] = dx
+        return true_relative @ nudge
+
+    loops = [
+        (query_ns, match_ns, true_relative),  # exact
+        (query_ns, match_ns, off(0.45, 1.8)),  # within both bounds
+        (query_ns, match_ns, off(0.55, 0.0)),  # translation over
+        (query_ns, match_ns, off(0.0, 2.5)),  # rotation over
+        (query_ns, match_ns, np.linalg.inv(true_relative)),  # match and query swapped
+    ]
+    errors = loop_errors(loops, truth)
+    assert [e.wrong() for e in errors] == [False, False, True, True, True]
+    assert errors[0].translation_error_m == pytest.approx(0.0, abs=1e-9)
+    assert errors[0].rotation_error_deg == pytest.approx(0.0, abs=1e-5)
+    assert errors[1].translation_error_m == pytest.approx(0.45, abs=1e-9)
+    assert errors[3].rotation_error_deg == pytest.approx(2.5, abs=1e-6)
+    assert all(e.separation_m == pytest.approx(30.25, abs=1e-9) for e in errors)
+    assert wrong_loops(errors) == errors[2:]
+    assert wrong_loops(errors, max_translation_m=1.0, max_rotation_deg=3.0) == [errors[4]]

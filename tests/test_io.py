@@ -16,7 +16,7 @@ import pytest
 
 from slam.errors import InputError
 from slam.io import open_source, write_bag
-from slam.io.linear_readers import LinearMcapReader
+from slam.io.linear_readers import MCAP_MAGIC as MCAP_MAGIC_BYTES, LinearMcapReader
 from slam.io.pointcloud2 import (
     decode_pointcloud2,
     decode_pointcloud2_with_notes,
@@ -666,3 +666,50 @@ def test_valid_point_mask_drops_the_origin_and_non_finite_points() -> None:
         [0.0, 0.0, 0.0], [np.nan, 1.0, 1.0], [1.0, -np.inf, 0.0], [1e-3, 0.0, 0.0], [-5.0, 5.0, 5.0],
     ])
     assert valid_point_mask(points).tolist() == [False, False, False, True, True]
+
+
+def test_scans_whose_stamps_do_not_increase_are_skipped_with_a_warning(tmp_path: Path) -> None:
+    folder = tmp_path / "kitti"
+    folder.mkdir()
+    scan = np.fromfile(KITTI_FRAMES / "000000.bin", dtype="<f4").reshape(-1, 4)[::50]
+    seconds = [0.0, 0.1, 0.1, 0.05, 100.0, 0.3]  # duplicated, decreasing, one far ahead
+    for number in range(len(seconds)):
+        scan.tofile(folder / f"{number:06d}.bin")
+    (folder / "times.txt").write_text("\n".join(str(s) for s in seconds) + "\n")
+    source = open_source(folder)
+    read = list(source)
+    assert [s.stamp_ns for s in read] == [0, 100_000_000, 300_000_000]
+    assert [s.index for s in read] == [0, 1, 2]
+    (warning,) = [w for w in source.info.warnings if "stamps" in w]
+    assert warning.startswith("3 of 6 messages have duplicated or decreasing stamps")
+    assert "1 duplicated" in warning and "1 decreasing" in warning and "skipped" in warning
+
+    for same in ([5.0] * 6, [float(6 - n) for n in range(6)]):  # every stamp equal; all decreasing
+        (folder / "times.txt").write_text("\n".join(str(s) for s in same) + "\n")
+        source = open_source(folder)
+        assert len(list(source)) == 1
+        assert any(w.startswith("5 of 6 messages") for w in source.info.warnings)
+
+
+def test_damaged_length_fields_are_never_allocated(tmp_path: Path) -> None:
+    """A block repeated inside an MCAP shifts what its summary points at, and a length field
+    may claim terabytes: both are refused by their bounds, and the readable scans come out."""
+    import resource
+
+    full = (BALM_BAG / "bag.mcap").read_bytes()
+    start, end = len(full) // 3, len(full) // 3 + 150_000
+    repeated = tmp_path / "repeated.mcap"
+    repeated.write_bytes(full[:end] + full[start:end] + full[end:])
+    huge = bytearray(full)
+    first_chunk = len(MCAP_MAGIC_BYTES) + 9 + int.from_bytes(full[9:17], "little")  # after the header
+    huge[first_chunk + 1 : first_chunk + 9] = (1 << 40).to_bytes(8, "little")
+    (tmp_path / "huge.mcap").write_bytes(huge)
+    for path in (repeated, tmp_path / "huge.mcap"):
+        try:
+            source = open_source(path)
+            scans = list(source)
+        except InputError as error:
+            assert "\n" not in str(error)
+            continue
+        assert scans and any("damaged" in w for w in source.info.warnings)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss < 4 << 20  # KiB: under 4 GiB

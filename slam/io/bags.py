@@ -217,16 +217,31 @@ class BagSource(ScanSource):
 
 def open_bag(path: Path, kind: str, topic: str | None) -> BagSource:
     """A BagSource reading ``path`` with rosbags' AnyReader; :class:`UnreadableBag` if it cannot."""
-    from rosbags.highlevel import AnyReaderError
-    from rosbags.typesys import TypesysError
-
+    problem = _framing_problem(path, kind)
+    if problem is not None:
+        raise UnreadableBag(f"{path}: cannot read the {kind} bag: {problem}", detail=problem)
     try:
         backend = AnyReaderBackend(path)
-    except (AnyReaderError, TypesysError, OSError) as error:
-        raise UnreadableBag(
-            f"{path}: cannot read the {kind} bag: {error}", detail=str(error)
-        ) from None
+    except Exception as error:  # rosbags' readers fail on damage with asserts, struct errors...
+        detail = str(error) or type(error).__name__
+        raise UnreadableBag(f"{path}: cannot read the {kind} bag: {detail}", detail=detail) from None
     return BagSource(path, kind, backend, topic)
+
+
+def _framing_problem(path: Path, kind: str) -> str | None:
+    """What in an MCAP or ROS 1 file's framing rosbags would trust and should not (see
+    :func:`slam.io.linear_readers.mcap_framing_problem`), or None."""
+    from slam.io.linear_readers import mcap_framing_problem, ros1_framing_problem
+
+    if kind == "ros1-bag":
+        return ros1_framing_problem(path)
+    if kind in ("mcap-ros2", "rosbag2-mcap"):
+        files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
+        for file in files:
+            problem = mcap_framing_problem(file)
+            if problem is not None:
+                return f"{file.name}: {problem}"
+    return None
 
 
 def open_linear_bag(

@@ -45,7 +45,12 @@ _MCAP_CHUNK_PREFIX = struct.Struct("<QQQI")  # start time, end time, uncompresse
 
 
 class TruncatedRecord(Exception):
-    """The file ends inside a record."""
+    """The file ends inside a record (or a length field claims more than is there)."""
+
+
+# What parsing damaged record bytes raises: lengths past the end, short fixed-size fields
+# (struct), header fields missing (KeyError) or not text (UnicodeDecodeError is a ValueError).
+DAMAGED_RECORD = (TruncatedRecord, struct.error, KeyError, ValueError)
 
 
 @dataclass(frozen=True)
@@ -59,30 +64,51 @@ class LinearConnection:
     serialization: str  # "ros1" or "cdr"
 
 
-def _decompress_zstd(data: bytes) -> bytes:
+def _decompress_zstd(data: bytes, limit: int) -> bytes:
     try:
         from compression import zstd  # type: ignore[import-not-found]  # Python >= 3.14
     except ImportError:
         from backports import zstd  # rosbags' own dependency before Python 3.14
-    return zstd.decompress(data)
+    return zstd.ZstdDecompressor().decompress(data, max_length=limit)
 
 
-def _decompress_lz4(data: bytes) -> bytes:
-    from lz4.frame import decompress  # rosbags' dependency; ROS 1 "lz4" chunks are lz4 frames
+def _decompress_lz4(data: bytes, limit: int) -> bytes:
+    # rosbags' dependency; ROS 1 "lz4" chunks are lz4 frames.
+    from lz4.frame import LZ4FrameDecompressor
 
-    return decompress(data)
+    return LZ4FrameDecompressor().decompress(data, max_length=limit)
 
 
-DECOMPRESSORS = {
-    "": lambda data: data,
-    "none": lambda data: data,
+def _decompress_bz2(data: bytes, limit: int) -> bytes:
+    return bz2.BZ2Decompressor().decompress(data, max_length=limit)
+
+
+# ``decompress(data, limit)``: at most ``limit`` bytes come out, whatever the data claim, so a
+# damaged size field or a corrupt frame header cannot make a reader allocate more than the
+# chunk's recorded size (a claim over the file is refused before, see ``_bounded_size``).
+DECOMPRESSORS: dict[str, Callable[[bytes, int], bytes]] = {
+    "": lambda data, limit: data[:limit],
+    "none": lambda data, limit: data[:limit],
     "zstd": _decompress_zstd,
     "lz4": _decompress_lz4,
-    "bz2": bz2.decompress,
+    "bz2": _decompress_bz2,
 }
+# A chunk expanding more than this many times is taken for a damaged size field: point clouds
+# compress 2-4x, and even runs of zeros stay far below it with zstd/lz4 chunk sizes.
+MAX_COMPRESSION_RATIO = 1000
 
 
-def _read_exact(stream: BinaryIO, size: int) -> bytes:
+def _bounded_size(claimed: int, compressed: int) -> int:
+    """The uncompressed size a chunk may have, or TruncatedRecord for an impossible claim."""
+    if claimed > max(compressed, 1) * MAX_COMPRESSION_RATIO:
+        raise TruncatedRecord
+    return claimed
+
+
+def _read_exact(stream: BinaryIO, size: int, file_size: int) -> bytes:
+    """``size`` bytes, or TruncatedRecord: a length beyond the file's end is never allocated."""
+    if size > file_size - stream.tell():
+        raise TruncatedRecord
     data = stream.read(size)
     if len(data) != size:
         raise TruncatedRecord
@@ -282,16 +308,17 @@ class LinearMcapReader(LinearBagReader):
                     if opcode in (0x02, 0x0F):  # Footer, DataEnd: the data section is over
                         return
                     if opcode == 0x05 and wanted:
-                        body = _read_exact(stream, length)
+                        body = _read_exact(stream, length, file_size)
                         yield from self._messages_in(iter([(opcode, memoryview(body))]), wanted)
                     elif opcode == 0x05:
                         # Counting pass: only the channel id matters; skip the payload.
-                        head = _read_exact(stream, min(length, 2))
-                        if stream.seek(length - len(head), 1) > file_size:
+                        head = _read_exact(stream, min(length, 2), file_size)
+                        if length - len(head) > file_size - stream.tell():
                             raise TruncatedRecord
+                        stream.seek(length - len(head), 1)
                         yield _U16.unpack(head)[0], 0, None
                     elif opcode in (0x03, 0x04, 0x06):
-                        body = _read_exact(stream, length)
+                        body = _read_exact(stream, length, file_size)
                         if opcode == 0x03:
                             self._register_schema(body)
                         elif opcode == 0x04:
@@ -299,27 +326,35 @@ class LinearMcapReader(LinearBagReader):
                         else:
                             yield from self._chunk_messages(body, offset, wanted)
                     else:
-                        if stream.seek(length, 1) > file_size:
+                        if length > file_size - stream.tell():
                             raise TruncatedRecord
-            except TruncatedRecord:
-                self._problem(f"file ends inside a record at byte {offset} (truncated recording?)")
+                        stream.seek(length, 1)
+            except DAMAGED_RECORD:
+                self._problem(f"file truncated or damaged at byte {offset}: the records from there on are not read")
 
     def _chunk_messages(
         self, body: bytes, offset: int, wanted: frozenset[int]
     ) -> Iterator[tuple[int, int, bytes | None]]:
         cursor = _Cursor(body)
-        _, _, uncompressed_size, crc = _MCAP_CHUNK_PREFIX.unpack(
-            cursor.take(_MCAP_CHUNK_PREFIX.size)
-        )
-        compression = cursor.string()
-        compressed = cursor.take(cursor.u64())
+        try:
+            _, _, uncompressed_size, crc = _MCAP_CHUNK_PREFIX.unpack(
+                cursor.take(_MCAP_CHUNK_PREFIX.size)
+            )
+            compression = cursor.string()
+            compressed = cursor.take(cursor.u64())
+        except DAMAGED_RECORD:
+            self._problem(f"skipped a chunk with a malformed header at byte {offset}")
+            return iter(())
         try:
             decompress = DECOMPRESSORS[compression]
         except KeyError:
             self._problem(f"skipped chunks with unsupported compression {compression!r}")
             return iter(())
         try:
-            records = decompress(bytes(compressed))
+            records = decompress(bytes(compressed), _bounded_size(uncompressed_size, len(compressed)) + 1)
+        except TruncatedRecord:
+            self._problem(f"skipped a corrupt chunk at byte {offset} (it claims {uncompressed_size} bytes)")
+            return iter(())
         except Exception as error:  # any codec failure means this chunk is lost, not the file
             self._problem(f"skipped a corrupt chunk at byte {offset}: {error}")
             return iter(())
@@ -328,7 +363,7 @@ class LinearMcapReader(LinearBagReader):
             return iter(())
         try:
             return self._messages_in(self._records(records), wanted)
-        except TruncatedRecord:
+        except DAMAGED_RECORD:
             self._problem(f"skipped a malformed chunk at byte {offset}")
             return iter(())
 
@@ -386,13 +421,13 @@ class LinearRos1BagReader(LinearBagReader):
             offset = stream.tell()
             try:
                 records = self._records(
-                    lambda size: _read_exact(stream, size), lambda: stream.tell() >= file_size
+                    lambda size: _read_exact(stream, size, file_size), lambda: stream.tell() >= file_size
                 )
                 for header, data in records:
                     yield from self._record_messages(header, data, offset, wanted)
                     offset = stream.tell()
-            except TruncatedRecord:
-                self._problem(f"file ends inside a record at byte {offset} (truncated recording?)")
+            except DAMAGED_RECORD:
+                self._problem(f"file truncated or damaged at byte {offset}: the records from there on are not read")
 
     def _record_messages(
         self,
@@ -409,12 +444,13 @@ class LinearRos1BagReader(LinearBagReader):
         elif opcode == 0x05:
             compression = header.get("compression", b"none").decode()
             try:
-                records = DECOMPRESSORS[compression](bytes(data))
+                size = _U32.unpack(header["size"])[0] if "size" in header else len(data)
+                records = DECOMPRESSORS[compression](bytes(data), _bounded_size(size, len(data)))
             except KeyError:
                 self._problem(f"skipped chunks with unsupported compression {compression!r}")
                 return
             except Exception as error:  # a damaged chunk loses its messages, not the file
-                self._problem(f"skipped a corrupt chunk at byte {offset}: {error}")
+                self._problem(f"skipped a corrupt chunk at byte {offset}: {error or type(error).__name__}")
                 return
             found = []
             try:
@@ -424,7 +460,7 @@ class LinearRos1BagReader(LinearBagReader):
                         self._register_connection(inner_header, inner_data)
                     elif inner_op == 0x02:
                         found.append(self._message(inner_header, inner_data, wanted))
-            except TruncatedRecord:
+            except DAMAGED_RECORD:
                 self._problem(f"skipped the malformed end of the chunk at byte {offset}")
             found.sort(key=lambda item: item[1])
             yield from found
@@ -452,3 +488,115 @@ def read_mcap_profile(path: Path) -> str:
         return _Cursor(body).string()
     except TruncatedRecord:
         return ""
+
+
+# -- checks before rosbags reads a file -----------------------------------------------------
+#
+# rosbags' readers trust the files' length fields and summary offsets: a record length read
+# from damaged bytes is handed to ``read()`` as it is, and a block repeated inside an MCAP
+# shifts every chunk the summary points at, so rosbags then reads a "length" of terabytes out
+# of message data (MemoryError).  These walks check the framing those readers rely on, cheaply
+# (the 9- or 8-byte record prefixes only, plus the summary records), so a file that does not
+# fit goes to the record-walking readers above, which bound every length by the file's size.
+
+_MCAP_CHUNK_INDEX_HEAD = struct.Struct("<QQQQ")  # start/end time, chunk offset, chunk length
+
+
+def mcap_framing_problem(path: Path) -> str | None:
+    """Why rosbags' MCAP reader must not read ``path`` (lengths or summary offsets that do
+    not fit the file), or None when its framing is consistent."""
+    file_size = Path(path).stat().st_size
+    records: dict[int, tuple[int, int]] = {}  # offset -> (opcode, body length)
+    with Path(path).open("rb") as stream:
+        position = len(MCAP_MAGIC)
+        footer: int | None = None
+        while position < file_size:
+            stream.seek(position)
+            prefix = stream.read(9)
+            if len(prefix) < 9:
+                return f"the file ends inside a record at byte {position}"
+            opcode, length = prefix[0], _U64.unpack_from(prefix, 1)[0]
+            if length > file_size - position - 9:
+                return f"the record at byte {position} claims {length} bytes, more than the file holds"
+            records[position] = (opcode, length)
+            if opcode == 0x02:
+                footer = position
+                break
+            position += 9 + length
+        if footer is None:
+            return "no MCAP footer"
+        if footer + 9 + records[footer][1] + len(MCAP_MAGIC) != file_size:
+            return f"the footer at byte {footer} is not followed by the closing magic"
+        stream.seek(footer + 9)
+        body = stream.read(records[footer][1])
+        if len(body) < 8:
+            return "the footer is too short"
+        summary_start = _U64.unpack_from(body)[0]
+        if summary_start and summary_start not in records:
+            return f"the footer's summary offset {summary_start} is not a record"
+        for offset, (opcode, length) in records.items():
+            if opcode != 0x08 or offset < summary_start or not summary_start:
+                continue
+            stream.seek(offset + 9)
+            problem = _chunk_index_problem(stream.read(length), records)
+            if problem:
+                return f"the chunk index at byte {offset}: {problem}"
+    return None
+
+
+def _chunk_index_problem(body: bytes, records: dict[int, tuple[int, int]]) -> str | None:
+    """What in an MCAP chunk index record does not match the records it points at."""
+    try:
+        cursor = _Cursor(body)
+        _, _, chunk_offset, chunk_length = _MCAP_CHUNK_INDEX_HEAD.unpack(cursor.take(32))
+        index_offsets = cursor.take(cursor.u32())
+        cursor.u64()  # message index length
+        cursor.string()  # compression
+        compressed_size = cursor.u64()
+    except (TruncatedRecord, struct.error):
+        return "malformed"
+    if records.get(chunk_offset, (None, -1)) != (0x06, chunk_length - 9):
+        return f"no chunk of {chunk_length} bytes at byte {chunk_offset}"
+    if compressed_size > chunk_length:
+        return f"a compressed size of {compressed_size} bytes in a chunk of {chunk_length}"
+    for _, offset in struct.iter_unpack("<HQ", bytes(index_offsets)[: len(index_offsets) // 10 * 10]):
+        if records.get(offset, (None,))[0] != 0x07:
+            return f"no message index at byte {offset}"
+    return None
+
+
+def ros1_framing_problem(path: Path) -> str | None:
+    """Why rosbags' ROS 1 reader must not read ``path`` (record lengths, the index position or
+    chunk positions that do not fit the file), or None when its framing is consistent."""
+    file_size = Path(path).stat().st_size
+    records: dict[int, int] = {}  # offset -> op
+    pointers: list[tuple[str, int, int]] = []  # (what, offset it must be a record of, op)
+    with Path(path).open("rb") as stream:
+        position = len(ROS1_MAGIC)
+        while position < file_size:
+            stream.seek(position)
+            start = position
+            try:
+                header_length = _U32.unpack(_read_exact(stream, 4, file_size))[0]
+                header = LinearRos1BagReader._header_fields(_read_exact(stream, header_length, file_size))
+                data_length = _U32.unpack(_read_exact(stream, 4, file_size))[0]
+                if data_length > file_size - stream.tell():
+                    raise TruncatedRecord
+                op = header["op"][0]
+            except DAMAGED_RECORD:
+                return f"the record at byte {start} is damaged or claims more bytes than the file holds"
+            except IndexError:
+                return f"the record at byte {start} has an empty op field"
+            records[start] = op
+            position = stream.tell() + data_length
+            try:
+                if op == 0x03 and _U64.unpack(header["index_pos"])[0]:
+                    pointers.append(("index position", _U64.unpack(header["index_pos"])[0], -1))
+                elif op == 0x06:
+                    pointers.append(("chunk position", _U64.unpack(header["chunk_pos"])[0], 0x05))
+            except DAMAGED_RECORD:
+                return f"the record at byte {start} has malformed fields"
+    for what, offset, op in pointers:
+        if offset not in records or (op >= 0 and records[offset] != op):
+            return f"its {what} {offset} is not a record of the file"
+    return None

@@ -53,18 +53,8 @@ class ScanSource(ABC):
     def __iter__(self) -> Iterator[Scan]:
         self._skipped_scans = 0
         yielded = 0
-        previous_stamp: int | None = None
-        for label, scan in self._raw_scans():
-            if len(scan.points) == 0:
-                self._warn_skipped(label, "no valid points")
-                continue
-            if previous_stamp is not None and scan.stamp_ns < previous_stamp:
-                # Streaming forbids re-sorting; such a stamp is a recording fault worth seeing.
-                self.warn(
-                    f"{label} has stamp {scan.stamp_ns} ns, earlier than the scan before it "
-                    f"({previous_stamp} ns); scans are delivered in recording order"
-                )
-            previous_stamp = scan.stamp_ns
+        stamps = _StampFilter()
+        for label, scan in stamps.ordered(self._decoded_scans()):
             scan.index = yielded
             yielded += 1
             yield scan
@@ -73,9 +63,71 @@ class ScanSource(ABC):
                 f"skipped {self._skipped_scans - MAX_LISTED_SCAN_WARNINGS} more scans "
                 "(not listed above)"
             )
+        if stamps.dropped:
+            self.warn(stamps.summary(len(self)))
         if yielded == 0:
             where = f" on topic {self.info.topic}" if self.info.topic else ""
             raise InputError(f"{self.info.path}: no scan{where} has any valid point")
+
+    def _decoded_scans(self) -> Iterator[tuple[str, Scan]]:
+        for label, scan in self._raw_scans():
+            if len(scan.points) == 0:
+                self._warn_skipped(label, "no valid points")
+                continue
+            yield label, scan
+
+
+class _StampFilter:
+    """Keeps the scans whose stamps strictly increase; counts and describes the others.
+
+    Everything downstream (odometry's motion prediction, deskewing, the per-scan trajectory's
+    interpolation between keyframes) needs each scan later than the one before, and a stream
+    cannot be re-sorted.  A scan is dropped when its stamp is not later than the last kept
+    one (duplicated or decreasing), or when it jumps ahead of its successor while that
+    successor follows the kept scans (a lone far-future stamp would otherwise hide every scan
+    after it).  One scan of look-ahead is held for the second rule.
+    """
+
+    def __init__(self) -> None:
+        self.dropped = 0
+        self.kinds: dict[str, int] = {}
+        self.first: str | None = None
+
+    def _drop(self, label: str, stamp_ns: int, last_ns: int | None, kind: str) -> None:
+        self.dropped += 1
+        self.kinds[kind] = self.kinds.get(kind, 0) + 1
+        if self.first is None:
+            after = f" after {last_ns} ns" if last_ns is not None else ""
+            self.first = f"the first is {label}, stamp {stamp_ns} ns{after}"
+
+    def ordered(self, scans: Iterator[tuple[str, Scan]]) -> Iterator[tuple[str, Scan]]:
+        last: int | None = None
+        pending: tuple[str, Scan] | None = None
+        for current in scans:
+            if pending is not None:
+                label, scan = pending
+                if last is not None and scan.stamp_ns <= last:
+                    kind = "duplicated" if scan.stamp_ns == last else "decreasing"
+                    self._drop(label, scan.stamp_ns, last, kind)
+                elif (last is None or current[1].stamp_ns > last) and current[1].stamp_ns < scan.stamp_ns:
+                    self._drop(label, scan.stamp_ns, last, "ahead of the next scan's")
+                else:
+                    last = scan.stamp_ns
+                    yield pending
+            pending = current
+        if pending is not None:
+            label, scan = pending
+            if last is not None and scan.stamp_ns <= last:
+                self._drop(label, scan.stamp_ns, last, "duplicated" if scan.stamp_ns == last else "decreasing")
+            else:
+                yield pending
+
+    def summary(self, total: int) -> str:
+        kinds = ", ".join(f"{count} {kind}" for kind, count in self.kinds.items())
+        return (
+            f"{self.dropped} of {total} messages have duplicated or decreasing stamps "
+            f"({kinds}; {self.first}): skipped, scans must come in stamp order"
+        )
 
 
 class ScanWindow(ScanSource):

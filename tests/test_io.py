@@ -713,3 +713,14 @@ def test_damaged_length_fields_are_never_allocated(tmp_path: Path) -> None:
             continue
         assert scans and any("damaged" in w for w in source.info.warnings)
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss < 4 << 20  # KiB: under 4 GiB
+
+
+def test_written_ros1_profile_mcap_reads_back_identical(tmp_path: Path, ouster_scans: list[Scan]) -> None:
+    path = tmp_path / "scans.mcap"
+    poses = [(scan.stamp_ns, np.eye(4)) for scan in ouster_scans]
+    write_bag(path, iter(ouster_scans), storage="mcap-ros1", odometry=poses)
+    source = open_source(path)
+    assert source.info.kind == "mcap-ros1" and source.info.topic == "/points"
+    assert source.info.fields == ["x", "y", "z", "intensity", "ring", "time"]
+    assert_same_scans(list(source), ouster_scans)
+    assert not source.info.warnings

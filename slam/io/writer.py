@@ -8,7 +8,11 @@ Storage choices, all through rosbags' own writers:
 * ``"sqlite3"``: rosbag2 folder with one ``.db3`` file, uncompressed (rosbag2's sqlite3 plugin
   only knows per-message/file compression, which few tools read);
 * ``"ros1"``: a ROS 1 ``.bag`` file, uncompressed chunks (readable by every ROS 1 tool and
-  recoverable with ``rosbag reindex`` if a write is cut short).
+  recoverable with ``rosbag reindex`` if a write is cut short);
+* ``"mcap-ros1"``: a bare ``.mcap`` file with the ROS 1 profile (``ros1msg`` schemas, ROS 1
+  serialisation), as the ``mcap`` CLI's conversions of ROS 1 bags are; rosbags writes no such
+  file, so :class:`Ros1McapWriter` writes its records (unchunked, no summary: the footer's
+  summary offset is 0, which the MCAP spec allows).
 
 Messages are written in stamp order (scans and odometry interleaved), with the log time equal
 to the header stamp, and nothing time- or host-dependent goes into the files: the same scans
@@ -18,6 +22,7 @@ give the same bytes.
 from __future__ import annotations
 
 import shutil
+import struct
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -27,7 +32,7 @@ import numpy as np
 from slam.io.pointcloud2 import encode_pointcloud2, make_header
 from slam.types import Scan
 
-STORAGES = ("mcap", "sqlite3", "ros1")
+STORAGES = ("mcap", "sqlite3", "ros1", "mcap-ros1")
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"
 
@@ -65,18 +70,71 @@ def encode_odometry(
     )
 
 
-class _BagSink:
-    """The three rosbags writers behind one small interface: add topics, write messages."""
+class Ros1McapWriter:
+    """The part of rosbags' writer interface :class:`BagSink` uses, for ROS 1 profile MCAP."""
+
+    MAGIC = b"\x89MCAP0\r\n"
+
+    def __init__(self, path: Path, typestore: Any) -> None:
+        self.path = path
+        self.typestore = typestore
+        self.stream: Any = None
+        self.channels = 0
+        self.sequence = 0
+
+    @staticmethod
+    def _string(text: str) -> bytes:
+        data = text.encode()
+        return struct.pack("<I", len(data)) + data
+
+    def _record(self, opcode: int, body: bytes) -> None:
+        self.stream.write(struct.pack("<BQ", opcode, len(body)) + body)
+
+    def open(self) -> None:
+        self.stream = self.path.open("wb")
+        self.stream.write(self.MAGIC)
+        self._record(0x01, self._string("ros1") + self._string("loopmap"))
+
+    def add_connection(self, topic: str, msgtype: str, typestore: Any) -> int:
+        self.channels += 1
+        definition, _ = typestore.generate_msgdef(msgtype, ros_version=1)
+        ros1_name = msgtype.replace("/msg/", "/")
+        schema = struct.pack("<H", self.channels) + self._string(ros1_name) + self._string("ros1msg")
+        self._record(0x03, schema + self._string(definition))
+        channel = struct.pack("<HH", self.channels, self.channels) + self._string(topic)
+        self._record(0x04, channel + self._string("ros1") + struct.pack("<I", 0))
+        return self.channels
+
+    def write(self, channel: int, stamp_ns: int, data: bytes) -> None:
+        self._record(0x05, struct.pack("<HIQQ", channel, self.sequence, stamp_ns, stamp_ns) + bytes(data))
+        self.sequence += 1
+
+    def close(self) -> None:
+        self._record(0x0F, struct.pack("<I", 0))  # DataEnd, no CRC
+        self._record(0x02, struct.pack("<QQI", 0, 0, 0))  # Footer: no summary
+        self.stream.write(self.MAGIC)
+        self.stream.close()
+
+    def abort(self) -> None:
+        self.stream.close()
+
+
+class BagSink:
+    """The writers of every storage behind one small interface: add topics, write messages
+    (in any order and with any log times: tests write bags with broken stamps through it)."""
 
     def __init__(self, path: Path, storage: str) -> None:
         from rosbags.typesys import Stores, get_typestore
 
-        self.ros1 = storage == "ros1"
-        if self.ros1:
+        self.ros1 = storage in ("ros1", "mcap-ros1")
+        if storage == "mcap-ros1":
+            self.typestore = get_typestore(Stores.ROS1_NOETIC)
+            self.writer: Any = Ros1McapWriter(path, self.typestore)
+        elif self.ros1:
             from rosbags.rosbag1 import Writer as Ros1Writer
 
             self.typestore = get_typestore(Stores.ROS1_NOETIC)
-            self.writer: Any = Ros1Writer(path)
+            self.writer = Ros1Writer(path)
         else:
             from rosbags.rosbag2 import StoragePlugin
             from rosbags.rosbag2 import Writer as Ros2Writer
@@ -120,7 +178,7 @@ def write_bag(
     """Write ``scans`` as PointCloud2 messages on ``topic`` (and ``odometry`` poses) to a bag.
 
     ``storage`` "mcap"/"sqlite3" creates a rosbag2 folder at ``path``; "ros1" creates a ROS 1
-    ``.bag`` file at ``path``.  ``odometry`` is a list of ``(stamp_ns, 4x4 sensor->map pose)``
+    ``.bag`` file at ``path``, "mcap-ros1" a ROS 1 profile ``.mcap`` file.  ``odometry`` is a list of ``(stamp_ns, 4x4 sensor->map pose)``
     written as ``nav_msgs/msg/Odometry`` (frame ``map``, child ``frame_id``).  Scans are
     consumed one at a time (a generator works) and must come in stamp order.  An existing
     ``path`` is an error unless ``overwrite`` is set.
@@ -138,7 +196,7 @@ def write_bag(
     path.parent.mkdir(parents=True, exist_ok=True)
 
     pending_poses = sorted(odometry or [], key=lambda item: int(item[0]))
-    sink = _BagSink(path, storage)
+    sink = BagSink(path, storage)
     try:
         cloud_connection = sink.add_topic(topic, POINTCLOUD2)
         odometry_connection = sink.add_topic(odometry_topic, ODOMETRY) if pending_poses else None

@@ -6,6 +6,7 @@ Heavy modules (open3d, gtsam, kiss-icp, torch) are imported inside the commands 
 
 from __future__ import annotations
 
+import os
 import sys
 from contextlib import contextmanager
 from enum import Enum
@@ -21,6 +22,15 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+
+
+@app.callback()
+def _program() -> None:
+    # Runs before every command, so before small_gicp, faiss, open3d or torch load OpenMP:
+    # libgomp's default spin-wait would burn the other cores through the stretches of
+    # single-threaded Python between OpenMP regions (the same poses, several times slower
+    # on a loaded machine). A user's own setting wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @contextmanager
@@ -61,11 +71,7 @@ def build(
     step: Optional[int] = typer.Option(None, "--step", help="map every STEP-th scan from --start"),
 ) -> None:
     """Build a corrected map from a LiDAR bag: odometry, loop closure, pose graph."""
-    from slam.odometry_process import OdometryProcess
-
-    # Spawned first: its imports (~0.4 s) then overlap with loading the config and checking
-    # the input here, instead of following them.
-    with _user_errors(), OdometryProcess() as front_end:
+    with _user_errors():
         from pipelines.build import BuildPipeline, default_output_dir
 
         overrides: dict = {}
@@ -79,7 +85,7 @@ def build(
         out_dir = out or default_output_dir(path)
         summary = BuildPipeline(
             path, resolved, out_dir, ground_truth=gt, force=force, progress=not quiet, report=report,
-            scan_range=(start, stop, step), front_end=front_end,
+            scan_range=(start, stop, step),
         ).run()
         if not quiet:
             _print_build_summary(summary, out_dir)
@@ -112,63 +118,40 @@ class World(str, Enum):
     indoor = "indoor"
 
 
-@app.command()
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
 def simulate(
-    world: World = typer.Argument(..., help="orchard or indoor"),
-    out: Path = typer.Option(..., "--out", "-o", help="output folder (bag/, ground_truth.tum, world.json)"),
-    season: str = typer.Option("summer", help="orchard canopy: spring, summer or autumn"),
-    seed: int = typer.Option(7, help="layout and noise seed"),
-    sensor: str = typer.Option("vlp16", help="vlp16, hdl32 or os1-64"),
+    ctx: typer.Context,
+    world: Optional[str] = typer.Argument(None, help="orchard, vineyard or indoor (or use --scenario / --randomize)"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder (bag/, ground_truth.tum, world.json, scenario.yaml)"),
+    scenario: Optional[Path] = typer.Option(None, "--scenario", help="replay a scenario YAML (e.g. a run's scenario.yaml)"),
+    randomize: Optional[int] = typer.Option(None, "--randomize", help="draw a whole scenario from this seed"),
+    season: Optional[str] = typer.Option(None, help="orchard canopy: spring, summer or autumn"),
+    seed: Optional[int] = typer.Option(None, help="layout and noise seed"),
+    sensor: Optional[str] = typer.Option(None, help="vlp16, hdl32, os1-64 or livox"),
     scans: Optional[int] = typer.Option(None, help="stop after this many scans"),
-    cruises: int = typer.Option(2, help="orchard: passes over the block; indoor: laps"),
-    reverse: bool = typer.Option(False, "--reverse", help="drive the route backwards"),
-    route_offset: tuple[float, float] = typer.Option((0.0, 0.0), help="shift the route by DX DY metres"),
-    rows: Optional[int] = typer.Option(None, help="orchard: number of tree rows"),
-    row_length: Optional[float] = typer.Option(None, help="orchard: row length (m)"),
-    row_spacing: Optional[float] = typer.Option(None, help="orchard: distance between rows (m)"),
-    tree_spacing: Optional[float] = typer.Option(None, help="orchard: distance between trees (m)"),
-    headland: Optional[float] = typer.Option(None, help="orchard: headland depth (m)"),
-    terrain_relief: Optional[float] = typer.Option(None, help="orchard: terrain relief scale"),
-    grass_density: Optional[float] = typer.Option(None, help="orchard: grass tufts per m^2"),
-    ring_length: Optional[float] = typer.Option(None, help="indoor: corridor ring length (m)"),
-    ring_width: Optional[float] = typer.Option(None, help="indoor: corridor ring width (m)"),
-    corridor_width: Optional[float] = typer.Option(None, help="indoor: corridor width (m)"),
-    bay: Optional[float] = typer.Option(None, help="indoor: structural grid of pillars and doors (m)"),
-    room_depth: Optional[float] = typer.Option(None, help="indoor: depth of offices and core rooms (m)"),
-    cabinets_per_10m: Optional[float] = typer.Option(
-        None, "--cabinets-per-10m", help="indoor: cabinets along corridor walls per 10 m"
-    ),
-    max_speed: Optional[float] = typer.Option(None, help="vehicle cruise speed (m/s)"),
-    mount_height: Optional[float] = typer.Option(None, help="sensor height above ground (m)"),
-    opposite_cruise: Optional[bool] = typer.Option(
-        None, "--opposite-cruise/--no-opposite-cruise", help="drive the last cruise/lap the other way"
-    ),
-    cruise_offset: Optional[float] = typer.Option(None, help="lateral offset between cruises (m)"),
+    cruises: Optional[int] = typer.Option(None, help="orchard: passes over the block; indoor: laps"),
+    reverse: Optional[bool] = typer.Option(None, "--reverse", help="drive the route backwards"),
+    route_offset: Optional[tuple[float, float]] = typer.Option(None, help="shift the route by DX DY metres"),
     topic: str = typer.Option("/points", help="PointCloud2 topic"),
     gt_topic: str = typer.Option("/ground_truth", help="nav_msgs/Odometry ground-truth topic ('' for none)"),
     force: bool = typer.Option(False, "--force", help="replace a non-empty output folder"),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Simulate a LiDAR bag with exact ground truth in an orchard or an office floor."""
-    with _user_errors():
-        from pipelines.simulate import run_simulate
+    """Simulate a LiDAR bag with exact ground truth in an orchard, a vineyard or an office floor.
 
-        options = {
-            "rows": rows, "row_length": row_length, "row_spacing": row_spacing,
-            "tree_spacing": tree_spacing, "headland": headland, "terrain_relief": terrain_relief,
-            "grass_density": grass_density, "ring_length": ring_length, "ring_width": ring_width,
-            "corridor_width": corridor_width, "bay": bay, "room_depth": room_depth,
-            "cabinets_per_10m": cabinets_per_10m, "max_speed": max_speed, "mount_height": mount_height,
-            "opposite_cruise": opposite_cruise, "cruise_offset": cruise_offset,
-        }
-        layout = {key: value for key, value in options.items() if value is not None}
-        summary = run_simulate(
-            world.value, out, season=season, seed=seed, sensor=sensor, scans=scans, cruises=cruises,
-            reverse=reverse, route_offset=route_offset, topic=topic, gt_topic=gt_topic or None,
-            force=force, progress=not quiet, **layout,
+    Any other scenario key is an option too, e.g. --row-length 30 --max-speed 1.6 --rate-hz 20
+    (the list is in docs/simulator.md); with --scenario or --randomize they override its values.
+    """
+    with _user_errors():
+        from pipelines.simulate import simulate_command
+
+        summary = simulate_command(
+            world, out, randomize=randomize, scenario=scenario, extra_args=list(ctx.args), topic=topic,
+            gt_topic=gt_topic or None, force=force, progress=not quiet, season=season, seed=seed, sensor=sensor,
+            scans=scans, cruises=cruises, reverse=reverse, route_offset=route_offset,
         )
         if not quiet:
-            typer.echo(f"simulated {summary.get('scans')} scans into {out}", err=True)
+            typer.echo(f"simulated {summary.get('scans')} scans into {out} (scenario: {summary['scenario']})", err=True)
 
 
 @app.command()
@@ -354,6 +337,21 @@ def report(
         typer.echo(str(write_report(out_dir, ground_truth=gt)))
 
 
+@app.command("export")
+def export(
+    out_dir: Path = typer.Argument(..., help="a `map build` output folder"),
+    fmt: str = typer.Option(..., "--format", "-f", help="laz, las, pcd or ply"),
+    tile: Optional[float] = typer.Option(None, "--tile", help="square tiles of this size (m), listed in tiles.json"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="folder to write into (default: OUT_DIR)"),
+) -> None:
+    """Write the map of a build as LAS/LAZ (ground classes, CRS when georeferenced), PCD or PLY (docs/export.md)."""
+    with _user_errors():
+        from pipelines.export import export_map
+
+        files = export_map(out_dir, fmt.lower(), tile=tile, dest=out)
+        typer.echo(str(files[0]) if len(files) == 1 else f"{len(files) - 1} tiles in {files[-1].parent}")
+
+
 class Alignment(str, Enum):
     se3 = "se3"
     sim3 = "sim3"
@@ -480,6 +478,4 @@ def version() -> None:
 
 
 if __name__ == "__main__":
-    from pipelines.__main__ import main
-
-    main()
+    app(prog_name="map")

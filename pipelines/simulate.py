@@ -6,6 +6,7 @@ Output folder ``OUT``::
                            intensity ring time), nav_msgs/msg/Odometry ground truth on ``gt_topic``
     OUT/ground_truth.tum   sensor pose at every header stamp, map frame = first scan's sensor frame
     OUT/world.json         every parameter, the seed, and the world-frame pose of the first scan
+    OUT/scenario.yaml      the scenario, every default spelt out: ``map simulate --scenario`` replays it
 
 Everything is written into a hidden temporary folder next to ``OUT`` and renamed into place at
 the end, so an interrupted run never leaves a half-written session behind.  The heavy modules
@@ -28,6 +29,7 @@ from slam.errors import LoopmapError
 BAG_DIR = "bag"
 GROUND_TRUTH_FILE = "ground_truth.tum"
 WORLD_FILE = "world.json"
+SCENARIO_FILE = "scenario.yaml"
 
 
 def simulation_options(world: str) -> dict[str, dict[str, Any]]:
@@ -78,43 +80,61 @@ def _with_progress(scans: Iterable[Any], total: int, enabled: bool) -> Iterator[
             bar.advance(task)
 
 
+def scenario_for(world: str | None = None, *, scenario: Any = None, randomize: int | None = None,
+                 **options: Any) -> Any:
+    """The :class:`~slam.simulator.scenario.Scenario` of a request: a world with options, a scenario
+    (model or YAML path), or a randomized one; ``options`` override the scenario's values."""
+    from slam.simulator.scenario import Scenario, load_scenario, random_scenario
+
+    given = [name for name, value in (("a world", world), ("--scenario", scenario), ("--randomize", randomize))
+             if value is not None]
+    if len(given) > 1:
+        raise LoopmapError(f"give one of a world, --scenario FILE or --randomize SEED (got {' and '.join(given)})")
+    options = {key: value for key, value in options.items() if value is not None}
+    if scenario is not None:
+        base = scenario if isinstance(scenario, Scenario) else load_scenario(Path(scenario))
+    elif randomize is not None:
+        base = random_scenario(int(randomize))
+    elif world is not None:
+        return Scenario.from_options(world, **options)
+    else:
+        raise LoopmapError("give a world (orchard, vineyard, indoor), --scenario FILE or --randomize SEED")
+    return base.with_options(**options) if options else base
+
+
 def run_simulate(
-    world: str,
-    out: Path,
+    world: str | None = None,
+    out: Path | None = None,
     *,
-    season: str = "summer",
-    seed: int = 7,
-    sensor: str = "vlp16",
-    scans: int | None = None,
-    cruises: int = 2,
-    reverse: bool = False,
-    route_offset: tuple[float, float] = (0.0, 0.0),
+    scenario: Any = None,
     topic: str = "/points",
     gt_topic: str | None = "/ground_truth",
     force: bool = False,
     progress: bool = True,
-    **layout: Any,
+    **options: Any,
 ) -> dict[str, Any]:
-    """Simulate ``world`` ("orchard" | "indoor") and write ``out/{bag,ground_truth.tum,world.json}``.
+    """Simulate a session and write ``out/{bag,ground_truth.tum,world.json,scenario.yaml}``.
 
-    ``layout`` takes the world's layout options (orchard: rows, row_length, row_spacing, ...;
-    indoor: ring_length, ring_width, corridor_width, ...), vehicle options (max_speed,
-    mount_height, ...) and route options (opposite_cruise, cruise_offset); see
-    :func:`simulation_options`.  Same arguments -> byte-identical bag and ground truth.
+    The session is ``scenario`` (a :class:`~slam.simulator.scenario.Scenario`, or the path of a
+    scenario YAML) or ``world`` ("orchard" | "vineyard" | "indoor") with keyword ``options``: season, seed,
+    sensor, scans, cruises, reverse, route_offset, the world's layout options (orchard: rows,
+    row_length, row_spacing, ...; indoor: ring_length, corridor_width, ...), vehicle options
+    (max_speed, mount_height, ...), sensor options (rate_hz, range_noise, ...) and route options
+    (opposite_cruise, cruise_offset); see :func:`simulation_options`.  With a scenario, options
+    override its values.  Same scenario -> byte-identical bag and ground truth.
     Returns a summary: scans, duration_s, path_length_m, points, paths, elapsed time.
     """
-    from slam.simulator.session import Simulation, SimulationConfig
+    from slam.simulator.session import Simulation
 
     started = time.perf_counter()
+    if out is None:
+        raise LoopmapError("run_simulate needs an output folder (out=...)")
     out = Path(out)
     if not topic.startswith("/"):
         raise LoopmapError(f"topic {topic!r} must start with '/'")
     if gt_topic is not None and (not gt_topic.startswith("/") or gt_topic == topic):
         raise LoopmapError(f"ground-truth topic {gt_topic!r} must start with '/' and differ from {topic!r}")
-    config = SimulationConfig.from_options(
-        world, season=season, seed=seed, sensor=sensor, scans=scans, cruises=cruises, reverse=reverse,
-        route_offset=tuple(route_offset), **layout,
-    )
+    config = scenario_for(world, scenario=scenario, **options).resolved()
     _check_output(out, force)
     simulation = Simulation(config)
     stamps_ns, poses = simulation.ground_truth()
@@ -149,6 +169,7 @@ def run_simulate(
         write_tum(staging / GROUND_TRUTH_FILE, stamps_ns, poses)
         metadata = simulation.metadata(topics={"points": topic, "ground_truth": gt_topic})
         (staging / WORLD_FILE).write_text(json.dumps(metadata, indent=2) + "\n")
+        config.write(staging / SCENARIO_FILE)
         _replace(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -166,6 +187,7 @@ def run_simulate(
         "bag": str(out / BAG_DIR),
         "ground_truth": str(out / GROUND_TRUTH_FILE),
         "world_json": str(out / WORLD_FILE),
+        "scenario": str(out / SCENARIO_FILE),
         "elapsed_s": round(elapsed, 3),
         "scans_per_s": round(simulation.n_scans / elapsed, 2) if elapsed > 0 else None,
     }
@@ -186,3 +208,41 @@ def _replace(staging: Path, out: Path) -> None:
         shutil.rmtree(retired, ignore_errors=True)
     else:
         staging.rename(out)
+
+
+def parse_option_flags(args: list[str]) -> dict[str, Any]:
+    """``--key value`` / ``--key=value`` / ``--flag`` / ``--no-flag`` -> {key: value} (values as text).
+
+    Any scenario key (layout, vehicle, sensor and route options, docs/simulator.md) can be given
+    this way; the scenario model validates and converts the values.
+    """
+    options: dict[str, Any] = {}
+    i = 0
+    while i < len(args):
+        token = args[i]
+        if not token.startswith("--") or len(token) == 2:
+            raise LoopmapError(f"unexpected argument {token!r}; scenario options look like --row-length 30")
+        name, value = token[2:], None
+        if "=" in name:
+            name, value = name.split("=", 1)
+        elif i + 1 < len(args) and not args[i + 1].startswith("--"):
+            value = args[i + 1]
+            i += 1
+        key = name.replace("-", "_")
+        if value is None:
+            value = not key.startswith("no_")
+            key = key.removeprefix("no_")
+        if key in options:
+            raise LoopmapError(f"option --{name} given twice")
+        options[key] = value
+        i += 1
+    return options
+
+
+def simulate_command(world: str | None, out: Path, *, randomize: int | None, scenario: Path | None,
+                     extra_args: list[str], topic: str, gt_topic: str | None, force: bool, progress: bool,
+                     **options: Any) -> dict[str, Any]:
+    """`map simulate`: a world with options, ``--scenario FILE`` or ``--randomize SEED`` -> ``out``."""
+    merged = {**{k: v for k, v in options.items() if v is not None}, **parse_option_flags(extra_args)}
+    chosen = scenario_for(world, scenario=scenario, randomize=randomize, **merged)
+    return run_simulate(out=out, scenario=chosen, topic=topic, gt_topic=gt_topic, force=force, progress=progress)

@@ -326,3 +326,60 @@ def test_importing_the_pipeline_is_cheap() -> None:
     code = "import sys, pipelines.simulate; print(sorted(m for m in ('open3d', 'rosbags') if m in sys.modules))"
     output = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert output.strip() == "[]"
+
+
+# -- randomized scenarios ---------------------------------------------------------------------
+
+
+def _map_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pipelines", *args], capture_output=True, text=True)
+
+
+def test_random_scenarios_are_deterministic_per_seed() -> None:
+    from slam.simulator.scenario import random_scenario
+
+    assert random_scenario(5).to_yaml() == random_scenario(5).to_yaml()
+    texts = {random_scenario(seed).to_yaml() for seed in range(20)}
+    assert len(texts) == 20  # every seed its own scenario
+
+
+def test_randomized_run_replays_byte_identically(tmp_path: Path) -> None:
+    """`--randomize` writes scenario.yaml; `--scenario` of that file gives the same bag and GT."""
+    from slam.simulator.scenario import load_scenario, random_scenario
+
+    first = _map_cli("simulate", "--randomize", "11", "--scans", "3", "--out", str(tmp_path / "a"), "--quiet")
+    assert first.returncode == 0, first.stderr
+    scenario = load_scenario(tmp_path / "a" / "scenario.yaml")
+    assert scenario == random_scenario(11).with_options(scans=3).resolved()
+    summary = run_simulate(scenario=tmp_path / "a" / "scenario.yaml", out=tmp_path / "b", progress=False)
+    assert summary["scans"] == 3
+    for name in ("bag/bag.mcap", "ground_truth.tum", "scenario.yaml"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+    world = json.loads((tmp_path / "b" / "world.json").read_text())
+    assert world["seed"] == 11 and world["sensor"]["name"] == scenario.sensor
+
+
+def test_scenario_yaml_of_a_plain_run_replays_it(small_runs: tuple[Path, Path, dict], tmp_path: Path) -> None:
+    a, _, _ = small_runs
+    run_simulate(scenario=a / "scenario.yaml", out=tmp_path / "again", progress=False)
+    assert (tmp_path / "again" / "bag" / "bag.mcap").read_bytes() == (a / "bag" / "bag.mcap").read_bytes()
+    assert (tmp_path / "again" / "ground_truth.tum").read_text() == (a / "ground_truth.tum").read_text()
+
+
+def test_bad_scenario_file_is_a_one_line_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    for text, message in [
+        ("world: orchard\nrows: 3\n", "rows"),  # a layout key outside `layout:`
+        ("world: orchard\nlayout: {row_spacing: 1.0}\n", "row_spacing"),
+        ("world: desert\n", "unknown world"),
+        ("world: [orchard\n", "not valid YAML"),
+        ("- 1\n- 2\n", "mapping"),
+    ]:
+        bad.write_text(text)
+        result = _map_cli("simulate", "--scenario", str(bad), "--out", str(tmp_path / "x"))
+        assert result.returncode == 2, (text, result.stderr)
+        assert result.stderr.startswith("error: ") and len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert message in result.stderr, (text, result.stderr)
+    assert not (tmp_path / "x").exists()
+    both = _map_cli("simulate", "orchard", "--randomize", "3", "--out", str(tmp_path / "x"))
+    assert both.returncode == 2 and "give one of" in both.stderr

@@ -41,6 +41,13 @@ class SensorPreset:
     # firings, so every sweep's columns sit at a different sub-column azimuth phase.  Ouster
     # fires on encoder ticks (the same azimuths every sweep).
     clock_fired: bool = True
+    # "spinning": columns at fixed azimuth steps, one elevation per laser.  "rosette": a
+    # Livox-like non-repetitive pattern (two counter-rotating prisms): the beam wanders over a
+    # narrow forward cone and never retraces itself, so every frame covers other directions;
+    # ``elevations_deg`` are then the lasers' elevation offsets from the pattern's centre.
+    pattern: str = "spinning"
+    field_of_view_deg: float = 360.0  # rosette: full cone angle
+    rosette_hz: tuple[float, float] = (0.0, 0.0)  # rosette: prism rotation rates (rev/s)
 
     @property
     def beams(self) -> int:
@@ -57,6 +64,29 @@ class SensorPreset:
     def column_times(self, phase: float = 0.0) -> np.ndarray:
         """Firing time of every column since the sweep start (s); ``phase`` in [0, 1) columns."""
         return (np.arange(self.columns) + phase) * self.column_dt
+
+    def directions_at(self, sweep_start_s: float, phase: float = 0.0) -> np.ndarray:
+        """(columns, beams, 3) beam directions of the sweep that starts at route time ``sweep_start_s``."""
+        if self.pattern == "rosette":
+            return self.rosette_directions(sweep_start_s + self.column_times(phase))
+        return self.beam_directions(phase)
+
+    def rosette_directions(self, t: np.ndarray) -> np.ndarray:
+        """(len(t), beams, 3) directions of the rosette pattern at absolute times ``t`` (s).
+
+        The pattern point is the sum of two unit phasors turning the other way round at
+        incommensurate rates (the Risley-prism rosette), scaled to the half cone angle.
+        """
+        w1, w2 = (2 * np.pi * f for f in self.rosette_hz)
+        t = np.asarray(t, dtype=np.float64)
+        half = np.deg2rad(self.field_of_view_deg) / 2
+        u = half / 2 * (np.cos(w1 * t) + np.cos(w2 * t))  # azimuth-like offset (rad)
+        v = half / 2 * (np.sin(w1 * t) - np.sin(w2 * t))  # elevation-like offset (rad)
+        offsets = np.deg2rad(np.asarray(self.elevations_deg))
+        azimuth = np.broadcast_to(u[:, None], (len(t), self.beams))
+        elevation = v[:, None] + offsets[None, :]
+        ca, sa, ce, se = np.cos(azimuth), np.sin(azimuth), np.cos(elevation), np.sin(elevation)
+        return np.stack([ca * ce, sa * ce, se], axis=-1)
 
     def beam_directions(self, phase: float = 0.0) -> np.ndarray:
         """(columns, beams, 3) unit beam directions in the sensor frame; ``phase`` in columns."""
@@ -77,6 +107,8 @@ class SensorPreset:
             "start_azimuth_deg": self.start_azimuth_deg, "clockwise": self.clockwise,
             "point_order": "ring-major" if self.ring_major else "column-major",
             "firing": "clock (sweep azimuth phase varies)" if self.clock_fired else "encoder (fixed azimuths)",
+            **({"pattern": "rosette (non-repetitive)", "field_of_view_deg": self.field_of_view_deg,
+                "rosette_hz": list(self.rosette_hz)} if self.pattern == "rosette" else {}),
         }
 
 
@@ -98,7 +130,37 @@ SENSORS: dict[str, SensorPreset] = {
         columns=1024, max_range=120.0, min_range=0.3, range_noise=0.012, range_resolution=0.001,
         intensity_scale=1200.0, intensity_max=65535.0, ring_major=True, clock_fired=False,
     ),
+    # Livox-like (Avia / Mid-70 class): 6 lasers sweeping a non-repetitive rosette over a ~70 deg
+    # forward cone, 240 k points/s; ring = laser ("line"); points in firing order.
+    "livox": SensorPreset(
+        name="livox", elevations_deg=(-2.5, -1.5, -0.5, 0.5, 1.5, 2.5), columns=4000,
+        max_range=190.0, min_range=1.0, range_noise=0.02, range_resolution=0.001,
+        start_azimuth_deg=0.0, clock_fired=False, pattern="rosette", field_of_view_deg=70.4,
+        rosette_hz=(77.13, 53.41),
+    ),
 }
+# Rotation / frame rates a preset may run at: spinning sensors keep their firing rate (fewer
+# columns per revolution at 20 Hz), the Ouster keeps 1024 columns (its 1024x20 mode).
+RATES_HZ = (10.0, 20.0)
+
+
+def configure_sensor(preset: SensorPreset, rate_hz: float | None = None, range_noise: float | None = None,
+                     dropout: float | None = None) -> SensorPreset:
+    """``preset`` at another frame rate and with other noise / dropout (None: the preset's own)."""
+    from dataclasses import replace
+
+    changes: dict[str, Any] = {}
+    if rate_hz is not None and rate_hz != preset.rate_hz:
+        if rate_hz not in RATES_HZ:
+            raise LoopmapError(f"sensor rate {rate_hz:g} Hz not supported; expected one of {', '.join(f'{r:g}' for r in RATES_HZ)}")
+        changes["rate_hz"] = float(rate_hz)
+        if preset.clock_fired or preset.pattern == "rosette":
+            changes["columns"] = int(round(preset.columns * preset.rate_hz / rate_hz))
+    if range_noise is not None:
+        changes["range_noise"] = float(range_noise)
+    if dropout is not None:
+        changes["dropout"] = float(dropout)
+    return replace(preset, **changes) if changes else preset
 
 
 def get_sensor(name: str) -> SensorPreset:
@@ -158,16 +220,19 @@ class Lidar:
         normals = answer["primitive_normals"].numpy()
         return t_hit, primitive, normals
 
-    def measure(self, column_poses: np.ndarray, rng: np.random.Generator, phase: float = 0.0) -> SweepMeasurement:
+    def measure(self, column_poses: np.ndarray, rng: np.random.Generator, phase: float = 0.0,
+                directions: np.ndarray | None = None) -> SweepMeasurement:
         """Cast a sweep: ``column_poses`` (C,4,4) sensor->world poses at each column's time.
 
         ``phase`` (in columns, [0, 1)) shifts every column's azimuth and time, see
         :attr:`SensorPreset.clock_fired`; the column poses must be those at the shifted times.
+        ``directions`` (C,B,3) replaces the preset's fixed pattern (the rosette's, per sweep).
         """
         preset = self.preset
         if column_poses.shape != (preset.columns, 4, 4):
             raise ValueError(f"expected ({preset.columns}, 4, 4) column poses, got {column_poses.shape}")
-        directions = self.directions
+        if directions is None:
+            directions = self.directions
         if phase:
             angle = phase * 2 * np.pi / preset.columns * (-1.0 if preset.clockwise else 1.0)
             c, s = np.cos(angle), np.sin(angle)

@@ -13,10 +13,11 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import ValidationError
 
 from slam.errors import LoopmapError
-from slam.simulator.sensor import Lidar, SensorPreset, SweepMeasurement, get_sensor
+from slam.simulator.scenario import Scenario
+from slam.simulator.sensor import Lidar, SensorPreset, SweepMeasurement, configure_sensor, get_sensor
 from slam.simulator.trajectory import (
     Path,
     Route,
@@ -25,103 +26,24 @@ from slam.simulator.trajectory import (
     indoor_route,
     orchard_route,
 )
-from slam.simulator.world import SEASONS, WORLDS, World, build_world, layout_model, make_layout
+from slam.simulator.world import World, build_world, make_layout
 from slam.types import Scan
 
 FORMAT = "loopmap-simulation/1"
-# Header stamp of the first scan: a fixed instant (2023-11-14T22:13:20Z), so runs are reproducible.
-DEFAULT_START_STAMP_NS = 1_700_000_000_000_000_000
 STREAM_SENSOR_NOISE, STREAM_SENSOR_PHASE = 5, 6
 
-# Route options that are neither layout nor vehicle options.
-ROUTE_OPTIONS = ("opposite_cruise", "cruise_offset")
-
-
-class SimulationConfig(BaseModel):
-    """Everything that determines a simulated session (and nothing else: same config, same bytes)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    world: str = "orchard"
-    season: str = "summer"
-    seed: int = 7
-    sensor: str = "vlp16"
-    cruises: int = Field(2, ge=1, le=50)
-    opposite_cruise: bool | None = Field(None, description="default: no for the orchard, yes indoors")
-    cruise_offset: float | None = Field(None, ge=0.0, le=1.5, description="lateral offset step between cruises")
-    reverse: bool = False
-    route_offset: tuple[float, float] = (0.0, 0.0)
-    scans: int | None = Field(None, ge=1)
-    layout: dict[str, Any] = Field(default_factory=dict)
-    vehicle: dict[str, float] = Field(default_factory=dict)
-    start_stamp_ns: int = DEFAULT_START_STAMP_NS
-
-    @field_validator("world")
-    @classmethod
-    def _known_world(cls, value: str) -> str:
-        if value not in WORLDS:
-            raise ValueError(f"unknown world {value!r}; expected one of {', '.join(WORLDS)}")
-        return value
-
-    @field_validator("season")
-    @classmethod
-    def _known_season(cls, value: str) -> str:
-        if value not in SEASONS:
-            raise ValueError(f"unknown season {value!r}; expected one of {', '.join(SEASONS)}")
-        return value
-
-    @field_validator("sensor")
-    @classmethod
-    def _known_sensor(cls, value: str) -> str:
-        get_sensor(value)
-        return value
-
-    @property
-    def resolved_opposite_cruise(self) -> bool:
-        return self.opposite_cruise if self.opposite_cruise is not None else self.world == "indoor"
-
-    @property
-    def resolved_cruise_offset(self) -> float:
-        if self.cruise_offset is not None:
-            return self.cruise_offset
-        return 0.2 if self.world == "indoor" else 0.3
-
-    @staticmethod
-    def from_options(world: str, **options: Any) -> SimulationConfig:
-        """Build from flat keyword options: layout and vehicle keys are sorted into their groups."""
-        if world not in WORLDS:
-            raise LoopmapError(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")
-        own = set(SimulationConfig.model_fields) - {"layout", "vehicle"}
-        layout_keys = set(layout_model(world).model_fields)
-        vehicle_keys = set(VehicleConfig.model_fields)
-        grouped: dict[str, Any] = {"world": world, "layout": {}, "vehicle": {}}
-        for key, value in options.items():
-            if value is None and key not in ("scans", "opposite_cruise", "cruise_offset"):
-                continue
-            if key in own:
-                grouped[key] = value
-            elif key in layout_keys:
-                grouped["layout"][key] = value
-            elif key in vehicle_keys:
-                grouped["vehicle"][key] = value
-            else:
-                known = ", ".join(sorted(layout_keys | vehicle_keys | set(ROUTE_OPTIONS)))
-                raise LoopmapError(f"unknown {world} simulation option {key!r}; layout/vehicle options are: {known}")
-        try:
-            return SimulationConfig(**grouped)
-        except ValidationError as exc:
-            problem = exc.errors()[0]
-            where = ".".join(str(p) for p in problem["loc"]) or "option"
-            message = str(problem["msg"]).removeprefix("Value error, ")
-            raise LoopmapError(f"bad simulation option {where}: {message}") from None
+# The former name of the scenario model (what tests and benchmarks build sessions from).
+SimulationConfig = Scenario
 
 
 class Simulation:
     """Builds the world, route and sensor for a config and produces scans and ground truth."""
 
-    def __init__(self, config: SimulationConfig) -> None:
+    def __init__(self, config: Scenario) -> None:
         self.config = config
-        self.preset: SensorPreset = get_sensor(config.sensor)
+        setup = config.sensor_setup
+        self.preset: SensorPreset = configure_sensor(get_sensor(config.sensor), setup.rate_hz, setup.range_noise,
+                                                     setup.dropout)
         self.layout = make_layout(config.world, config.layout)
         try:
             self.vehicle_config = VehicleConfig.default_for(config.world, **config.vehicle)
@@ -228,12 +150,14 @@ class Simulation:
     def measure(self, index: int) -> SweepMeasurement:
         if not 0 <= index < self.n_scans:
             raise IndexError(f"scan {index} outside 0..{self.n_scans - 1}")
-        return self.lidar.measure(self.column_poses(index), self._scan_rng(index), self.firing_phase(index))
+        phase = self.firing_phase(index)
+        directions = self.preset.directions_at(self.sweep_start(index), phase) if self.preset.pattern != "spinning" else None
+        return self.lidar.measure(self.column_poses(index), self._scan_rng(index), phase, directions)
 
     def scan(self, index: int) -> Scan:
         m = self.measure(index)
         return Scan(index=index, stamp_ns=self.stamp_ns(index), points=m.points, intensity=m.intensity,
-                    ring=m.ring, time=m.time)
+                    ring=m.ring, time=m.time if self.config.sensor_setup.per_point_time else None)
 
     def scans(self) -> Iterator[Scan]:
         for index in range(self.n_scans):
@@ -263,7 +187,7 @@ class Simulation:
             "world": config.world,
             "season": config.season if config.world == "orchard" else None,
             "seed": config.seed,
-            "sensor": self.preset.to_json(),
+            "sensor": {**self.preset.to_json(), "per_point_time": config.sensor_setup.per_point_time},
             "layout": self.layout.model_dump(),
             "vehicle": self.vehicle_config.model_dump(),
             "route": {

@@ -298,6 +298,8 @@ class VehicleConfig(BaseModel):
     mount_height: float = Field(1.0, ge=0.1, le=5.0, description="sensor height above the ground (m)")
     mount_forward: float = Field(0.25, ge=-2.0, le=2.0, description="sensor ahead of the axle centre (m)")
     half_width: float = Field(0.45, ge=0.1, le=2.0, description="half of the vehicle width (m), for clearance")
+    mount_pitch: float = Field(0.0, ge=-45.0, le=45.0, description="sensor tilt about its y axis (deg, > 0 looks down)")
+    mount_roll: float = Field(0.0, ge=-30.0, le=30.0, description="sensor tilt about its x axis (deg)")
 
     @staticmethod
     def default_for(world: str, **overrides: float) -> VehicleConfig:
@@ -331,7 +333,18 @@ class VehicleModel:
         ground = np.stack([x, y, self.terrain.height(x, y)], axis=-1)
         poses[:, :3, 3] = ground + forward * self.config.mount_forward + normal * self.config.mount_height
         poses[:, 3, 3] = 1.0
+        if self.config.mount_pitch or self.config.mount_roll:
+            poses[:, :3, :3] = poses[:, :3, :3] @ self.mount_rotation
         return poses
+
+    @property
+    def mount_rotation(self) -> np.ndarray:
+        """Sensor frame in the body frame: roll about x, then pitch about y (> 0 looks down)."""
+        from slam.geometry import rotation_matrix
+
+        roll = rotation_matrix(np.array([np.deg2rad(self.config.mount_roll), 0.0, 0.0]))
+        pitch = rotation_matrix(np.array([0.0, np.deg2rad(self.config.mount_pitch), 0.0]))
+        return pitch @ roll
 
 
 class Route:

@@ -902,9 +902,10 @@ def build_indoor(layout: IndoorLayout, seed: int) -> World:
                   [(atrium_half + dx, 1.1, 2.2) for dx in (-2.4, 0.0, 2.4)], CONCRETE)
             for dx in (-2.4, 0.0, 2.4):
                 builder.add(mesh.boxes(np.array([[dx, y_wall - 0.12, 1.1]]), np.array([1.1, 0.04, 2.2])), METAL)
-            bench_y = y_wall - wall_t / 2 - 0.2  # in the corridor, against the elevator wall
-            builder.add(mesh.boxes(np.array([[3.6, bench_y, 0.25]]), np.array([1.4, 0.4, 0.5])), STONE)
-            obstacles.extend(footprint(np.array([3.6, bench_y]), (1.4, 0.4)).tolist())
+            if layout.max_item_depth >= 0.4:  # a narrow corridor has no room for the bench
+                bench_y = y_wall - wall_t / 2 - 0.2  # in the corridor, against the elevator wall
+                builder.add(mesh.boxes(np.array([[3.6, bench_y, 0.25]]), np.array([1.4, 0.4, 0.5])), STONE)
+                obstacles.extend(footprint(np.array([3.6, bench_y]), (1.4, 0.4)).tolist())
         _wall(builder, np.array([-ix, side * core_back]), np.array([ix, side * core_back]), H, 0.3, [], CONCRETE)
     # Core ends (short corridors' inner side): stairwell fire door and a service room.
     end_room = 4.0

@@ -1,0 +1,344 @@
+"""A scenario: everything that makes a simulated session, as one validated model and a YAML file.
+
+:class:`Scenario` holds the world (kind, season, layout), the sensor (preset, frame rate,
+noise, per-point time), the vehicle and its motion, the route and the seed.  The same scenario
+gives byte-identical output.  ``Scenario.to_yaml`` / :func:`load_scenario` write and read the
+file ``map simulate --scenario FILE`` replays; :func:`random_scenario` draws a whole scenario
+from one integer (``map simulate --randomize SEED``), over the ranges listed in
+docs/simulator.md ("Randomized scenarios").
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from slam.errors import InputError, LoopmapError
+from slam.simulator.sensor import RATES_HZ, get_sensor
+from slam.simulator.trajectory import VehicleConfig
+from slam.simulator.world import SEASONS, WORLDS, layout_model, make_layout
+
+SCENARIO_FORMAT = "loopmap-scenario/1"
+# Header stamp of the first scan: a fixed instant (2023-11-14T22:13:20Z), so runs are reproducible.
+DEFAULT_START_STAMP_NS = 1_700_000_000_000_000_000
+# Route options that are neither layout nor vehicle options.
+ROUTE_OPTIONS = ("opposite_cruise", "cruise_offset")
+
+
+class SensorSetup(BaseModel):
+    """How the sensor preset is run: frame rate, noise, dropouts, per-point time."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    rate_hz: float | None = Field(None, description="frame rate, 10 or 20 Hz (default: the preset's 10 Hz)")
+    range_noise: float | None = Field(None, ge=0.0, le=0.2, description="1-sigma range noise (m; default: the preset's)")
+    dropout: float | None = Field(None, ge=0.0, le=0.9, description="share of valid returns lost anyway (default: the preset's)")
+    per_point_time: bool = Field(True, description="write the per-point `time` field (some drivers leave it out)")
+
+    @field_validator("rate_hz")
+    @classmethod
+    def _known_rate(cls, value: float | None) -> float | None:
+        if value is not None and value not in RATES_HZ:
+            raise ValueError(f"rate_hz must be one of {', '.join(f'{r:g}' for r in RATES_HZ)}")
+        return value
+
+
+class Scenario(BaseModel):
+    """Everything that determines a simulated session (and nothing else: same scenario, same bytes)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    format: Literal["loopmap-scenario/1"] = SCENARIO_FORMAT
+    world: str = "orchard"
+    season: str = "summer"
+    seed: int = 7
+    sensor: str = "vlp16"
+    sensor_setup: SensorSetup = Field(default_factory=SensorSetup)
+    cruises: int = Field(2, ge=1, le=50)
+    opposite_cruise: bool | None = Field(None, description="default: no for the orchard, yes indoors")
+    cruise_offset: float | None = Field(None, ge=0.0, le=1.5, description="lateral offset step between cruises")
+    reverse: bool = False
+    route_offset: tuple[float, float] = (0.0, 0.0)
+    scans: int | None = Field(None, ge=1)
+    layout: dict[str, Any] = Field(default_factory=dict)
+    vehicle: dict[str, float] = Field(default_factory=dict)
+    start_stamp_ns: int = DEFAULT_START_STAMP_NS
+
+    @field_validator("world")
+    @classmethod
+    def _known_world(cls, value: str) -> str:
+        if value not in WORLDS:
+            raise ValueError(f"unknown world {value!r}; expected one of {', '.join(WORLDS)}")
+        return value
+
+    @field_validator("season")
+    @classmethod
+    def _known_season(cls, value: str) -> str:
+        if value not in SEASONS:
+            raise ValueError(f"unknown season {value!r}; expected one of {', '.join(SEASONS)}")
+        return value
+
+    @field_validator("sensor")
+    @classmethod
+    def _known_sensor(cls, value: str) -> str:
+        get_sensor(value)
+        return value
+
+    @property
+    def resolved_opposite_cruise(self) -> bool:
+        return self.opposite_cruise if self.opposite_cruise is not None else self.world == "indoor"
+
+    @property
+    def resolved_cruise_offset(self) -> float:
+        if self.cruise_offset is not None:
+            return self.cruise_offset
+        return 0.2 if self.world == "indoor" else 0.3
+
+    def check(self) -> Scenario:
+        """Validate the layout and vehicle sections too (one-line error); returns self."""
+        make_layout(self.world, self.layout)
+        try:
+            VehicleConfig.default_for(self.world, **self.vehicle)
+        except ValidationError as exc:
+            raise LoopmapError(f"bad vehicle option {_problem(exc)}") from None
+        return self
+
+    @staticmethod
+    def from_options(world: str, **options: Any) -> Scenario:
+        """Build from flat keyword options: layout, vehicle and sensor keys are sorted into their groups."""
+        if world not in WORLDS:
+            raise LoopmapError(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")
+        own = set(Scenario.model_fields) - {"layout", "vehicle", "sensor_setup", "format"}
+        layout_keys = set(layout_model(world).model_fields)
+        vehicle_keys = set(VehicleConfig.model_fields)
+        sensor_keys = set(SensorSetup.model_fields)
+        grouped: dict[str, Any] = {"world": world, "layout": {}, "vehicle": {}, "sensor_setup": {}}
+        for key, value in options.items():
+            if value is None and key not in ("scans", "opposite_cruise", "cruise_offset"):
+                continue
+            if key in own:
+                grouped[key] = value
+            elif key in layout_keys:
+                grouped["layout"][key] = value
+            elif key in vehicle_keys:
+                grouped["vehicle"][key] = value
+            elif key in sensor_keys:
+                grouped["sensor_setup"][key] = value
+            else:
+                known = ", ".join(sorted(layout_keys | vehicle_keys | sensor_keys | set(ROUTE_OPTIONS)))
+                raise LoopmapError(f"unknown {world} simulation option {key!r}; layout/vehicle/sensor options are: {known}")
+        try:
+            return Scenario(**grouped)
+        except ValidationError as exc:
+            raise LoopmapError(f"bad simulation option {_problem(exc)}") from None
+
+    def options(self) -> dict[str, Any]:
+        """The scenario as flat keyword options (:meth:`from_options` gives it back)."""
+        flat: dict[str, Any] = {k: v for k, v in self if k not in ("layout", "vehicle", "sensor_setup", "format", "world")}
+        flat.update(self.sensor_setup.model_dump(exclude_defaults=True))
+        flat.update(self.layout)
+        flat.update(self.vehicle)
+        return flat
+
+    def with_options(self, **options: Any) -> Scenario:
+        """A copy with flat keyword options changed (``world`` may not change)."""
+        if "world" in options and options.pop("world") not in (None, self.world):
+            raise LoopmapError("a scenario's world cannot be changed by an option")
+        return Scenario.from_options(self.world, **{**self.options(), **options})
+
+    def resolved(self) -> Scenario:
+        """The same session with every default spelt out (the form ``scenario.yaml`` holds)."""
+        self.check()
+        return self.model_copy(update={
+            "layout": make_layout(self.world, self.layout).model_dump(),
+            "vehicle": VehicleConfig.default_for(self.world, **self.vehicle).model_dump(),
+            "opposite_cruise": self.resolved_opposite_cruise,
+            "cruise_offset": self.resolved_cruise_offset,
+        })
+
+    # --- file form ---
+
+    def to_yaml(self) -> str:
+        import yaml
+
+        data = self.model_dump(mode="json")
+        data["route_offset"] = [float(v) for v in self.route_offset]
+        return yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
+
+    def write(self, path: Path) -> None:
+        Path(path).write_text(self.to_yaml())
+
+
+def _problem(exc: ValidationError) -> str:
+    problem = exc.errors()[0]
+    where = ".".join(str(p) for p in problem["loc"]) or "scenario"
+    return f"{where}: {str(problem['msg']).removeprefix('Value error, ')}"
+
+
+def load_scenario(path: Path) -> Scenario:
+    """Read and fully validate a scenario YAML (one-line :class:`InputError` otherwise)."""
+    import yaml
+
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except OSError as exc:
+        raise InputError(f"cannot read scenario {path}: {exc.strerror or exc}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1})" if mark is not None else ""
+        raise InputError(f"scenario {path} is not valid YAML{where}") from None
+    if not isinstance(data, dict):
+        raise InputError(f"scenario {path} must be a mapping of scenario keys (see docs/simulator.md)")
+    try:
+        return Scenario(**data).check()
+    except ValidationError as exc:
+        raise InputError(f"bad scenario {path}: {_problem(exc)}") from None
+    except LoopmapError as exc:
+        raise InputError(f"bad scenario {path}: {exc}") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Randomized scenarios
+
+# Every range drawn (docs/simulator.md, "Randomized scenarios", lists the same table); the
+# tests check each drawn value against it.
+RANDOM_RANGES: dict[str, tuple[float, float]] = {
+    "scans": (150, 600),
+    "max_speed": (0.3, 2.5),
+    "max_turn_rate": (0.3, float(np.deg2rad(60.0))),
+    "max_accel": (0.3, 1.5),
+    "max_lateral_accel": (0.5, 2.0),
+    "mount_height": (0.5, 2.0),
+    "mount_pitch": (-10.0, 20.0),
+    "mount_roll": (-5.0, 5.0),
+    "range_noise": (0.005, 0.04),
+    "dropout": (0.0, 0.1),
+    "row_spacing": (2.5, 6.0),
+    "row_length": (20.0, 150.0),
+    "tree_spacing": (0.8, 5.0),
+    "post_spacing": (5.0, 15.0),
+    "tree_height": (2.5, 4.5),
+    "terrain_relief": (0.0, 2.0),
+    "grass_density": (0.0, 10.0),
+    "ground_roughness": (0.01, 0.06),
+    "rows": (2, 8),
+    "corridor_width": (1.6, 4.0),
+    "ring_length": (20.0, 80.0),
+    "ring_width": (10.0, 30.0),
+    "bay": (3.6, 15.0),
+    "cabinets_per_10m": (0.0, 3.0),
+    "ceiling_height": (2.4, 4.0),
+    "cruises": (1, 3),
+}
+RANDOM_WORLDS = {"orchard": 0.6, "indoor": 0.4}
+RANDOM_SENSORS = {"vlp16": 0.3, "hdl32": 0.25, "os1-64": 0.25, "livox": 0.2}
+STREAM_SCENARIO = 0x5CE0
+
+
+def _uniform(rng: np.random.Generator, key: str) -> float:
+    low, high = RANDOM_RANGES[key]
+    return float(np.round(rng.uniform(low, high), 4))
+
+
+def _integer(rng: np.random.Generator, key: str) -> int:
+    low, high = RANDOM_RANGES[key]
+    return int(rng.integers(int(low), int(high) + 1))
+
+
+def _choice(rng: np.random.Generator, weights: dict[str, float]) -> str:
+    names = list(weights)
+    p = np.array([weights[n] for n in names], dtype=np.float64)
+    return str(names[int(rng.choice(len(names), p=p / p.sum()))])
+
+
+def _turn_speed(vehicle: dict[str, float], radius: float) -> float:
+    return min(vehicle["max_speed"], vehicle["max_turn_rate"] * radius, float(np.sqrt(vehicle["max_lateral_accel"] * radius)))
+
+
+def estimated_duration(world: str, layout: dict[str, Any], vehicle: dict[str, float], cruises: int) -> float:
+    """Rough duration of the full route (s, within ~25 %): what sizes a random scenario.
+
+    Building the route itself is exact but takes ~1 s per 600 m (its turns are solved
+    numerically), too slow to size layouts by trial.
+    """
+    speed = vehicle["max_speed"]
+    start_stop = speed / vehicle["max_accel"]  # time lost accelerating from and braking to rest
+    if world == "indoor":
+        lap = 2 * (layout["ring_length"] + layout["ring_width"])
+        corners = 4 * cruises * (np.pi / 2 * 0.9) / _turn_speed(vehicle, 0.9)
+        return float(cruises * lap / speed + corners + start_stop + (cruises - 1) * 4.0)
+    spacing, length = layout["row_spacing"], layout["row_length"]
+    radius = layout.get("turn_radius") or spacing / 2
+    aisles = layout["rows"] + 1 - (layout["rows"] + 1) % 2
+    straight = cruises * aisles * (length + 3.0) + 4.0 + (cruises - 1) * layout["rows"] * spacing
+    turn_length = np.pi * radius + max(spacing - 2 * radius, 0.0)
+    turns = cruises * (aisles - 1) + 2 * (cruises - 1)
+    return float(straight / speed + turns * turn_length / _turn_speed(vehicle, radius) + start_stop)
+
+
+def random_scenario(seed: int) -> Scenario:
+    """A whole scenario drawn from ``seed``: world kind, layout, season, sensor, vehicle, route.
+
+    Deterministic: the same seed gives the same scenario (and so the same bag).  The layout is
+    sized so that the route takes about the drawn number of scans (150-600): small enough to map
+    in well under a minute, and where it fits, long enough to come back to where it started.
+    """
+    rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, STREAM_SCENARIO])
+    world = _choice(rng, RANDOM_WORLDS)
+    sensor = _choice(rng, RANDOM_SENSORS)
+    rate = float(rng.choice(RATES_HZ, p=[0.65, 0.35]))
+    setup = SensorSetup(rate_hz=rate, range_noise=_uniform(rng, "range_noise"), dropout=_uniform(rng, "dropout"),
+                        per_point_time=bool(rng.random() < 0.8))
+    vehicle = {key: _uniform(rng, key) for key in ("max_speed", "max_turn_rate", "max_accel", "max_lateral_accel",
+                                                    "mount_height", "mount_pitch", "mount_roll")}
+    budget = _integer(rng, "scans")
+    cruises = _integer(rng, "cruises")
+    season = str(rng.choice(SEASONS))
+    options: dict[str, Any] = {}
+    if world == "indoor":
+        corridor = _uniform(rng, "corridor_width")
+        low, high = RANDOM_RANGES["ring_width"]
+        layout: dict[str, Any] = {
+            "corridor_width": corridor,
+            "ring_width": float(np.round(rng.uniform(max(low, corridor + 5.5), high), 4)),
+            "ceiling_height": _uniform(rng, "ceiling_height"),
+            "bay": _uniform(rng, "bay"),
+            "cabinets_per_10m": _uniform(rng, "cabinets_per_10m"),
+        }
+        # The ring as long as the scan budget allows one lap (within the drawn range).
+        low, high = RANDOM_RANGES["ring_length"]
+        lap_fit = vehicle["max_speed"] * budget / rate / 2 - layout["ring_width"]
+        layout["ring_length"] = float(np.round(np.clip(rng.uniform(0.7, 1.0) * lap_fit, low, high), 4))
+        vehicle["mount_height"] = float(np.round(min(vehicle["mount_height"], layout["ceiling_height"] - 0.6), 4))
+        options["cruise_offset"] = float(np.round(rng.uniform(0.0, 0.3), 4))
+    else:
+        layout = {key: _uniform(rng, key) for key in ("row_spacing", "row_length", "tree_spacing", "post_spacing",
+                                                       "tree_height", "terrain_relief", "grass_density",
+                                                       "ground_roughness")}
+        if rng.random() < 0.6:
+            # Most blocks short enough for the whole route to fit the scan budget (two rows), so
+            # the later cruises revisit the first; the rest as long as drawn (the route is cut).
+            low, high = RANDOM_RANGES["row_length"]
+            at_low, at_high = (estimated_duration(world, {**layout, "rows": 2, "row_length": length}, vehicle, cruises) * rate
+                               for length in (low, high))
+            fit = low + (budget - at_low) / (at_high - at_low) * (high - low)
+            layout["row_length"] = float(np.round(np.clip(layout["row_length"], low, max(fit, low)), 4))
+        # As many rows as the scan budget allows for the cruises (at least two rows).
+        low, high = RANDOM_RANGES["rows"]
+        rows = int(low)
+        for candidate in range(int(low), int(high) + 1):
+            if estimated_duration(world, {**layout, "rows": candidate}, vehicle, cruises) * rate <= budget:
+                rows = candidate
+        layout["rows"] = rows
+        options["cruise_offset"] = float(np.round(rng.uniform(0.1, 0.4), 4))
+    # Fewer scans than drawn where the whole route is shorter (never under the range's floor).
+    full = estimated_duration(world, layout, vehicle, cruises) * rate
+    scans = int(min(budget, max(full * 0.95, RANDOM_RANGES["scans"][0])))
+    return Scenario(
+        world=world, season=season, seed=int(seed), sensor=sensor, sensor_setup=setup, cruises=cruises,
+        opposite_cruise=bool(rng.random() < 0.5), scans=scans, layout=layout, vehicle=vehicle, **options,
+    )

@@ -235,8 +235,11 @@ def parse_gnu_time(path: Path) -> dict:
 
 
 def run_system(
-    system: str, bag: Bag, run_dir: Path, map_cli: Path, venv: Path, time_tool: Path, splitting_m: float
+    system: str, bag: Bag, run_dir: Path, map_cli: Path, venv: Path, time_tool: Path, splitting_m: float,
+    extra_env: dict[str, str] | None = None,
 ) -> dict:
+    """One run of ``system`` on ``bag`` in ``run_dir``; ``extra_env`` is added to the library
+    defaults (bench_corpus.py points PYTHONPATH at the checkout it measures)."""
     if run_dir.exists():
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
@@ -244,6 +247,7 @@ def run_system(
     # Each system gets the library defaults, whatever the caller's shell has set.
     env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONPATH", "OMP_WAIT_POLICY")}
     env["MPLBACKEND"] = "Agg"
+    env.update(extra_env or {})
     load_before = load_average()
     with open(run_dir / "stdout.txt", "w") as out, open(run_dir / "stderr.txt", "w") as err:
         process = subprocess.Popen(

@@ -22,3 +22,6 @@ loops:
   verification:
     drift_fraction: 0.01
     max_odometry_disagreement: 0.5
+# trunks.csv beside the grid: trunk positions and rows (docs/export.md).
+grid:
+  trunks: true

@@ -270,6 +270,10 @@ class BuildPipeline:
         from slam.mapping import write_ply
 
         write_ply(staging / "map.ply", self.map_points, self.map_intensity)
+        from pipelines.export import write_map_products  # grid, trunks.csv, exports: docs/export.md
+
+        with self.timer("map_products"):
+            write_map_products(staging, self.map_points, self.map_intensity, self.config)
         with self.timer("database"):
             self._write_database(staging / "map.db")
         self.summary = self._summary()

@@ -176,6 +176,33 @@ class MappingConfig(_Section):
         None, gt=0, description="default: odometry voxel / 2, within [0.1, 0.25]"
     )
     max_range: float | None = Field(None, gt=0, description="default: odometry max_range")
+    export: list[Literal["laz", "las", "pcd", "ply"]] = Field(
+        default_factory=list, description="map.ply also written as map.<format> (`map export`, docs/export.md)"
+    )
+    export_tile: float | None = Field(None, gt=0, description="export square tiles of this size (m) instead of one file")
+
+
+class GridConfig(_Section):
+    """`map build`'s navigation grid (grid.pgm + grid.yaml) and trunks.csv (docs/export.md)."""
+
+    enabled: bool = Field(True, description="write grid.pgm + grid.yaml")
+    resolution: float = Field(0.1, gt=0, description="grid cell (m)")
+    ground_cell: float = Field(1.0, gt=0, description="cell of the fitted ground surface (m)")
+    ground_tolerance: float = Field(0.15, ge=0, description="points this close to the fitted ground are ground (m)")
+    obstacle_min_height: float = Field(0.25, gt=0, description="above the ground; lower points are traversable (m)")
+    robot_height: float = Field(1.5, gt=0, description="above the ground; higher points are no obstacle (m)")
+    trunks: bool = Field(False, description="also write trunks.csv: trunk positions and rows (orchards)")
+    trunk_band: tuple[float, float] = Field(
+        (0.35, 0.65), description="height above the ground where trunks are looked for: above weeds, below the canopy (m)"
+    )
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "GridConfig":
+        if not self.ground_tolerance < self.obstacle_min_height < self.robot_height:
+            raise ValueError("grid: need ground_tolerance < obstacle_min_height < robot_height")
+        if not 0 <= self.trunk_band[0] < self.trunk_band[1]:
+            raise ValueError("grid.trunk_band: need 0 <= low < high")
+        return self
 
 
 class DatabaseConfig(_Section):
@@ -256,6 +283,7 @@ class LoopmapConfig(_Section):
     loops: LoopConfig = Field(default_factory=LoopConfig)
     graph: GraphConfig = Field(default_factory=GraphConfig)
     mapping: MappingConfig = Field(default_factory=MappingConfig)
+    grid: GridConfig = Field(default_factory=GridConfig)
     database: DatabaseConfig = Field(default_factory=DatabaseConfig)
     relocalization: RelocalizationConfig = Field(default_factory=RelocalizationConfig)
 

@@ -66,18 +66,12 @@ def _check_output(out: Path, force: bool) -> None:
 
 
 def _with_progress(scans: Iterable[Any], total: int, enabled: bool) -> Iterator[Any]:
-    if not enabled:
-        yield from scans
-        return
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from pipelines.progress import progress_bar
 
-    columns = (TextColumn("simulating"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
-        task = bar.add_task("scans", total=total)
+    with progress_bar("simulating", total, enabled) as bar:
         for scan in scans:
             yield scan
-            bar.advance(task)
+            bar.advance()
 
 
 def scenario_for(world: str | None = None, *, scenario: Any = None, randomize: int | None = None,
@@ -178,7 +172,7 @@ def run_simulate(
     summary = {
         "out": str(out),
         "world": config.world,
-        "season": config.season if config.world == "orchard" else None,
+        "season": config.season if config.world != "indoor" else None,
         "sensor": config.sensor,
         "scans": simulation.n_scans,
         "duration_s": round(simulation.duration, 3),

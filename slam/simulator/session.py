@@ -63,7 +63,7 @@ class Simulation:
     def _build_path(self) -> Path:
         config = self.config
         try:
-            if config.world == "orchard":
+            if config.world in ("orchard", "vineyard"):
                 path = orchard_route(self.layout, config.cruises, config.resolved_opposite_cruise,  # type: ignore[arg-type]
                                      config.resolved_cruise_offset)
             else:
@@ -185,7 +185,7 @@ class Simulation:
         return {
             "format": FORMAT,
             "world": config.world,
-            "season": config.season if config.world == "orchard" else None,
+            "season": config.season if config.world != "indoor" else None,
             "seed": config.seed,
             "sensor": {**self.preset.to_json(), "per_point_time": config.sensor_setup.per_point_time},
             "layout": self.layout.model_dump(),

@@ -11,7 +11,7 @@ Open3D is imported only when a ray-casting scene is built (:meth:`World.raycasti
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -75,13 +75,15 @@ FLOOR, CEILING, PAINTED_WALL, GLASS, METAL, CONCRETE, CABINET, FURNITURE, LAMP =
 # What a season may change; everything else in an orchard is the same in every season.
 CANOPY_MATERIALS = (BRANCH, LEAF, FRUIT)
 
-WORLDS = ("orchard", "indoor")
+WORLDS = ("orchard", "vineyard", "indoor")
 WALL_THICKNESS = 0.15  # indoor partition and corridor walls (m)
 PILLAR_PROTRUSION = 0.275  # how far an indoor pillar stands out of the corridor wall face (m)
 SEASONS = ("spring", "summer", "autumn")
 
 # Independent random streams per purpose: adding a season's fruit must not move a trunk.
 STREAM_LAYOUT, STREAM_CANOPY, STREAM_SEASON, STREAM_CLUTTER, STREAM_GROUND = 1, 2, 3, 4, 5
+STREAM_MISSING, STREAM_HALL, STREAM_GLASS = 6, 7, 8
+TURN_STYLES = ("u", "bulb", "three-point")
 
 
 def material_table() -> dict[str, np.ndarray]:
@@ -111,17 +113,19 @@ class Terrain:
     phases: tuple[float, ...] = ()
 
     @staticmethod
-    def random(rng: np.random.Generator, relief: float) -> Terrain:
-        """Gentle field slope (~1 %) plus long swells and short bumps, scaled by ``relief``."""
+    def random(rng: np.random.Generator, relief: float, bumps: float = 1.0) -> Terrain:
+        """Gentle field slope (~1 %) plus long swells and short bumps, scaled by ``relief``
+        (the short bumps, which pitch and roll the vehicle, once more by ``bumps``)."""
         if relief <= 0:
             return Terrain()
         # (amplitude m, wavelength m) pairs: long swells and short tractor-rut bumps.
         components = [(0.35, 45.0), (0.2, 28.0), (0.06, 9.0), (0.03, 5.5), (0.02, 3.8)]
         amplitudes, wavevectors, phases = [], [], []
-        for amplitude, wavelength in components:
+        for index, (amplitude, wavelength) in enumerate(components):
             direction = rng.uniform(0, np.pi)
             k = 2 * np.pi / (wavelength * rng.uniform(0.85, 1.15))
-            amplitudes.append(relief * amplitude * rng.uniform(0.7, 1.3))
+            scale = bumps if index >= 2 else 1.0
+            amplitudes.append(relief * amplitude * rng.uniform(0.7, 1.3) * scale)
             wavevectors.append((k * np.cos(direction), k * np.sin(direction)))
             phases.append(rng.uniform(0, 2 * np.pi))
         slope = tuple(relief * rng.normal(0.0, 0.008, size=2))
@@ -173,19 +177,39 @@ class OrchardLayout(BaseModel):
     turn_radius: float | None = Field(None, ge=0.8, description="headland turn radius (default: row_spacing / 2)")
     aisle_overshoot: float = Field(1.5, ge=0.5, le=10.0, description="drive past the row ends before turning (m)")
     turn_transition: float = Field(1.0, ge=0.0, le=5.0, description="clothoid length easing into and out of turns (m)")
+    turn_style: str = Field("u", description="headland turns: u (U-turn), bulb (omega) or three-point (with reversing)")
+    landmarks: bool = Field(True, description="sheds, bins, trailer, tank in the headlands")
+    crop: str = Field("apple", description="apple (tall spindle trees) or vine (trellised hedge)")
+    missing_trees: float = Field(0.0, ge=0.0, le=0.5, description="share of tree positions left empty")
+    canopy_density: float = Field(1.0, ge=0.2, le=1.5, description="scale of the season's leaf share")
+    grass_height: float = Field(1.0, ge=0.1, le=4.0, description="scale of grass and weed heights (1: 5-20 cm tufts)")
+    slope: float | None = Field(None, ge=0.0, le=15.0, description="field slope (deg; default: a gentle random one)")
+    slope_azimuth: float = Field(0.0, ge=-180.0, le=360.0, description="downhill direction of the slope (deg from +x)")
+    bumps: float = Field(1.0, ge=0.0, le=5.0, description="scale of the short bumps that pitch and roll the vehicle")
 
     @model_validator(mode="after")
     def _check_turns(self) -> OrchardLayout:
-        if self.turn_radius is not None and self.turn_radius > self.row_spacing / 2 + 1e-9:
-            raise ValueError("turn_radius must be at most row_spacing / 2 (U-turn into the next aisle)")
+        if self.turn_style not in TURN_STYLES:
+            raise ValueError(f"turn_style must be one of {', '.join(TURN_STYLES)}")
+        if self.crop not in CROPS:
+            raise ValueError(f"crop must be one of {', '.join(CROPS)}")
+        if self.turn_style == "u" and self.turn_radius is not None and self.turn_radius > self.row_spacing / 2 + 1e-9:
+            raise ValueError("turn_radius must be at most row_spacing / 2 for U-turns into the next aisle "
+                             "(bulb and three-point turns take larger radii)")
         if self.headland is not None and self.headland < self.min_headland - 1e-9:
-            raise ValueError(f"headland must be at least {self.min_headland:.1f} m for these turns and the landmarks")
+            raise ValueError(f"headland must be at least {self.min_headland:.1f} m for these turns"
+                             f"{' and the landmarks' if self.landmarks else ''}")
         return self
 
     @property
     def turn_clearance(self) -> float:
-        """How far past the row ends the turns reach (omega turn, vehicle half width included)."""
-        return self.aisle_overshoot + (1 + np.sqrt(3.0)) * self.resolved_turn_radius + self.turn_transition / 2 + 0.8
+        """How far past the row ends the turns reach (vehicle half width included): an omega
+        loop for U- and bulb turns (the opposite cruise turns round with one), a quarter turn
+        for three-point turns."""
+        radius = self.resolved_turn_radius
+        if self.turn_style == "three-point":
+            return self.aisle_overshoot + radius + self.turn_transition / 2 + 1.0
+        return self.aisle_overshoot + (1 + np.sqrt(3.0)) * radius + self.turn_transition / 2 + 0.8
 
     @property
     def landmark_depth(self) -> float:
@@ -194,7 +218,7 @@ class OrchardLayout(BaseModel):
 
     @property
     def min_headland(self) -> float:
-        return self.landmark_depth + 2.1
+        return self.landmark_depth + 2.1 if self.landmarks else self.turn_clearance + 0.3
 
     @property
     def resolved_headland(self) -> float:
@@ -214,6 +238,17 @@ class OrchardLayout(BaseModel):
         """The aisles a cruise drives: an even count, so each cruise ends at its start headland."""
         aisles = self.aisle_x
         return aisles if len(aisles) % 2 == 0 else aisles[:-1]
+
+
+class VineyardLayout(OrchardLayout):
+    """A trellised vineyard block: the orchard's layout with vine rows (narrower, lower, denser)."""
+
+    rows: int = Field(6, ge=1, le=80, description="vine rows")
+    row_spacing: float = Field(2.8, ge=2.2, le=8.0, description="distance between rows (m)")
+    tree_spacing: float = Field(1.2, ge=0.4, le=5.0, description="distance between vines in a row (m)")
+    post_spacing: float = Field(6.0, ge=3.0, le=50.0, description="trellis post interval (m)")
+    tree_height: float = Field(1.9, ge=1.2, le=3.0, description="top of the canopy (m)")
+    crop: str = Field("vine", description="apple (tall spindle trees) or vine (trellised hedge)")
 
 
 class IndoorLayout(BaseModel):
@@ -341,6 +376,25 @@ SEASON_CANOPY: dict[str, SeasonCanopy] = {
 MAX_LEAF_CLUSTERS_PER_TREE = 260
 
 
+@dataclass(frozen=True)
+class CropShape:
+    """Per-crop ranges of the plant geometry (each drawn per plant from the layout stream)."""
+
+    stub_height: tuple[float, float]  # trunk height where the canopy starts (m)
+    canopy_radius: tuple[float, float]  # across the row at the bottom of the canopy (m)
+    elongation: tuple[float, float]  # along the row / across
+    profile: tuple[float, float]  # canopy profile exponent: 1 cone, larger = straighter hedge
+    post_height: tuple[float, float]  # line post, anchor post (m above ground)
+    wire_heights: tuple[float, ...]  # the lowest one carries the drip hose
+
+
+CROPS: dict[str, CropShape] = {
+    "apple": CropShape((0.55, 0.8), (0.38, 0.58), (1.0, 1.35), (1.2, 2.8), (3.3, 3.6), (0.55, 1.2, 1.8, 2.4, 3.0)),
+    # Vertical shoot positioning: a cordon at ~0.9 m, the shoots tied up between catch wires.
+    "vine": CropShape((0.8, 1.0), (0.22, 0.32), (2.0, 3.0), (4.0, 7.0), (2.0, 2.2), (0.5, 0.9, 1.3, 1.7)),
+}
+
+
 def _orchard_bounds(layout: OrchardLayout) -> tuple[float, float, float, float]:
     aisles = layout.aisle_x
     return (float(aisles[0] - layout.side_margin), -layout.resolved_headland,
@@ -372,15 +426,15 @@ def _on_ground(terrain: Terrain, xy: np.ndarray, z: np.ndarray | float = 0.0) ->
 
 def _ground_clutter(builder: mesh.MeshBuilder, terrain: Terrain, rng: np.random.Generator,
                     area: tuple[float, float, float, float], density: float,
-                    height_range: tuple[float, float], material: int = GRASS) -> None:
-    """Grass/weed tufts scattered uniformly over a rectangle."""
+                    height_range: tuple[float, float], material: int = GRASS, scale: float = 1.0) -> None:
+    """Grass/weed tufts scattered uniformly over a rectangle (heights drawn from ``height_range`` x ``scale``)."""
     x0, y0, x1, y1 = area
     n = int(rng.poisson(max(density, 0.0) * max(x1 - x0, 0) * max(y1 - y0, 0)))
     if n == 0:
         return
     xy = np.column_stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n)])
     bases = _on_ground(terrain, xy, -0.02)
-    heights = rng.uniform(*height_range, n)
+    heights = rng.uniform(*height_range, n) * scale
     widths = rng.uniform(0.04, 0.12, n)
     leans = rng.normal(0.0, 0.04, (n, 2))
     builder.add(mesh.tufts(bases, heights, widths, leans, rng.uniform(0, 2 * np.pi, n)), material)
@@ -511,15 +565,21 @@ def _sample_canopy_heights(u: np.ndarray, shape: np.ndarray, grid: int = 64) -> 
     return (cell - 1 + fraction) / (grid - 1)
 
 
-def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
-    """The orchard block: terrain, trees (trunk, leader, scaffolds, canopy), trellis, headlands."""
+def build_orchard(layout: OrchardLayout, season: str, seed: int, name: str = "orchard") -> World:
+    """The orchard (or vineyard) block: terrain, trees (trunk, leader, scaffolds, canopy), trellis, headlands."""
     if season not in SEASON_CANOPY:
         raise LoopmapError(f"unknown season {season!r}; expected one of {', '.join(SEASONS)}")
+    crop = CROPS[layout.crop]
     layout_rng = _rng(seed, STREAM_LAYOUT)
     canopy_rng = _rng(seed, STREAM_CANOPY)
     season_rng = _rng(seed, STREAM_SEASON, SEASONS.index(season))
     clutter_rng = _rng(seed, STREAM_CLUTTER)
-    terrain = Terrain.random(layout_rng, layout.terrain_relief)
+    terrain = Terrain.random(layout_rng, layout.terrain_relief, layout.bumps)
+    if layout.slope is not None:
+        # A field on a hillside: the plane replaces the gentle random slope (swells stay).
+        gradient = np.tan(np.deg2rad(layout.slope))
+        azimuth = np.deg2rad(layout.slope_azimuth)
+        terrain = replace(terrain, slope=(float(-gradient * np.cos(azimuth)), float(-gradient * np.sin(azimuth))))
     bounds = _orchard_bounds(layout)
     builder = mesh.MeshBuilder()
     _ground(builder, terrain, bounds, margin=25.0, step=0.5, roughness=layout.ground_roughness,
@@ -535,21 +595,26 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
     tree_xy = np.column_stack([tx.ravel() + layout_rng.normal(0, 0.03, n_trees),
                                ty.ravel() + layout_rng.uniform(-0.12, 0.12, n_trees)])
     trunk_radius = layout_rng.uniform(0.045, 0.075, n_trees)
-    stub_height = layout_rng.uniform(0.55, 0.8, n_trees)
+    stub_height = layout_rng.uniform(*crop.stub_height, n_trees)
     tree_height = layout.tree_height * layout_rng.uniform(0.85, 1.1, n_trees)
     lean = layout_rng.normal(0.0, 0.03, (n_trees, 2))  # metres of lean per metre of height
     # Across the row, at the bottom; growers keep narrow plantings narrow (pruned to the aisle).
-    canopy_radius = layout_rng.uniform(0.38, 0.58, n_trees) * min(1.0, (layout.row_spacing - 1.0) / 2.5)
-    canopy_elongation = layout_rng.uniform(1.0, 1.35, n_trees)  # along the row (fruit wall)
-    canopy_shape = layout_rng.uniform(1.2, 2.8, n_trees)  # profile exponent: 1 cone, larger = fuller spindle
+    canopy_radius = layout_rng.uniform(*crop.canopy_radius, n_trees) * min(1.0, (layout.row_spacing - 1.0) / 2.5)
+    canopy_elongation = layout_rng.uniform(*crop.elongation, n_trees)  # along the row (fruit wall)
+    canopy_shape = layout_rng.uniform(*crop.profile, n_trees)  # profile exponent: 1 cone, larger = fuller spindle
     vigor = layout_rng.uniform(0.7, 1.3, n_trees)
     n_branches = layout_rng.integers(4, 9, n_trees)
 
+    # Gaps in the rows (dead or never planted): nothing stands there, in every season.
+    absent = (_rng(seed, STREAM_MISSING).random(n_trees) < layout.missing_trees) if layout.missing_trees > 0 \
+        else np.zeros(n_trees, dtype=bool)
     ground_z = terrain.height(tree_xy[:, 0], tree_xy[:, 1])
     trunk_base = np.column_stack([tree_xy, ground_z - 0.1])
     stub_top = np.column_stack([tree_xy + lean * stub_height[:, None], ground_z + stub_height])
-    builder.add(mesh.cylinders(trunk_base, stub_top, trunk_radius, trunk_radius * 0.85, sides=8), TRUNK)
-    obstacles.append(np.column_stack([tree_xy, canopy_radius * 0.8]))
+    standing = ~absent
+    builder.add(mesh.cylinders(trunk_base[standing], stub_top[standing], trunk_radius[standing],
+                               trunk_radius[standing] * 0.85, sides=8), TRUNK)
+    obstacles.append(np.column_stack([tree_xy, canopy_radius * 0.8])[standing])
 
     # Scaffold branches (layout stream), trained mostly along the row.
     branch_tree = np.repeat(np.arange(n_trees), n_branches)
@@ -572,7 +637,7 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
 
     # --- season ---
     canopy = SEASON_CANOPY[season]
-    removed = season_rng.random(n_trees) < canopy.removed_fraction
+    removed = (season_rng.random(n_trees) < canopy.removed_fraction) | absent
     pruned = (~removed) & (season_rng.random(n_trees) < canopy.pruned_fraction)
     cut_fraction = np.where(pruned, season_rng.uniform(0.6, 0.8, n_trees), 1.0)
     top_height = stub_height + (tree_height - stub_height) * cut_fraction
@@ -593,7 +658,8 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
                                branch_radius[branch_keep] * 0.4, sides=5, caps=False), BRANCH)
 
     # Leaf clusters: the first k potential clusters of each tree, size set by the season.
-    leaf_count = np.where(removed, 0, np.round(n_leaf * canopy.leaf_fraction * np.minimum(vigor, 1.0 / canopy.leaf_fraction)))
+    leaf_fraction = min(canopy.leaf_fraction * layout.canopy_density, 1.0)
+    leaf_count = np.where(removed, 0, np.round(n_leaf * leaf_fraction * np.minimum(vigor, 1.0 / leaf_fraction)))
     leaf_count = np.where(pruned, np.round(leaf_count * 0.6), leaf_count).astype(np.int64)
     # Relative height in the canopy, denser where the canopy is wider (inverse CDF per tree).
     zeta = _sample_canopy_heights(leaf_u, canopy_shape)
@@ -636,7 +702,7 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
     is_end = np.zeros(px.shape, dtype=bool)
     is_end[:, [0, -1]] = True
     is_end = is_end.ravel()
-    post_height = np.where(is_end, 3.6, 3.3) + layout_rng.normal(0, 0.03, len(post_xy))
+    post_height = np.where(is_end, crop.post_height[1], crop.post_height[0]) + layout_rng.normal(0, 0.03, len(post_xy))
     post_base = _on_ground(terrain, post_xy, -0.5)
     post_centers = post_base + np.column_stack([np.zeros((len(post_xy), 2)), (post_height + 0.5) / 2])
     post_size = np.where(is_end[:, None], [0.14, 0.14, 1.0], [0.1, 0.1, 1.0]) * np.column_stack(
@@ -651,8 +717,7 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
 
     grid_xy = post_xy.reshape(layout.rows, len(post_y), 2)
     grid_z = terrain.height(grid_xy[..., 0], grid_xy[..., 1])
-    wire_heights = (0.55, 1.2, 1.8, 2.4, 3.0)
-    for h in wire_heights:
+    for h in crop.wire_heights:
         starts = np.concatenate([grid_xy[:, :-1], (grid_z[:, :-1] + h)[..., None]], axis=-1).reshape(-1, 3)
         ends = np.concatenate([grid_xy[:, 1:], (grid_z[:, 1:] + h)[..., None]], axis=-1).reshape(-1, 3)
         radius = 0.01 if h < 0.6 else 0.006  # the lowest one carries the drip-irrigation hose
@@ -660,10 +725,11 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
 
     # --- ground clutter (clutter stream) ---
     x0, y0, x1, y1 = bounds
-    _ground_clutter(builder, terrain, clutter_rng, (x0, y0, x1, y1), layout.grass_density, (0.05, 0.2))
+    _ground_clutter(builder, terrain, clutter_rng, (x0, y0, x1, y1), layout.grass_density, (0.05, 0.2),
+                    scale=layout.grass_height)
     for x in row_x:  # weed strip under each tree row: taller, denser
         _ground_clutter(builder, terrain, clutter_rng, (x - 0.4, -0.3, x + 0.4, layout.row_length + 0.3),
-                        layout.grass_density * 3, (0.15, 0.4))
+                        layout.grass_density * 3, (0.15, 0.4), scale=layout.grass_height)
     n_stones = int(clutter_rng.poisson(0.05 * (x1 - x0) * (y1 - y0)))
     stone_xy = np.column_stack([clutter_rng.uniform(x0, x1, n_stones), clutter_rng.uniform(y0, y1, n_stones)])
     stone_size = clutter_rng.uniform(0.04, 0.15, n_stones)[:, None] * clutter_rng.uniform(0.6, 1.2, (n_stones, 3))
@@ -684,7 +750,7 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
     landmarks = {
         "near": ["shed", "bins", "trailer"],
         "far": ["tank", "bins", "toilet"],
-    }
+    } if layout.landmarks else {}
     # x-extent of each landmark (m): they are set side by side with random gaps, never overlapping.
     extent = {"shed": 4.8, "bins": 3.9, "trailer": 5.9, "tank": 3.2, "toilet": 1.4}
     available = (x1 - x0) - 2.0
@@ -722,7 +788,7 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int) -> World:
     obstacles.append(np.column_stack([fence_posts, np.full(len(fence_posts), 0.1)]))
 
     vertices, triangles, materials = builder.build()
-    return World("orchard", season, seed, layout, vertices, triangles, materials, terrain,
+    return World(name, season, seed, layout, vertices, triangles, materials, terrain,
                  np.concatenate(obstacles), bounds)
 
 
@@ -1030,6 +1096,8 @@ def layout_model(world: str) -> type[BaseModel]:
     """The layout options model of a world."""
     if world == "orchard":
         return OrchardLayout
+    if world == "vineyard":
+        return VineyardLayout
     if world == "indoor":
         return IndoorLayout
     raise LoopmapError(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")
@@ -1053,11 +1121,11 @@ def make_layout(world: str, options: dict[str, Any]) -> BaseModel:
 
 def build_world(world: str, *, season: str | None = "summer", seed: int = 7,
                 layout: BaseModel | dict[str, Any] | None = None) -> World:
-    """Build ``world`` ("orchard" or "indoor") from a seed and layout options."""
+    """Build ``world`` ("orchard", "vineyard" or "indoor") from a seed and layout options."""
     if not isinstance(layout, BaseModel):
         layout = make_layout(world, dict(layout or {}))
-    if world == "orchard":
-        return build_orchard(layout, season or "summer", seed)  # type: ignore[arg-type]
+    if world in ("orchard", "vineyard"):
+        return build_orchard(layout, season or "summer", seed, world)  # type: ignore[arg-type]
     if world == "indoor":
         return build_indoor(layout, seed)  # type: ignore[arg-type]
     raise LoopmapError(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")

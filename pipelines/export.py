@@ -66,13 +66,13 @@ class Georeference:
 # -- reading a build's map ---------------------------------------------------------------------
 def read_map(out_dir: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """(points (N,3) float64, intensity (N,) float32 or None) of ``out_dir/map.ply``."""
-    import open3d as o3d
-
     path = Path(out_dir) / "map.ply"
     if not Path(out_dir).is_dir():
         raise InputError(f"not a `map build` output folder: {out_dir}")
     if not path.is_file():
         raise InputError(f"no map.ply in {out_dir}: give a `map build` output folder")
+    import open3d as o3d
+
     cloud = o3d.t.io.read_point_cloud(str(path))
     if "positions" not in cloud.point or len(cloud.point.positions) == 0:
         raise InputError(f"{path} holds no points")

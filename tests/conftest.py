@@ -57,3 +57,22 @@ def orchard_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
     )
     assert result.returncode == 0, result.stderr
     return root / "sim", out
+
+
+def simulated_map(world: str, every: int = 3, voxel_size: float = 0.125, **options):
+    """(simulation, points, intensity): the map cloud a perfect mapper makes of a simulated
+    session, every ``every``-th scan placed by the exact per-column ground truth, in the map
+    frame (the first scan's), one point per ``voxel_size`` voxel as `map build` keeps it."""
+    from slam.geometry import voxel_downsample
+    from slam.simulator import Simulation, SimulationConfig
+
+    simulation = Simulation(SimulationConfig.from_options(world, **options))
+    to_map = np.linalg.inv(simulation.first_pose_world)
+    points, intensity = [], []
+    for index in range(0, simulation.n_scans, every):
+        sweep = simulation.measure(index)
+        poses = (to_map[None] @ simulation.column_poses(index))[sweep.column]
+        points.append(np.einsum("nij,nj->ni", poses[:, :3, :3], sweep.points) + poses[:, :3, 3])
+        intensity.append(sweep.intensity)
+    map_points, map_intensity = voxel_downsample(np.concatenate(points), voxel_size, np.concatenate(intensity))
+    return simulation, map_points, map_intensity

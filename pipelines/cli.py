@@ -41,7 +41,8 @@ def _user_errors():
     try:
         yield
     except LoopmapError as exc:
-        typer.echo(f"error: {exc}", err=True)
+        # One line whatever the message quotes (a library's multi-line reason, a file's text).
+        typer.echo(f"error: {' '.join(str(exc).split())}", err=True)
         raise typer.Exit(2) from None
     except KeyboardInterrupt:
         typer.echo("interrupted: nothing was written", err=True)
@@ -424,30 +425,73 @@ def relocalize(
 
 @app.command()
 def merge(
-    database: Path = typer.Argument(..., help="first session's map database (its frame is kept)"),
-    second: Path = typer.Argument(..., help="second session: a map database, or a bag to build first"),
-    out: Path = typer.Option(..., "--out", "-o", help="merged database file (e.g. merged.db)"),
-    config: Optional[str] = typer.Option(None, "--config", "-c", help="config to build a second bag with (default: the first map's)"),
+    sessions: list[Path] = typer.Argument(
+        ..., help="sessions: map databases (map.db) or bags to build first; the first one's frame is kept"
+    ),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder (map.db, map.ply, trajectories/, merge.json, "
+                             "report.html), or a .db file for the merged database alone"),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="config to build bags with and verify loops by (default: the first map's)"),
     recognizer: Optional[str] = typer.Option(None, help="stored recognizer to find inter-session loops with"),
-    topic: Optional[str] = typer.Option(None, help="PointCloud2 topic of a second bag"),
-    force: bool = typer.Option(False, "--force", help="replace an existing output file"),
+    topic: Optional[str] = typer.Option(None, help="PointCloud2 topic of the bags"),
+    force: bool = typer.Option(False, "--force", help="replace an existing output"),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Merge two sessions into one map: inter-session loops, one robust pose graph."""
+    """Merge sessions into one map: verified inter-session loops, one robust pose graph."""
     with _user_errors():
         from pipelines.merge import run_merge
 
         resolved = _config(config, {}) if config else None
         summary = run_merge(
-            database, second, out, config=resolved, recognizer=recognizer, topic=topic,
-            force=force, progress=not quiet,
+            sessions, out, config=resolved, recognizer=recognizer, topic=topic, force=force, progress=not quiet,
         )
         if not quiet:
+            apart = f"; apart: {', '.join(summary['apart'])}" if summary["apart"] else ""
             typer.echo(
-                f"merged {summary['keyframes']} keyframes ({summary['first_keyframes']} + "
-                f"{summary['second_keyframes']}); {summary['inter_session_loops']} inter-session loops, "
-                f"{summary['inter_session_inliers']} kept by the graph; written to {out}", err=True,
+                f"merged {', '.join(summary['merged_map_sessions'])} ({summary['keyframes']} keyframes, "
+                f"{summary['inter_session_loops']} inter-session loops, {summary['inter_session_inliers']} kept "
+                f"by the graph){apart}; written to {out}", err=True,
             )
+
+
+@app.command()
+def batch(
+    inputs: list[str] = typer.Argument(..., help="bags, globs, folders of bags, or text files listing them"),
+    out: Path = typer.Option(..., "--out", "-o", help="output folder every node reaches (sessions/, merged/, batch.json)"),
+    config: Optional[str] = typer.Option(None, "--config", "-c", help="preset name or YAML file for every bag"),
+    address: Optional[str] = typer.Option(None, "--address", help="join a Ray cluster: auto, HOST:PORT or ray://HOST:PORT (default: a local Ray)"),
+    num_cpus: Optional[int] = typer.Option(None, "--num-cpus", help="local Ray's CPUs (default: all cores)"),
+    threads: int = typer.Option(1, "--threads", help="odometry threads per bag = CPUs each bag's task declares"),
+    max_retries: int = typer.Option(2, "--max-retries", help="retries of a task whose worker died"),
+    full_hash: bool = typer.Option(False, "--full-hash", help="key sessions by the SHA-256 of every byte of the bag (default: sampled)"),
+    merge_sessions: bool = typer.Option(True, "--merge/--no-merge", help="merge the sessions into OUT/merged"),
+    report: bool = typer.Option(True, "--report/--no-report", help="each session's report.html"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress display"),
+) -> None:
+    """Build many bags on Ray (one task each, resumable), then merge them into one map."""
+    with _user_errors():
+        from pipelines.batch import run_batch
+
+        result = run_batch(
+            inputs, out, _config(config, {}), address=address, num_cpus=num_cpus, threads=threads,
+            max_retries=max_retries, hash_mode="full" if full_hash else "sample", report=report,
+            merge=merge_sessions, progress=not quiet,
+        )
+        for bag in result.bags:
+            if bag["status"] == "failed":
+                typer.echo(f"failed: {bag['name']} ({bag['input']}): {bag.get('error', '')}", err=True)
+        if not quiet:
+            built = sum(b["status"] == "built" for b in result.bags)
+            reused = sum(b["status"] == "reused" for b in result.bags)
+            line = f"{built} built, {reused} reused, {len(result.bags) - built - reused} failed"
+            if result.merge and "error" in result.merge:
+                line += f"; merge failed: {result.merge['error']}"
+            elif result.merge:
+                line += f"; merged {', '.join(result.merge['merged_map_sessions'])}"
+                if result.merge["apart"]:
+                    line += f"; apart: {', '.join(result.merge['apart'])}"
+            typer.echo(f"{line}; outputs in {result.out}", err=True)
+    if result.exit_code:
+        raise typer.Exit(result.exit_code)
 
 
 db_app = typer.Typer(help="Inspect map databases (map.db).", no_args_is_help=True)

@@ -213,6 +213,13 @@ class BagSource(ScanSource):
             if time_reading:
                 self.warn(time_reading)
             yield label, scan
+        listed = len(self)
+        if position + 1 < listed:
+            # rosbags may end a damaged bag's iteration early without an error.
+            self.warn(
+                f"only {position + 1} of the {listed} messages the bag lists on "
+                f"{self.info.topic} could be read (the bag is damaged)"
+            )
 
 
 def open_bag(path: Path, kind: str, topic: str | None) -> BagSource:
@@ -223,7 +230,7 @@ def open_bag(path: Path, kind: str, topic: str | None) -> BagSource:
     try:
         backend = AnyReaderBackend(path)
     except Exception as error:  # rosbags' readers fail on damage with asserts, struct errors...
-        detail = str(error) or type(error).__name__
+        detail = " ".join(str(error).split()) or type(error).__name__  # on one line
         raise UnreadableBag(f"{path}: cannot read the {kind} bag: {detail}", detail=detail) from None
     return BagSource(path, kind, backend, topic)
 

@@ -148,5 +148,7 @@ def _rosbag2_storage(metadata: Path) -> str:
     try:
         content = yaml.safe_load(metadata.read_text())
         return str(content["rosbag2_bagfile_information"].get("storage_identifier") or "sqlite3")
-    except (OSError, yaml.YAMLError, KeyError, TypeError, AttributeError) as error:
-        raise InputError(f"{metadata}: not a rosbag2 metadata file ({error})") from None
+    except (OSError, ValueError, yaml.YAMLError, KeyError, TypeError, AttributeError) as error:
+        # ValueError: not UTF-8 text; YAML's messages span lines, the error is told on one.
+        reason = " ".join(str(error).split())
+        raise InputError(f"{metadata}: not a rosbag2 metadata file ({reason})") from None

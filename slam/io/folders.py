@@ -14,6 +14,7 @@ Points are cleaned like bag scans: non-finite points and points at the origin ar
 from __future__ import annotations
 
 import re
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -35,6 +36,7 @@ KITTI_SUFFIXES = (".bin",)
 CLOUD_SUFFIXES = (".pcd", ".ply")
 DEFAULT_SCAN_PERIOD_NS = 100_000_000  # 10 Hz
 KITTI_POINT_BYTES = 16  # x y z reflectance, float32 each
+INT64_SECONDS = 9.2e9  # stamps in int64 nanoseconds end here (year 2262)
 # CloudCompare (the usual source of .ply scans) names scalar fields "scalar_<name>".
 PLY_SCALAR_PREFIX = "scalar_"
 
@@ -95,6 +97,9 @@ class KittiBinSource(ScanSource):
                     "stamps are index x 0.1 s"
                 )
                 return default_stamps(len(self.files))
+            if not (np.isfinite(seconds).all() and np.abs(seconds).max() < INT64_SECONDS):
+                self.warn(f"{times_path} holds stamps that are not finite or out of range; stamps are index x 0.1 s")
+                return default_stamps(len(self.files))
             return np.round(seconds * 1e9).astype(np.int64)
         return default_stamps(len(self.files))
 
@@ -104,7 +109,8 @@ class KittiBinSource(ScanSource):
     def _raw_scans(self) -> Iterator[tuple[str, Scan]]:
         for position, file in enumerate(self.files):
             values = np.fromfile(file, dtype="<f4").reshape(-1, 4)
-            points = values[:, :3].astype(np.float64)
+            with np.errstate(invalid="ignore"):  # signalling NaNs of damaged files: dropped below
+                points = values[:, :3].astype(np.float64)
             keep = valid_point_mask(points)
             yield (
                 file.name,
@@ -132,16 +138,127 @@ def _first_attribute(names: dict[str, str], candidates: tuple[str, ...]) -> str 
     return next((names[c] for c in candidates if c in names), None)
 
 
+# Bytes a value takes at least in an ASCII cloud file: one digit and a separator.
+_MIN_ASCII_VALUE_BYTES = 2
+_PLY_TYPE_BYTES = {
+    "char": 1, "uchar": 1, "int8": 1, "uint8": 1, "short": 2, "ushort": 2, "int16": 2,
+    "uint16": 2, "int": 4, "uint": 4, "int32": 4, "uint32": 4, "float": 4, "float32": 4,
+    "double": 8, "float64": 8,
+}
+# PCD "binary_compressed" data are LZF: it expands at most this much.
+_MAX_LZF_RATIO = 1000
+
+
+def _header_lines(head: bytes, end_marker: str) -> tuple[list[list[str]], int] | None:
+    """The header's lines split in words, and where the data start; None without the marker."""
+    lines, position = [], 0
+    while True:
+        end = head.find(b"\n", position)
+        if end < 0:
+            return None
+        words = head[position:end].decode("ascii", errors="replace").split()
+        position = end + 1
+        if words and not words[0].startswith("#"):
+            lines.append(words)
+            if words[0] == end_marker:
+                return lines, position
+
+
+def _int_values(words: list[str]) -> list[int]:
+    return [int(word) for word in words]
+
+
+def cloud_file_problem(path: Path) -> str | None:
+    """Why Open3D must not read ``path``: a PCD/PLY header whose point counts claim more data
+    than the file holds (Open3D allocates what the header says before reading), or a header
+    it cannot be; None when the sizes fit."""
+    size = path.stat().st_size
+    with path.open("rb") as stream:
+        head = stream.read(1 << 16)
+    try:
+        if path.suffix.lower() == ".pcd":
+            parsed = _header_lines(head, "DATA")
+            if parsed is None:
+                return "no PCD header (DATA line missing)"
+            lines, start = parsed
+            fields = {words[0].upper(): words[1:] for words in lines}
+            sizes = _int_values(fields.get("SIZE", []))
+            counts = _int_values(fields.get("COUNT", ["1"] * len(sizes)))
+            points = int(fields.get("POINTS", [0])[0]) if "POINTS" in fields else (
+                int(fields.get("WIDTH", [0])[0]) * int(fields.get("HEIGHT", [1])[0])
+            )
+            if points < 0 or not sizes or len(counts) != len(sizes) or min(sizes + counts) < 0:
+                return "a PCD header with negative or missing sizes"
+            point_bytes = sum(a * b for a, b in zip(sizes, counts))
+            data = (fields.get("DATA") or ["ascii"])[0].lower()
+            remaining = size - start
+            if data == "binary":
+                needed = points * point_bytes
+            elif data == "binary_compressed":
+                compressed, uncompressed = struct.unpack_from("<II", head, start) if len(head) >= start + 8 else (0, 0)
+                if compressed > remaining - 8 or uncompressed > max(compressed, 1) * _MAX_LZF_RATIO:
+                    return "compressed PCD data larger than the file or than LZF can expand"
+                needed = points * point_bytes if points * point_bytes <= uncompressed else uncompressed + 1
+                remaining = uncompressed
+            else:
+                needed = points * sum(counts) * _MIN_ASCII_VALUE_BYTES - 1
+            if needed > remaining:
+                return f"its header promises {points} points, more than its {size} bytes can hold"
+            return None
+        if path.suffix.lower() == ".ply":
+            parsed = _header_lines(head, "end_header")
+            if parsed is None or not head.startswith(b"ply"):
+                return "no PLY header (end_header missing)"
+            lines, start = parsed
+            binary = any(w[0] == "format" and len(w) > 1 and w[1].startswith("binary") for w in lines)
+            needed, element = 0, 0
+            for words in lines:
+                if words[0] == "element":
+                    element = int(words[2])
+                    if element < 0:
+                        return "a PLY element with a negative count"
+                elif words[0] == "property" and len(words) >= 3:
+                    if words[1] == "list":
+                        # At least the count of each list, whatever its entries.
+                        needed += element * (_PLY_TYPE_BYTES.get(words[2], 1) if binary else _MIN_ASCII_VALUE_BYTES)
+                    else:
+                        needed += element * (_PLY_TYPE_BYTES.get(words[1], 1) if binary else _MIN_ASCII_VALUE_BYTES)
+            if needed - (0 if binary else 1) > size - start:
+                return f"its header promises more data than its {size} bytes hold"
+            return None
+    except (ValueError, IndexError, struct.error):
+        return "a malformed header"
+    return None
+
+
 def read_cloud_file(path: Path, index: int, stamp_ns: int) -> tuple[Scan, list[str], str | None]:
-    """One ``.pcd``/``.ply`` file as a scan, the fields it had, and how its time was read."""
+    """One ``.pcd``/``.ply`` file as a scan, the fields it had, and how its time was read;
+    :class:`InputError` for a file that cannot be read as a cloud."""
+    # Damaged files hold signalling NaNs and values out of float32/int32 range: their casts
+    # are what they are (such points are dropped), not numpy warnings on stderr.
+    with np.errstate(invalid="ignore", over="ignore"):
+        return _read_cloud_file(path, index, stamp_ns)
+
+
+def _read_cloud_file(path: Path, index: int, stamp_ns: int) -> tuple[Scan, list[str], str | None]:
     import open3d as o3d
 
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        cloud = o3d.t.io.read_point_cloud(str(path))
+    problem = cloud_file_problem(path)
+    if problem is not None:
+        raise InputError(f"{path.name} is not a readable {path.suffix} cloud: {problem}")
+    try:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            cloud = o3d.t.io.read_point_cloud(str(path))
+    except RuntimeError as error:  # Open3D's readers raise RuntimeError for damaged files
+        reason = " ".join(re.sub(r"\x1b\[[0-9;]*m", "", str(error)).split())
+        raise InputError(f"{path.name} is not a readable {path.suffix} cloud: {reason}") from None
     names = _attribute_names(cloud)
+    empty = Scan(index=index, stamp_ns=stamp_ns, points=np.zeros((0, 3)))
     if "positions" not in names:
-        return Scan(index=index, stamp_ns=stamp_ns, points=np.zeros((0, 3))), [], None
+        return empty, [], None
     points = cloud.point["positions"].numpy().astype(np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return empty, ["x", "y", "z"], None
     keep = valid_point_mask(points)
 
     def column(name: str | None) -> np.ndarray | None:
@@ -184,8 +301,12 @@ class CloudFileSource(ScanSource):
         if not self.files:
             raise InputError(f"{folder}: no .pcd or .ply files")
         self.stamps_ns = default_stamps(len(self.files))
-        # Reading the first file up front fails early on unreadable data and tells the fields.
-        _, fields, _ = read_cloud_file(self.files[0], 0, 0)
+        # The first file is read up front to tell the fields; a damaged one is skipped when
+        # iterating, so it does not decide here either.
+        try:
+            _, fields, _ = read_cloud_file(self.files[0], 0, 0)
+        except InputError:
+            fields = []
         self.info.fields = fields or ["x", "y", "z"]
 
     def __len__(self) -> int:
@@ -193,7 +314,11 @@ class CloudFileSource(ScanSource):
 
     def _raw_scans(self) -> Iterator[tuple[str, Scan]]:
         for position, file in enumerate(self.files):
-            scan, _, time_reading = read_cloud_file(file, position, int(self.stamps_ns[position]))
+            try:
+                scan, _, time_reading = read_cloud_file(file, position, int(self.stamps_ns[position]))
+            except InputError as error:
+                self._warn_skipped(file.name, str(error).removeprefix(f"{file.name} ").removeprefix("is "))
+                continue
             if time_reading:
                 self.warn(time_reading)
             yield file.name, scan

@@ -260,6 +260,13 @@ def time_reading_note(field: str, how: str) -> str | None:
 
 def decode_pointcloud2_with_notes(msg: Any, index: int, stamp_ns: int) -> tuple[Scan, str | None]:
     """:func:`decode_pointcloud2`, and a note when the time field needed unit heuristics."""
+    # Damaged data hold signalling NaNs and values no float32/int32 holds: their casts are
+    # what they are (the points are dropped), not a line of numpy warnings on stderr each.
+    with np.errstate(invalid="ignore", over="ignore"):
+        return _decode(msg, index, stamp_ns)
+
+
+def _decode(msg: Any, index: int, stamp_ns: int) -> tuple[Scan, str | None]:
     layout = cloud_layout(msg)
     records = _point_records(msg, _structured_dtype(msg, layout))
 

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from slam.errors import InputError, LoopmapError
 from slam.simulator.sensor import RATES_HZ, get_sensor
-from slam.simulator.trajectory import VehicleConfig
+from slam.simulator.trajectory import MotionOptions, VehicleConfig
 from slam.simulator.world import SEASONS, WORLDS, layout_model, make_layout
 
 SCENARIO_FORMAT = "loopmap-scenario/1"
@@ -65,6 +65,7 @@ class Scenario(BaseModel):
     scans: int | None = Field(None, ge=1)
     layout: dict[str, Any] = Field(default_factory=dict)
     vehicle: dict[str, float] = Field(default_factory=dict)
+    motion: MotionOptions = Field(default_factory=MotionOptions)
     start_stamp_ns: int = DEFAULT_START_STAMP_NS
 
     @field_validator("world")
@@ -111,11 +112,12 @@ class Scenario(BaseModel):
         """Build from flat keyword options: layout, vehicle and sensor keys are sorted into their groups."""
         if world not in WORLDS:
             raise LoopmapError(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")
-        own = set(Scenario.model_fields) - {"layout", "vehicle", "sensor_setup", "format"}
+        own = set(Scenario.model_fields) - {"layout", "vehicle", "sensor_setup", "motion", "format"}
         layout_keys = set(layout_model(world).model_fields)
         vehicle_keys = set(VehicleConfig.model_fields)
         sensor_keys = set(SensorSetup.model_fields)
-        grouped: dict[str, Any] = {"world": world, "layout": {}, "vehicle": {}, "sensor_setup": {}}
+        motion_keys = set(MotionOptions.model_fields)
+        grouped: dict[str, Any] = {"world": world, "layout": {}, "vehicle": {}, "sensor_setup": {}, "motion": {}}
         for key, value in options.items():
             if value is None and key not in ("scans", "opposite_cruise", "cruise_offset"):
                 continue
@@ -127,9 +129,11 @@ class Scenario(BaseModel):
                 grouped["vehicle"][key] = value
             elif key in sensor_keys:
                 grouped["sensor_setup"][key] = value
+            elif key in motion_keys:
+                grouped["motion"][key] = value
             else:
-                known = ", ".join(sorted(layout_keys | vehicle_keys | sensor_keys | set(ROUTE_OPTIONS)))
-                raise LoopmapError(f"unknown {world} simulation option {key!r}; layout/vehicle/sensor options are: {known}")
+                known = ", ".join(sorted(layout_keys | vehicle_keys | sensor_keys | motion_keys | set(ROUTE_OPTIONS)))
+                raise LoopmapError(f"unknown {world} simulation option {key!r}; layout/vehicle/sensor/motion options are: {known}")
         try:
             return Scenario(**grouped)
         except ValidationError as exc:
@@ -137,8 +141,9 @@ class Scenario(BaseModel):
 
     def options(self) -> dict[str, Any]:
         """The scenario as flat keyword options (:meth:`from_options` gives it back)."""
-        flat: dict[str, Any] = {k: v for k, v in self if k not in ("layout", "vehicle", "sensor_setup", "format", "world")}
+        flat: dict[str, Any] = {k: v for k, v in self if k not in ("layout", "vehicle", "sensor_setup", "motion", "format", "world")}
         flat.update(self.sensor_setup.model_dump(exclude_defaults=True))
+        flat.update(self.motion.model_dump(exclude_defaults=True))
         flat.update(self.layout)
         flat.update(self.vehicle)
         return flat

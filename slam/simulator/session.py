@@ -21,6 +21,7 @@ from slam.simulator.sensor import Lidar, SensorPreset, SweepMeasurement, configu
 from slam.simulator.trajectory import (
     Path,
     Route,
+    Sway,
     VehicleConfig,
     VehicleModel,
     indoor_route,
@@ -30,7 +31,7 @@ from slam.simulator.world import World, build_world, make_layout
 from slam.types import Scan
 
 FORMAT = "loopmap-simulation/1"
-STREAM_SENSOR_NOISE, STREAM_SENSOR_PHASE = 5, 6
+STREAM_SENSOR_NOISE, STREAM_SENSOR_PHASE, STREAM_MOTION = 5, 6, 9
 
 # The former name of the scenario model (what tests and benchmarks build sessions from).
 SimulationConfig = Scenario
@@ -52,7 +53,13 @@ class Simulation:
             raise LoopmapError(f"bad vehicle option {'.'.join(map(str, problem['loc']))}: {problem['msg']}") from None
         self.world: World = build_world(config.world, season=config.season, seed=config.seed, layout=self.layout)
         self.path: Path = self._build_path()
-        self.route = Route(self.path, VehicleModel(self.world.terrain, self.vehicle_config))
+        vehicle = VehicleModel(self.world.terrain, self.vehicle_config)
+        self.route = Route(self.path, vehicle)
+        motion = config.motion
+        if motion.stops or motion.reversals or motion.sways:
+            self.path, stops = self._motion_events(self.route)
+            sway = Sway.from_seed(motion, config.seed) if motion.sways else None
+            self.route = Route(self.path, vehicle, stops, sway)
         self.route.check_clearance(self.world.obstacles, self.vehicle_config.half_width)
         available = int(np.floor(self.route.duration / self.preset.period + 1e-9))
         if available < 1:
@@ -77,6 +84,27 @@ class Simulation:
         if dx or dy:
             path = path.shifted(float(dx), float(dy))
         return path
+
+    def _motion_events(self, route: Route) -> tuple[Path, list[tuple[float, float]]]:
+        """Back-ups and stops at random places along the part of the route the scans cover."""
+        motion = self.config.motion
+        rng = np.random.default_rng([int(self.config.seed) & 0xFFFFFFFF, STREAM_MOTION])
+        covered = route.length
+        if self.config.scans:
+            covered = float(route.arc_length_at(np.array([self.config.scans * self.preset.period]))[0])
+        path = route.path
+        backups: list[float] = []
+        for _ in range(motion.reversals):
+            for _attempt in range(40):  # on a straight, with room to back up
+                at = float(rng.uniform(0.1, 0.9) * covered)
+                if path.straight_room(at, motion.reversal_length) and all(abs(at - b) > 3 * motion.reversal_length for b in backups):
+                    backups.append(at)
+                    break
+        path = path.with_reversals(backups, motion.reversal_length)
+        # The back-ups lengthen the path before each later point: stops on the new path's share.
+        covered += 2 * motion.reversal_length * len(backups)
+        stops = [(float(at), motion.stop_duration) for at in np.sort(rng.uniform(0.05, 0.95, motion.stops) * covered)]
+        return path, stops
 
     # --- timing and poses ---
 
@@ -190,6 +218,8 @@ class Simulation:
             "sensor": {**self.preset.to_json(), "per_point_time": config.sensor_setup.per_point_time},
             "layout": self.layout.model_dump(),
             "vehicle": self.vehicle_config.model_dump(),
+            "motion": {**config.motion.model_dump(), "cusps_m": [round(float(c), 4) for c in self.path.cusps],
+                       "halts_m": [round(float(s), 4) for s in self.route.grid_s[:-1][np.diff(self.route.grid_s) == 0]]},
             "route": {
                 "cruises": config.cruises,
                 "opposite_cruise": config.resolved_opposite_cruise,

@@ -101,6 +101,8 @@ class PathBuilder:
     def __init__(self, x: float, y: float, heading: float, transition: float = 1.0) -> None:
         self.start = (float(x), float(y), float(heading))
         self.segments: list[Segment] = []
+        self.gears: list[int] = []  # +1 forward, -1 reversing, per segment
+        self.gear = 1
         self.x, self.y, self.heading = self.start
         self.transition = float(transition)  # clothoid length between straights and arcs (m)
         # Index of the first segment of each labelled part (cruise / lap) for summaries.
@@ -109,11 +111,22 @@ class PathBuilder:
     def mark(self, label: str) -> None:
         self.parts.append((label, len(self.segments)))
 
-    def extend(self, segments: list[Segment]) -> PathBuilder:
-        for segment in segments:
+    def extend(self, segments: list[Segment], gears: list[int] | None = None) -> PathBuilder:
+        """Append segments (driven in ``gears``, default the current gear; a change is a cusp)."""
+        for i, segment in enumerate(segments):
             if segment[0] > 1e-9:
+                if gears is not None and gears[i] != self.gear:
+                    self.cusp()
                 self.segments.append((float(segment[0]), float(segment[1]), float(segment[2])))
+                self.gears.append(self.gear)
                 self.x, self.y, self.heading = _run((self.x, self.y, self.heading), [self.segments[-1]])
+        return self
+
+    def cusp(self) -> PathBuilder:
+        """Change gear (forward <-> reverse) on the spot: the direction of travel turns round,
+        the vehicle does not.  ``heading`` is always the direction of travel."""
+        self.gear = -self.gear
+        self.heading += np.pi
         return self
 
     def straight(self, length: float) -> PathBuilder:
@@ -155,6 +168,32 @@ class PathBuilder:
 
         tight = _bisect(miss, 0.05 * radius, radius)
         return self.turn(side * np.pi, tight)
+
+    def three_point_turn(self, lateral: float, radius: float) -> PathBuilder:
+        """Reverse direction onto the parallel line ``lateral`` metres to the left (>0) or right (<0)
+        with turns of ``radius`` however close the lines are: a quarter turn toward the line,
+        backing up where the lines are closer than the two turns reach (a three-point turn;
+        otherwise a straight forward, a U-turn), a second quarter turn.  Ends at the along-track
+        position where it started turning, and never reaches further ahead than one quarter turn.
+        """
+        side = float(np.sign(lateral)) or 1.0
+        reach = self.quarter_turn_reach(radius)
+        gap = abs(lateral) - 2 * reach
+        self.turn(side * np.pi / 2, radius)
+        if gap >= 0:
+            self.straight(gap)
+        else:
+            self.cusp().straight(-gap).cusp()
+        return self.turn(side * np.pi / 2, radius)
+
+    def headland_turn(self, lateral: float, radius: float, style: str) -> PathBuilder:
+        """Turn round onto the parallel line ``lateral`` to the left in a turn ``style``
+        ("u", "bulb" or "three-point"); a bulb turn needs ``|lateral| < 2 radius`` (else a U-turn)."""
+        if style == "three-point":
+            return self.three_point_turn(lateral, radius)
+        if style == "bulb" and abs(lateral) < 2 * radius:
+            return self.omega_turn(lateral, radius)
+        return self.u_turn(lateral, radius)
 
     def omega_turn(self, lateral: float, radius: float, transition: float | None = None) -> PathBuilder:
         """Turn around onto (almost) the same line: right, big left loop, right (a bulb turn).
@@ -202,7 +241,7 @@ class PathBuilder:
     def build(self) -> Path:
         if not self.segments:
             raise ValueError("empty path")
-        return Path(self.start, self.segments, self.parts)
+        return Path(self.start, self.segments, self.parts, self.gears)
 
 
 @dataclass
@@ -217,15 +256,23 @@ class Path:
     start: tuple[float, float, float]
     segments: list[Segment]
     parts: list[tuple[str, int]]
+    gears: list[int] | None = None  # per segment: +1 forward, -1 reversing (default: all forward)
 
     def __post_init__(self) -> None:
         table = np.array(self.segments, dtype=np.float64).reshape(-1, 3)
+        if self.gears is None:
+            self.gears = [1] * len(self.segments)
+        if len(self.gears) != len(self.segments):
+            raise ValueError("one gear per segment")
+        self.gear = np.array(self.gears, dtype=np.int8)
         self.lengths, self.k0, self.k1 = table[:, 0], table[:, 1], table[:, 2]
         self.cumulative = np.concatenate([[0.0], np.cumsum(self.lengths)])
         nodes_s, nodes_x, nodes_y, nodes_h = [], [], [], []
         starts = np.zeros((len(table), 3))
         x, y, h = self.start
         for i, segment in enumerate(self.segments):
+            if i > 0 and self.gear[i] != self.gear[i - 1]:
+                h += np.pi  # a cusp: the direction of travel turns round on the spot
             starts[i] = (x, y, h)
             u, xs, ys, hs = _integrate_segment(x, y, h, segment)
             keep = slice(0, None) if i == len(self.segments) - 1 else slice(0, -1)
@@ -245,8 +292,16 @@ class Path:
     def length(self) -> float:
         return float(self.cumulative[-1])
 
+    @property
+    def cusps(self) -> np.ndarray:
+        """Arc lengths where the gear changes (the vehicle stops there and drives off the other way)."""
+        change = np.flatnonzero(np.diff(self.gear) != 0) + 1
+        return self.cumulative[change]
+
     def evaluate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """x, y, heading, curvature at arc lengths ``s`` (clipped to the path)."""
+        """x, y, vehicle heading, curvature at arc lengths ``s`` (clipped to the path).
+
+        The heading is the vehicle's: the direction of travel, turned round while reversing."""
         s = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.length)
         seg = np.clip(np.searchsorted(self.cumulative, s, side="right") - 1, 0, len(self.lengths) - 1)
         u = s - self.cumulative[seg]
@@ -261,6 +316,8 @@ class Path:
         h01, h11 = -2 * t**3 + 3 * t**2, t**3 - t**2
         x = h00 * self._x[node] + h10 * step * np.cos(self._h[node]) + h01 * self._x[node + 1] + h11 * step * np.cos(self._h[node + 1])
         y = h00 * self._y[node] + h10 * step * np.sin(self._h[node]) + h01 * self._y[node + 1] + h11 * step * np.sin(self._h[node + 1])
+        if (self.gear < 0).any():
+            heading = heading + np.where(self.gear[seg] < 0, np.pi, 0.0)
         return x, y, heading, curvature
 
     def reversed(self) -> Path:
@@ -271,11 +328,33 @@ class Path:
         # Part i covers segments [first_i, first_{i+1}); reversed it starts at n - first_{i+1}.
         firsts = [first for _, first in self.parts] + [n]
         parts = [(f"{label} (driven backwards)", n - firsts[i + 1]) for i, (label, _) in enumerate(self.parts)]
-        return Path((x, y, h + np.pi), segments, sorted(parts, key=lambda part: part[1]))
+        return Path((x, y, h + np.pi), segments, sorted(parts, key=lambda part: part[1]), list(reversed(self.gears)))
 
     def shifted(self, dx: float, dy: float) -> Path:
         x, y, h = self.start
-        return Path((x + dx, y + dy, h), list(self.segments), list(self.parts))
+        return Path((x + dx, y + dy, h), list(self.segments), list(self.parts), list(self.gears))
+
+    def straight_room(self, s: float, length: float) -> bool:
+        """Whether arc length ``s`` lies on a straight with at least ``length`` of it behind."""
+        i = int(np.clip(np.searchsorted(self.cumulative, s, side="right") - 1, 0, len(self.segments) - 1))
+        u = s - self.cumulative[i]
+        return self.k0[i] == 0.0 and self.k1[i] == 0.0 and length <= u <= self.lengths[i] - 1e-3
+
+    def with_reversals(self, at: list[float], length: float) -> Path:
+        """The path with a short back-up of ``length`` metres inserted at each arc length ``at``
+        that lies on a straight stretch at least ``length`` long before it (others are skipped)."""
+        segments, gears, parts = list(self.segments), list(self.gears), list(self.parts)
+        for s in sorted(at, reverse=True):  # from the end, so earlier indices stay valid
+            i = int(np.clip(np.searchsorted(self.cumulative, s, side="right") - 1, 0, len(self.segments) - 1))
+            seg_length, k0, k1 = segments[i]
+            u = s - self.cumulative[i]
+            if k0 != 0.0 or k1 != 0.0 or u < length or u > seg_length - 1e-3:
+                continue
+            g = gears[i]
+            segments[i:i + 1] = [(u, 0.0, 0.0), (length, 0.0, 0.0), (length, 0.0, 0.0), (seg_length - u, 0.0, 0.0)]
+            gears[i:i + 1] = [g, -g, g, g]
+            parts = [(label, first + 3 if first > i else first) for label, first in parts]
+        return Path(self.start, segments, parts, gears)
 
     def part_boundaries(self) -> list[tuple[str, float]]:
         """(label, arc length where it starts) for every labelled part."""
@@ -347,17 +426,93 @@ class VehicleModel:
         return pitch @ roll
 
 
+class MotionOptions(BaseModel):
+    """What the platform does beyond following its route: stops, backing up, sway and jolts."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    stops: int = Field(0, ge=0, le=50, description="stops along the driven part of the route")
+    stop_duration: float = Field(2.0, ge=0.1, le=30.0, description="how long each stop lasts (s)")
+    reversals: int = Field(0, ge=0, le=20, description="short back-ups on straight stretches")
+    reversal_length: float = Field(1.5, ge=0.3, le=10.0, description="how far each back-up goes (m)")
+    swing: float = Field(0.0, ge=0.0, le=30.0, description="hand-held sway: roll amplitude (deg; yaw 0.7x, pitch 0.5x)")
+    swing_hz: float = Field(0.9, gt=0.1, le=3.0, description="sway frequency (half the step rate, Hz)")
+    bob: float = Field(0.0, ge=0.0, le=0.1, description="hand-held vertical bob at the step rate (m)")
+    vibration: float = Field(0.0, ge=0.0, le=5.0, description="roll and pitch jolts at 3-8 Hz (deg, amplitude)")
+
+    @property
+    def sways(self) -> bool:
+        return self.swing > 0 or self.bob > 0 or self.vibration > 0
+
+
+CUSP_DWELL_S = 0.6  # a gear change: the vehicle stands still this long
+
+
+@dataclass(frozen=True)
+class Sway:
+    """Periodic motion of the sensor on top of the route: a walker's sway and bob, a rough ride's jolts.
+
+    Rotations are small-angle roll/pitch/yaw about the sensor's own axes; phases come from the seed.
+    """
+
+    motion: MotionOptions
+    phases: tuple[float, ...]
+    jolt_hz: tuple[float, ...]
+
+    @staticmethod
+    def from_seed(motion: MotionOptions, seed: int) -> Sway:
+        rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, 0x5A7])
+        phases = tuple(float(p) for p in rng.uniform(0, 2 * np.pi, 12))
+        jolt_hz = tuple(float(f) for f in np.array([3.1, 4.3, 5.9, 7.7, 3.7, 5.3, 6.7, 8.0]) * rng.uniform(0.9, 1.1, 8))
+        return Sway(motion, phases, jolt_hz)
+
+    def angles_and_lift(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,3) roll, pitch, yaw (rad) and (N,) vertical lift (m) at times ``t``."""
+        m, p = self.motion, self.phases
+        w = 2 * np.pi * m.swing_hz
+        swing = np.deg2rad(m.swing)
+        roll = swing * np.sin(w * t + p[0])
+        pitch = 0.5 * swing * np.sin(2 * w * t + p[1])
+        yaw = 0.7 * swing * np.sin(w * t + p[2])
+        if m.vibration > 0:
+            # Four incommensurate tones per axis, scaled so that each axis peaks near the amplitude.
+            jolt = np.deg2rad(m.vibration) / 2.5
+            roll = roll + jolt * sum(np.sin(2 * np.pi * f * t + p[4 + k]) for k, f in enumerate(self.jolt_hz[:4]))
+            pitch = pitch + jolt * sum(np.sin(2 * np.pi * f * t + p[8 + k % 4]) for k, f in enumerate(self.jolt_hz[4:]))
+        lift = m.bob * np.sin(2 * w * t + p[3])
+        return np.stack([roll, pitch, yaw], axis=-1), lift
+
+    def apply(self, poses: np.ndarray, t: np.ndarray) -> np.ndarray:
+        from scipy.spatial.transform import Rotation
+
+        angles, lift = self.angles_and_lift(t)
+        out = poses.copy()
+        out[:, :3, :3] = poses[:, :3, :3] @ Rotation.from_euler("xyz", angles).as_matrix()
+        out[:, 2, 3] += lift
+        return out
+
+
 class Route:
-    """A path with a speed profile: pose of the sensor at any time since the start."""
+    """A path with a speed profile: pose of the sensor at any time since the start.
+
+    The vehicle comes to rest at every cusp of the path (gear change, for ``CUSP_DWELL_S``) and
+    at every ``stops`` entry ``(arc length, seconds)``; ``sway`` moves the sensor on top.
+    """
 
     SPEED_GRID_M = 0.02  # resolution of the speed profile along the path
 
-    def __init__(self, path: Path, vehicle: VehicleModel) -> None:
+    def __init__(self, path: Path, vehicle: VehicleModel, stops: list[tuple[float, float]] | None = None,
+                 sway: Sway | None = None) -> None:
         self.path = path
         self.vehicle = vehicle
+        self.sway = sway
         config = vehicle.config
         n = max(int(np.ceil(path.length / self.SPEED_GRID_M)), 2)
         s = np.linspace(0.0, path.length, n + 1)
+        halts = sorted([(float(c), CUSP_DWELL_S) for c in path.cusps] + list(stops or []))
+        halts = [(min(max(at, 0.0), path.length), dwell) for at, dwell in halts]
+        if halts:
+            s = np.union1d(s, [at for at, _ in halts])
         kappa = np.abs(path.evaluate(s)[3])
         # Take the tighter side of every grid node: where a transition had to be left out the
         # curvature steps, and the vehicle must have slowed down before it.
@@ -369,6 +524,8 @@ class Route:
                 np.where(kappa > 0, np.sqrt(config.max_lateral_accel / np.maximum(kappa, 1e-12)), np.inf),
             ])
         limit[0] = limit[-1] = 0.0  # start and stop at rest
+        if halts:
+            limit[np.isin(s, [at for at, _ in halts])] = 0.0
         # v^2 <= v_prev^2 + 2 a ds, both ways, in closed form: v^2 = min_j(limit_j^2 + 2a|s - s_j|).
         two_a = 2 * config.max_accel
         forward = np.minimum.accumulate(limit**2 - two_a * s) + two_a * s
@@ -376,8 +533,14 @@ class Route:
         speed = np.sqrt(np.maximum(np.minimum(forward, backward), 0.0))
         mean = 0.5 * (speed[1:] + speed[:-1])
         dt = np.diff(s) / np.maximum(mean, 1e-9)
+        t = np.concatenate([[0.0], np.cumsum(dt)])
+        for at, dwell in sorted(halts, reverse=True):
+            # Standing still: the node twice, ``dwell`` seconds apart (inserted from the end).
+            j = int(np.searchsorted(s, at))
+            s, speed = np.insert(s, j + 1, s[j]), np.insert(speed, j + 1, 0.0)
+            t = np.insert(t, j + 1, t[j]) + np.where(np.arange(len(t) + 1) > j, dwell, 0.0)
         self.grid_s = s
-        self.grid_t = np.concatenate([[0.0], np.cumsum(dt)])
+        self.grid_t = t
         self.grid_speed = speed
 
     @property
@@ -405,7 +568,8 @@ class Route:
     def pose_at(self, t: np.ndarray) -> np.ndarray:
         """(N,4,4) world poses of the sensor at times ``t`` (seconds since the route start)."""
         t = np.atleast_1d(np.asarray(t, dtype=np.float64))
-        return self.vehicle.sensor_poses(*self.planar_pose_at(t))
+        poses = self.vehicle.sensor_poses(*self.planar_pose_at(t))
+        return self.sway.apply(poses, t) if self.sway is not None else poses
 
     def check_clearance(self, obstacles: np.ndarray, half_width: float) -> None:
         """Refuse a route that drives the vehicle into trees, posts, landmarks or walls."""
@@ -444,8 +608,8 @@ def cruise_offsets(cruises: int, step: float) -> list[float]:
     return [((c + 1) // 2) * step * (1 if c % 2 else -1) for c in range(cruises)]
 
 
-def _orchard_cruise(layout: OrchardLayout, offset: float) -> list[Segment]:
-    """Segments of one serpentine cruise (aisle 0 up, U-turn, aisle 1 down, ...)."""
+def _orchard_cruise(layout: OrchardLayout, offset: float) -> tuple[list[Segment], list[int]]:
+    """Segments and gears of one serpentine cruise (aisle 0 up, headland turn, aisle 1 down, ...)."""
     aisles = layout.driven_aisles + offset
     radius = layout.resolved_turn_radius
     overshoot = layout.aisle_overshoot
@@ -456,8 +620,8 @@ def _orchard_cruise(layout: OrchardLayout, offset: float) -> list[Segment]:
             # Heading +y the next aisle (+x) is to the right; heading -y it is to the left.
             going_up = i % 2 == 0
             lateral = (aisles[i + 1] - aisles[i]) * (-1 if going_up else 1)
-            builder.u_turn(lateral, radius)
-    return builder.segments
+            builder.headland_turn(lateral, radius, layout.turn_style)
+    return builder.segments, builder.gears
 
 
 def orchard_route(layout: OrchardLayout, cruises: int, opposite_cruise: bool, cruise_offset: float = 0.3) -> Path:
@@ -480,21 +644,29 @@ def orchard_route(layout: OrchardLayout, cruises: int, opposite_cruise: bool, cr
     builder.straight(lead_in)
     for c, offset in enumerate(offsets):
         opposite = opposite_cruise and cruises > 1 and c == cruises - 1
-        cruise = _orchard_cruise(layout, offset)
+        cruise, gears = _orchard_cruise(layout, offset)
         if c > 0:
             if opposite:
                 # Turn around in the headland onto the last aisle, shifted by the new offset;
                 # heading -y, +x is to the left.
-                builder.omega_turn((aisles[-1] + offset) - builder.x, radius)
+                lateral = (aisles[-1] + offset) - builder.x
+                if layout.turn_style == "three-point":
+                    builder.three_point_turn(lateral, radius)
+                else:
+                    builder.omega_turn(lateral, radius)
             else:
-                # Back along the start headland to aisle 0: a wide U-turn to the right (heading -y).
-                builder.u_turn(-(builder.x - (aisles[0] + offset)), radius)
+                # Back along the start headland to aisle 0: a wide turn to the right (heading -y).
+                lateral = -(builder.x - (aisles[0] + offset))
+                if layout.turn_style == "three-point":
+                    builder.three_point_turn(lateral, radius)
+                else:
+                    builder.u_turn(lateral, radius)
                 builder.straight_to(-overshoot, axis=1)
             builder.mark(f"cruise {c + 1}{' (opposite direction)' if opposite else ''}")
         if opposite:
-            builder.extend([(length, -k1, -k0) for length, k0, k1 in reversed(cruise)])
+            builder.extend([(length, -k1, -k0) for length, k0, k1 in reversed(cruise)], list(reversed(gears)))
         else:
-            builder.extend(cruise)
+            builder.extend(cruise, gears)
     return builder.build()
 
 

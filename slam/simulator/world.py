@@ -225,6 +225,14 @@ class OrchardLayout(BaseModel):
         return self.headland if self.headland is not None else float(np.ceil(self.min_headland))
 
     @property
+    def resolved_side_margin(self) -> float:
+        """Bulb and three-point turns swing out (or back up) up to a turn radius beside the
+        outer aisles: the block is widened for them where ``side_margin`` is narrower."""
+        if self.turn_style == "u":
+            return self.side_margin
+        return max(self.side_margin, self.resolved_turn_radius + self.turn_transition / 2 + 0.8)
+
+    @property
     def resolved_turn_radius(self) -> float:
         return self.turn_radius if self.turn_radius is not None else self.row_spacing / 2
 
@@ -397,8 +405,8 @@ CROPS: dict[str, CropShape] = {
 
 def _orchard_bounds(layout: OrchardLayout) -> tuple[float, float, float, float]:
     aisles = layout.aisle_x
-    return (float(aisles[0] - layout.side_margin), -layout.resolved_headland,
-            float(aisles[-1] + layout.side_margin), layout.row_length + layout.resolved_headland)
+    return (float(aisles[0] - layout.resolved_side_margin), -layout.resolved_headland,
+            float(aisles[-1] + layout.resolved_side_margin), layout.row_length + layout.resolved_headland)
 
 
 def _ground(builder: mesh.MeshBuilder, terrain: Terrain, bounds: tuple[float, float, float, float],

@@ -10,13 +10,18 @@ pass through (a second, small call for those).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from slam.errors import LoopmapError
-from slam.simulator.world import World, material_table
+from slam.simulator.world import MATERIAL_IDS, World, material_table
+
+# Moving things cast besides the mesh: (ray origins, ray directions) -> (t_hit, normals), inf = miss.
+DynamicCaster = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+CLOTHING = MATERIAL_IDS["clothing"]
 
 
 @dataclass(frozen=True)
@@ -221,12 +226,13 @@ class Lidar:
         return t_hit, primitive, normals
 
     def measure(self, column_poses: np.ndarray, rng: np.random.Generator, phase: float = 0.0,
-                directions: np.ndarray | None = None) -> SweepMeasurement:
+                directions: np.ndarray | None = None, dynamic: DynamicCaster | None = None) -> SweepMeasurement:
         """Cast a sweep: ``column_poses`` (C,4,4) sensor->world poses at each column's time.
 
         ``phase`` (in columns, [0, 1)) shifts every column's azimuth and time, see
         :attr:`SensorPreset.clock_fired`; the column poses must be those at the shifted times.
-        ``directions`` (C,B,3) replaces the preset's fixed pattern (the rosette's, per sweep).
+        ``directions`` (C,B,3) replaces the preset's fixed pattern (the rosette's, per sweep);
+        ``dynamic`` casts the rays (column-major) against moving things too (people).
         """
         preset = self.preset
         if column_poses.shape != (preset.columns, 4, 4):
@@ -243,11 +249,20 @@ class Lidar:
         world_dirs = np.matmul(directions, rotations.transpose(0, 2, 1)).reshape(-1, 3)
         origins = np.repeat(column_poses[:, :3, 3], preset.beams, axis=0)
         t_hit, primitive, normals = self._cast(origins, world_dirs)
+        person = None
+        if dynamic is not None:
+            t_dynamic, normal_dynamic = dynamic(origins, world_dirs)
+            person = t_dynamic < t_hit
+            t_hit = np.where(person, t_dynamic, t_hit)
+            normals = np.where(person[:, None], normal_dynamic, normals)
+            primitive = np.where(person, 0, primitive)
         # Work on the rays that hit something, already in publish order.
         order = self._publish_order
         rays = order[t_hit[order] <= preset.max_range * 1.5]  # misses are inf
         ranges = t_hit[rays]
         material = self._triangle_material[primitive[rays]]
+        if person is not None:
+            material = np.where(person[rays], CLOTHING, material).astype(material.dtype)
         normal = normals[rays].astype(np.float64)
         direction = world_dirs[rays]
         alive = np.ones(len(rays), dtype=bool)

@@ -17,6 +17,7 @@ from pydantic import ValidationError
 
 from slam.errors import LoopmapError
 from slam.simulator.scenario import Scenario
+from slam.simulator.people import Walkers
 from slam.simulator.sensor import Lidar, SensorPreset, SweepMeasurement, configure_sensor, get_sensor
 from slam.simulator.trajectory import (
     Path,
@@ -52,6 +53,7 @@ class Simulation:
             problem = exc.errors()[0]
             raise LoopmapError(f"bad vehicle option {'.'.join(map(str, problem['loc']))}: {problem['msg']}") from None
         self.world: World = build_world(config.world, season=config.season, seed=config.seed, layout=self.layout)
+        self.walkers = Walkers.for_layout(self.layout, config.seed) if config.world == "indoor" else None  # type: ignore[arg-type]
         self.path: Path = self._build_path()
         vehicle = VehicleModel(self.world.terrain, self.vehicle_config)
         self.route = Route(self.path, vehicle)
@@ -180,7 +182,16 @@ class Simulation:
             raise IndexError(f"scan {index} outside 0..{self.n_scans - 1}")
         phase = self.firing_phase(index)
         directions = self.preset.directions_at(self.sweep_start(index), phase) if self.preset.pattern != "spinning" else None
-        return self.lidar.measure(self.column_poses(index), self._scan_rng(index), phase, directions)
+        dynamic = None
+        if self.walkers is not None:
+            # Each ray meets the walkers where they are at its column's firing time.
+            centres = self.walkers.positions(self.sweep_start(index) + self.column_times(index))
+            per_ray = np.repeat(centres, self.preset.beams, axis=0)
+            walkers = self.walkers
+
+            def dynamic(origins: np.ndarray, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                return walkers.intersect(origins, rays, per_ray)
+        return self.lidar.measure(self.column_poses(index), self._scan_rng(index), phase, directions, dynamic)
 
     def scan(self, index: int) -> Scan:
         m = self.measure(index)

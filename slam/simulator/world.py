@@ -63,6 +63,7 @@ MATERIALS: tuple[Material, ...] = (
     Material("cabinet", 0.55, specular=2.0),
     Material("furniture", 0.45),
     Material("lamp", 0.90),
+    Material("clothing", 0.35),  # people walking (not in any mesh: cast per sweep)
 )
 MATERIAL_IDS: dict[str, int] = {m.name: i for i, m in enumerate(MATERIALS)}
 SOIL, GRASS, TRUNK, BRANCH, LEAF, FRUIT, POST, WIRE = (MATERIAL_IDS[n] for n in
@@ -266,12 +267,18 @@ class IndoorLayout(BaseModel):
 
     ring_length: float = Field(60.0, ge=16.0, le=400.0, description="long corridors, centreline (m)")
     ring_width: float = Field(24.0, ge=10.0, le=200.0, description="short corridors, centreline (m)")
-    corridor_width: float = Field(2.4, ge=1.6, le=6.0, description="corridor width wall to wall (m)")
+    corridor_width: float = Field(2.4, ge=1.5, le=6.0, description="corridor width wall to wall (m)")
     ceiling_height: float = Field(2.8, ge=2.2, le=6.0, description="ceiling height (m)")
     bay: float = Field(7.2, ge=3.0, le=15.0, description="structural grid: pillars and doors (m)")
     room_depth: float = Field(5.0, ge=2.5, le=15.0, description="depth of offices and core rooms (m)")
     cabinets_per_10m: float = Field(1.0, ge=0.0, le=6.0, description="cabinets along corridor walls")
     turn_transition: float = Field(0.6, ge=0.0, le=3.0, description="clothoid length easing into and out of turns (m)")
+    wall_item_spacing: float = Field(4.0, ge=1.0, le=100.0,
+                                     description="mean distance between small wall items (m; large: featureless walls)")
+    glass_share: float = Field(0.0, ge=0.0, le=1.0, description="share of office-front bays walled in glass")
+    hall_length: float = Field(0.0, ge=0.0, le=200.0,
+                               description="an open hall instead of offices along the north corridor (m, 0: none)")
+    people: int = Field(0, ge=0, le=40, description="people walking the corridors (moving, cast per sweep)")
 
     @model_validator(mode="after")
     def _check_core(self) -> IndoorLayout:
@@ -903,17 +910,37 @@ def build_indoor(layout: IndoorLayout, seed: int) -> World:
     def random_door_kinds(n: int) -> list[str]:
         return list(rng.choice(["open", "closed", "ajar"], size=n, p=[0.45, 0.35, 0.2]))
 
+    # An open hall on the north side (whole bays), and glass office fronts (a stream of their own).
+    hall_bay = (np.abs(door_x) < layout.hall_length / 2) if layout.hall_length > 0 else np.zeros(n_bays_long, dtype=bool)
+    glass_rng = _rng(seed, STREAM_GLASS)
     for side in (-1.0, 1.0):
         # Long corridors: offices beyond the outer wall, one door per bay.
         y_wall = side * oy
         a, b = np.array([-ox, y_wall]), np.array([ox, y_wall])
-        positions = np.column_stack([door_x, np.full(n_bays_long, y_wall)])
-        openings = doors_along(a, b, positions, np.array([0.0, side]), random_door_kinds(n_bays_long))
-        _wall(builder, a, b, H, wall_t, openings, PAINTED_WALL)
+        in_hall = hall_bay if side > 0 else np.zeros(n_bays_long, dtype=bool)
+        kinds = random_door_kinds(n_bays_long)
+        positions = np.column_stack([door_x, np.full(n_bays_long, y_wall)])[~in_hall]
+        openings = doors_along(a, b, positions, np.array([0.0, side]), [k for k, h in zip(kinds, in_hall) if not h])
+        if not in_hall.any() and layout.glass_share <= 0:
+            _wall(builder, a, b, H, wall_t, openings, PAINTED_WALL)
+        else:
+            # Bay by bay: glass fronts where drawn, nothing where the hall opens.
+            edges = np.concatenate([[0.0], pillar_x[1:-1] + ox, [2 * ox]])
+            for k in range(n_bays_long):
+                glazed = glass_rng.random() < layout.glass_share
+                if in_hall[k]:
+                    continue
+                piece = [(c - edges[k], width, top) for c, width, top in openings if edges[k] <= c < edges[k + 1]]
+                _wall(builder, a + np.array([edges[k], 0.0]), a + np.array([edges[k + 1], 0.0]), H, wall_t, piece,
+                      GLASS if glazed else PAINTED_WALL, lintel_material=PAINTED_WALL)
         # Office partitions at the pillar lines and desks inside.
-        for px in pillar_x:
+        for j, px in enumerate(pillar_x):
+            if 0 < j < n_bays_long and in_hall[j - 1] and in_hall[j]:
+                continue  # inside the hall
             _wall(builder, np.array([px, y_wall]), np.array([px, side * fy]), H, 0.1, [], PAINTED_WALL)
-        for dx in door_x:
+        for dx, hall_here in zip(door_x, in_hall):
+            if hall_here:
+                continue
             for _ in range(rng.integers(1, 3)):
                 cx = dx + rng.uniform(-bay_long / 3, bay_long / 3)
                 cy = side * (oy + rng.uniform(1.5, depth - 1.0))
@@ -940,6 +967,29 @@ def build_indoor(layout: IndoorLayout, seed: int) -> World:
         for ys in (-1.0, 1.0):
             _wall(builder, np.array([side * ox, ys * oy]), np.array([side * fx, ys * oy]), H, wall_t, [], PAINTED_WALL)
             _wall(builder, np.array([side * fx, ys * oy]), np.array([side * fx, ys * fy]), H, 0.25, [], CONCRETE)
+
+    hall_half = float(np.abs(door_x[hall_bay]).max() + bay_long / 2) if hall_bay.any() else 0.0
+
+    def open_to_hall(position: np.ndarray) -> bool:
+        """Whether a point of the north outer wall line lies where the hall opens (no wall)."""
+        return abs(position[1] - oy) < 1e-6 and abs(position[0]) < hall_half
+
+    if hall_bay.any():
+        # The hall: a reception desk, armchairs and planters on an open floor up to the facade.
+        hall_rng = _rng(seed, STREAM_HALL)
+        half = hall_half
+        builder.add(mesh.boxes(np.array([[hall_rng.uniform(-half / 2, half / 2), oy + depth * 0.6, 0.55]]),
+                               np.array([3.0, 0.8, 1.1]), hall_rng.normal(0, 0.1)), FURNITURE)
+        for _ in range(int(hall_rng.integers(4, 10))):
+            centre = np.array([hall_rng.uniform(-half + 0.8, half - 0.8), oy + hall_rng.uniform(1.5, max(depth - 0.8, 1.6))])
+            if hall_rng.random() < 0.5:
+                builder.add(mesh.cylinders(np.array([[*centre, 0.0]]), np.array([[*centre, 0.6]]), 0.3, sides=10), PLASTIC)
+                leaves = np.array([*centre, 1.1]) + hall_rng.normal(0, [0.2, 0.2, 0.25], (20, 3))
+                builder.add(mesh.instances(mesh.OCTAHEDRON_VERTICES, mesh.OCTAHEDRON_TRIANGLES, leaves, 0.12,
+                                           mesh.random_rotations(hall_rng, 20)), GRASS)
+            else:
+                builder.add(mesh.boxes(np.array([[*centre, 0.4]]), np.array([0.8, 0.8, 0.8]), hall_rng.uniform(0, np.pi)),
+                            FURNITURE)
 
     # Inner side of the ring: core rooms, atrium glass (north), elevators (south), stairs (ends).
     core_depth = min(depth, iy - 2.0)
@@ -1049,7 +1099,7 @@ def build_indoor(layout: IndoorLayout, seed: int) -> World:
         along = (b - a) / length
         for t in rng.uniform(0.5, length - 0.5, count):
             position = a + along * t
-            if np.min(np.linalg.norm(blocked - position, axis=1)) < 1.6:
+            if np.min(np.linalg.norm(blocked - position, axis=1)) < 1.6 or open_to_hall(position):
                 continue
             cab_width, cab_height = rng.uniform(0.8, 1.8), rng.uniform(1.0, 2.0)
             if layout.max_item_depth < 0.45:
@@ -1073,9 +1123,9 @@ def build_indoor(layout: IndoorLayout, seed: int) -> World:
         length = float(np.linalg.norm(b - a))
         along = (b - a) / length
         yaw = float(np.arctan2(along[1], along[0]))
-        for t in np.sort(rng.uniform(0.5, length - 0.5, int(rng.poisson(length / 4.0)))):
+        for t in np.sort(rng.uniform(0.5, length - 0.5, int(rng.poisson(length / layout.wall_item_spacing)))):
             position = a + along * t
-            if np.min(np.linalg.norm(blocked - position, axis=1)) < 1.0:
+            if np.min(np.linalg.norm(blocked - position, axis=1)) < 1.0 or open_to_hall(position):
                 continue
             width, item_depth, height, bottom, material, on_floor = wall_items[names[int(rng.integers(len(names)))]]
             if item_depth > layout.max_item_depth:

@@ -9,6 +9,7 @@ written beside every output so a run can be repeated exactly.
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -45,24 +46,29 @@ class GicpConfig(_Section):
     screening_iterations: int = Field(
         10, ge=1, description="iterations that compare the yaw hypotheses before the best is registered in full"
     )
-    register_every: int = Field(
-        1, ge=1,
-        description="register every n-th scan while the motion is smooth; the scans between get interpolated poses",
-    )
 
 
 class OdometryConfig(_Section):
-    backend: Literal["kiss-icp", "gicp"] = "kiss-icp"
-    max_range: float = Field(100.0, gt=0)
+    # GICP: what every preset runs and every benchmark measured; KISS-ICP stalls in corridors
+    # and loses hand-held narrow-field sweeps (docs/odometry.md).
+    backend: Literal["kiss-icp", "gicp"] = "gicp"
+    max_range: float = Field(60.0, gt=0)
     min_range: float = Field(0.5, ge=0)
-    voxel_size: float | None = Field(None, gt=0, description="default: max_range / 100")
+    voxel_size: float | None = Field(0.25, gt=0, description="registration voxel (m); null: max_range / 100")
     max_points_per_voxel: int = Field(20, ge=1)
     deskew: bool = True
     initial_threshold: float = Field(2.0, gt=0)
     min_motion_threshold: float = Field(0.1, ge=0)
     max_iterations: int = Field(500, ge=1)
     convergence_criterion: float = Field(1e-4, gt=0)
-    max_threads: int = Field(0, ge=0, description="0 = all cores")
+    max_threads: int | None = Field(
+        None, ge=0, description="registration threads; default (null or 0): all cores, os.cpu_count() at load"
+    )
+    register_every: int = Field(
+        1, ge=1,
+        description="register every n-th scan while the motion is smooth (the backend's own measure), "
+        "the scans between interpolated; 1: every scan",
+    )
     degenerate_ratio: float = Field(
         0.05, gt=0, lt=1,
         description="a scan is degenerate when its weakest/strongest translational information is below this",
@@ -75,6 +81,8 @@ class OdometryConfig(_Section):
             raise ValueError("odometry.min_range must be below odometry.max_range")
         if self.voxel_size is None:
             self.voxel_size = self.max_range / 100.0
+        if not self.max_threads:
+            self.max_threads = os.cpu_count() or 1
         return self
 
 
@@ -131,6 +139,17 @@ class VerificationConfig(_Section):
     max_rotation_disagreement_deg: float = Field(30.0, gt=0)
     effective_points: int = Field(
         50, ge=1, description="independent correspondences assumed when scaling ICP information"
+    )
+    ambiguity_distances: list[float] | None = Field(
+        None, description="a fit that passed every gate is aligned again from these offsets (m) along both "
+        "horizontal principal directions of its information, both ways; a restart that ends at another pose "
+        "fitting about as well makes the loop ambiguous and rejected. Default: max_correspondence / 2 and "
+        "max_correspondence; [] turns the check off"
+    )
+    ambiguity_chi2: float = Field(
+        16.81, gt=0, description="two fits are the same measurement when their poses differ by at most this "
+        "squared Mahalanobis distance in the loop's information (16.81: 99 % of chi-square, 6 dof), or by less "
+        "than the inlier distance"
     )
 
 
@@ -304,6 +323,8 @@ class LoopmapConfig(_Section):
             ver.inlier_distance = ver.voxel_size
         if ver.max_rmse is None:
             ver.max_rmse = 0.6 * ver.inlier_distance
+        if ver.ambiguity_distances is None:
+            ver.ambiguity_distances = [ver.max_correspondence / 2, ver.max_correspondence]
         if self.mapping.voxel_size is None:
             self.mapping.voxel_size = float(min(max(odo.voxel_size / 2.0, 0.1), 0.25))
         if self.mapping.max_range is None:
@@ -353,7 +374,7 @@ def _deep_merge(base: dict, override: dict) -> dict:
 def _read_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
+    except (yaml.YAMLError, ValueError, OSError) as exc:  # ValueError: not UTF-8 text
         raise LoopmapError(f"config {path} is not valid YAML: {exc}".replace("\n", " ")) from None
     if not isinstance(data, dict):
         raise LoopmapError(f"config {path} must be a mapping of sections")
@@ -374,8 +395,17 @@ def _config_data(name_or_path: str | Path) -> dict:
     data = _read_yaml(candidate)
     preset = data.pop("preset", None)
     if preset is not None:
-        data = _deep_merge(_config_data(str(preset)), data)
+        if Path(str(preset)).resolve() in _reading:
+            raise LoopmapError(f"config {candidate}: its preset chain comes back to {preset}")
+        _reading.add(candidate.resolve())
+        try:
+            data = _deep_merge(_config_data(str(preset)), data)
+        finally:
+            _reading.discard(candidate.resolve())
     return data
+
+
+_reading: set[Path] = set()  # the YAML files of the preset chain being read (a loop is an error)
 
 
 def config_overrides(name_or_path: str | Path) -> dict:

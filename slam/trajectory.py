@@ -34,11 +34,14 @@ def _numeric_rows(path: Path, columns: int, what: str) -> np.ndarray:
     if not path.is_file():
         raise InputError(f"trajectory file not found: {path}")
     try:
-        rows = np.loadtxt(path, comments="#", ndmin=2)
+        rows = np.loadtxt(path, comments="#", ndmin=2, encoding="latin-1")
     except ValueError as exc:
         raise InputError(f"{path} is not {what}: {exc}") from None
     if rows.size == 0 or rows.shape[1] != columns:
         raise InputError(f"{path} is not {what}: expected {columns} columns per line")
+    bad = np.flatnonzero(~np.isfinite(rows).all(axis=1))
+    if len(bad):
+        raise InputError(f"{path}: {len(bad)} of its {len(rows)} poses hold non-finite values (the first is pose {bad[0]})")
     return rows
 
 
@@ -46,6 +49,11 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory -> (stamps_ns (K,) int64, poses (K,4,4))."""
     path = Path(path)
     rows = _numeric_rows(path, 8, "a TUM trajectory (t x y z qx qy qz qw)")
+    zero = np.flatnonzero(np.linalg.norm(rows[:, 4:8], axis=1) < 1e-12)
+    if len(zero):
+        raise InputError(f"{path}: {len(zero)} of its poses have a zero quaternion (the first is pose {zero[0]})")
+    if np.abs(rows[:, 0]).max() >= 9.2e9:
+        raise InputError(f"{path}: stamps beyond year 2262 (int64 nanoseconds) are not times")
     stamps_ns = np.round(rows[:, 0] * 1e9).astype(np.int64)
     return stamps_ns, tum_rows_to_poses(rows)
 
@@ -75,9 +83,11 @@ def read_kitti(path: str | Path, times: str | Path | None = None) -> tuple[np.nd
     times_path = Path(times) if times is not None else path.with_name("times.txt")
     if times is not None or times_path.is_file():
         try:
-            seconds = np.loadtxt(times_path, comments="#", ndmin=1).reshape(-1)
+            seconds = np.loadtxt(times_path, comments="#", ndmin=1, encoding="latin-1").reshape(-1)
         except (OSError, ValueError) as exc:
             raise InputError(f"cannot read the KITTI times {times_path}: {exc}") from None
+        if not (np.isfinite(seconds).all() and np.abs(seconds).max(initial=0) < 9.2e9):
+            raise InputError(f"{times_path}: stamps that are not finite or beyond year 2262")
         if len(seconds) != len(poses):
             raise InputError(f"{times_path} has {len(seconds)} stamps for {len(poses)} poses in {path}")
     else:
@@ -90,7 +100,7 @@ def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"trajectory file not found: {path}")
-    with open(path) as f:
+    with open(path, encoding="latin-1") as f:  # any bytes: a binary file fails on its columns
         first = next((line for line in f if line.strip() and not line.lstrip().startswith("#")), "")
     columns = len(first.split())
     if columns == 12:

@@ -5,10 +5,17 @@ The hyper-parameters are also stored in the safetensors header, so the weights f
 enough to rebuild the network; the JSON is there for people and for `map train`'s record.
 Both files are written to temporary names and renamed, so a failed or interrupted training
 never leaves a half-written model.
+
+Integrity: the header carries the SHA-256 of the method, the hyper-parameters and every
+tensor (name, dtype, shape, bytes), and that of the training record; the JSON repeats the
+first.  A weights file whose content was changed, a tensor swapped in from another model, or
+a JSON that belongs to another weights file or was edited is refused on load.  Nothing is
+unpickled: safetensors holds raw tensor bytes and JSON only.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -19,7 +26,8 @@ import numpy as np
 
 from slam.errors import InputError
 
-FORMAT = "loopmap-learned-recognizer/1"
+FORMAT = "loopmap-learned-recognizer/2"  # 2: content digests
+FORMAT_PREFIX = "loopmap-learned-recognizer/"
 
 
 @dataclass
@@ -39,6 +47,20 @@ def sidecar_path(path: str | Path) -> Path:
     return path.with_suffix(".json")
 
 
+def content_digest(method: str, hyper: dict[str, Any], weights: dict[str, np.ndarray]) -> str:
+    """SHA-256 of what rebuilds the network: method, hyper-parameters, tensors in name order."""
+    hasher = hashlib.sha256(json.dumps({"method": method, "hyper": hyper}, sort_keys=True).encode())
+    for name in sorted(weights):
+        value = np.ascontiguousarray(weights[name])
+        hasher.update(json.dumps([name, value.dtype.str, list(value.shape)]).encode())
+        hasher.update(value.tobytes())
+    return hasher.hexdigest()
+
+
+def _record_digest(training: dict[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(training, sort_keys=True).encode()).hexdigest()
+
+
 def save_model(path: str | Path, model: ModelData) -> tuple[Path, Path]:
     """Write the weights and the JSON; returns both paths."""
     from safetensors.numpy import save_file
@@ -49,11 +71,16 @@ def save_model(path: str | Path, model: ModelData) -> tuple[Path, Path]:
     path.parent.mkdir(parents=True, exist_ok=True)
     # One metadata entry: safetensors keeps the metadata in a hash map, so with several keys
     # their order in the header (and the file's bytes) would change from run to run.
-    metadata = {"loopmap": json.dumps({"format": FORMAT, "method": model.method, "hyper": model.hyper}, sort_keys=True)}
     weights = {name: np.ascontiguousarray(value, dtype=np.float32) for name, value in model.weights.items()}
+    # JSON round trip first: the digests are of what load_model will read back.
+    hyper, training = json.loads(json.dumps(model.hyper)), json.loads(json.dumps(model.training))
+    digest = content_digest(model.method, hyper, weights)
+    header = {"format": FORMAT, "method": model.method, "hyper": hyper, "sha256": digest,
+              "training_sha256": _record_digest(training)}
+    metadata = {"loopmap": json.dumps(header, sort_keys=True)}
     sidecar = sidecar_path(path)
-    record = {"format": FORMAT, "method": model.method, "weights": path.name, "hyper": model.hyper,
-              "training": model.training}
+    record = {"format": FORMAT, "method": model.method, "weights": path.name, "weights_sha256": digest,
+              "hyper": hyper, "training": training}
     temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     temporary_json = sidecar.with_name(f".{sidecar.name}.{os.getpid()}.tmp")
     try:
@@ -87,13 +114,26 @@ def load_model(path: str | Path) -> ModelData:
         header = json.loads(metadata["loopmap"])
     except (KeyError, ValueError):
         header = {}
-    if header.get("format") != FORMAT or "method" not in header:
+    if not isinstance(header, dict) or "method" not in header or not str(header.get("format", "")).startswith(FORMAT_PREFIX):
         raise InputError(f"{path}: not a loopmap model (no '{FORMAT}' header)")
+    if header["format"] != FORMAT:
+        raise InputError(f"{path}: model file format {header['format']!r}, this loopmap reads {FORMAT!r}: retrain it with `map train`")
+    hyper = header.get("hyper", {})
+    if not isinstance(hyper, dict) or not isinstance(header["method"], str):
+        raise InputError(f"{path}: the model's header is malformed")
+    if content_digest(header["method"], hyper, weights) != header.get("sha256"):
+        raise InputError(f"{path}: the model file is damaged or was modified: its content hash does not match")
     training: dict[str, Any] = {}
     sidecar = sidecar_path(path)
     if sidecar.is_file():
         try:
-            training = json.loads(sidecar.read_text()).get("training", {})
-        except ValueError:
-            training = {}
-    return ModelData(header["method"], dict(header.get("hyper", {})), dict(weights), training)
+            record = json.loads(sidecar.read_text())
+            training = record["training"]
+            belongs = record["weights_sha256"] == header["sha256"]
+        except (ValueError, KeyError, TypeError):
+            raise InputError(f"{sidecar}: not the record of a loopmap model") from None
+        if not belongs:
+            raise InputError(f"{sidecar} belongs to another model than {path.name} (its weights hash differs)")
+        if _record_digest(training) != header.get("training_sha256"):
+            raise InputError(f"{sidecar}: its training record was modified (its hash does not match {path.name})")
+    return ModelData(header["method"], dict(hyper), dict(weights), training)

@@ -1,14 +1,13 @@
 # Office floors: short ranges, long featureless corridors where point-to-point ICP stalls.
 # A corridor lets ICP slide a place along it with a perfect fit, so a loop must also agree
 # with the odometry, which drifts about 0.3 % of distance here (docs/benchmarks.md).
-# A robot's smooth motion lets every second scan go unregistered (interpolated instead):
-# half the odometry's time, the same ATE (docs/benchmarks.md).
+# Every scan registered: every second one interpolated cost 2.4x ATE on an orchard made
+# outside this repository (issue 22); `odometry.register_every: 2` stays an option.
 odometry:
   backend: gicp
   max_range: 40.0
   voxel_size: 0.2
-  gicp:
-    register_every: 2
+  register_every: 1
 keyframes:
   distance: 1.0
   place_length: 15.0

@@ -3,14 +3,13 @@
 # several consecutive queries.
 # Trunks and canopy register as well from 0.35 m voxel means as from 0.25 m ones, for 20 %
 # less time (docs/benchmarks.md); the places and the map keep the finer voxels.
-# A vehicle between rows moves smoothly: registering every second scan (the others
-# interpolated) halves the odometry's time for ~10 % of optimized ATE, no loop lost.
+# Every scan registered: every second one interpolated cost 2.4x ATE on an orchard made
+# outside this repository (issue 22); `odometry.register_every: 2` stays an option.
 odometry:
   backend: gicp
   max_range: 60.0
   voxel_size: 0.35
-  gicp:
-    register_every: 2
+  register_every: 1
 keyframes:
   distance: 1.0
   place_length: 20.0

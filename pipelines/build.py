@@ -3,31 +3,24 @@
 The steps run in a fixed order, each visible in ``BuildPipeline.run``:
 read + odometry + keyframes + loop detection (one streaming pass over the scans), pose-graph
 optimization, trajectory correction, writing the trajectories and loops, map assembly, writing
-the map, map.db and the summary, and the report (its figures drawn meanwhile, see
-``pipelines.report.ReportWriter``).
+the map, map.db and the summary, and the report (``pipelines.report``).
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import threading
 import time
 from collections import defaultdict
-from contextlib import ExitStack, contextmanager
+from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from slam import release_freed_memory
 from slam.config import LoopmapConfig
 from slam.errors import InputError
 from slam.geometry import rotation_angle
 from slam.types import SourceInfo
-
-if TYPE_CHECKING:
-    from slam.odometry_process import OdometryProcess
 
 DEGENERACY_COLUMNS = (
     "scan_index", "stamp", "eig_min", "eig_max", "weak_x", "weak_y", "weak_z", "degenerate",
@@ -69,11 +62,7 @@ class BuildPipeline:
         progress: bool = True,
         report: bool = True,
         scan_range: tuple[int | None, int | None, int | None] | tuple[int | None, int | None] | None = None,
-        front_end: OdometryProcess | None = None,
     ) -> None:
-        """``front_end``: an odometry process the caller spawned early, so that its start
-        overlaps with the caller's own (the `map` command spawns it before loading the config);
-        by default the build spawns one when it starts tracking."""
         from descriptors import make_recognizer
         from pipelines.output import check_output_dir
         from slam.io import open_source
@@ -87,10 +76,9 @@ class BuildPipeline:
         check_output_dir(self.out_dir, force)
         self.ground_truth_path = Path(ground_truth).absolute() if ground_truth is not None else None
         self.ground_truth = read_tum(ground_truth) if ground_truth is not None else None
-        # Opened here to fail early on bad input; the odometry process opens it again to read.
-        self.input_path = Path(input_path)
-        self.scan_range = tuple(scan_range) if scan_range is not None else None
-        self.source = open_source(input_path, topic=config.input.topic, scan_range=self.scan_range)
+        self.source = open_source(
+            input_path, topic=config.input.topic, scan_range=tuple(scan_range) if scan_range is not None else None
+        )
         try:
             self.recognizer = make_recognizer(config.recognizer.name, config.recognizer.options)
         except (KeyError, TypeError, ValueError) as exc:
@@ -104,7 +92,6 @@ class BuildPipeline:
                 self.database_recognizers.append((name, make_recognizer(name)))
             except (KeyError, TypeError, ValueError) as exc:
                 raise InputError(f"database.recognizers: {exc}".replace("\n", " ")) from None
-        self.front_end = front_end
         self.timer = StageTimer()
         self.scan_stamps: list[int] = []
         self.scan_indices: list[int] = []
@@ -117,34 +104,29 @@ class BuildPipeline:
     # -- the steps, in order -------------------------------------------------------------
     def run(self) -> dict:
         from pipelines.output import staged_output_dir
-        from slam.odometry_process import OdometryProcess
 
         start = time.perf_counter()
-        with ExitStack() as owned:
-            front_end = self.front_end or owned.enter_context(OdometryProcess())
-            self._track(front_end)
-            self._optimize()
-            self._correct_trajectory()
-            with staged_output_dir(self.out_dir, self.force) as staging, ExitStack() as report_context:
-                self._write_trajectories_and_loops(staging)
-                self._assemble_map()
-                self.wall_time = time.perf_counter() - start
-                # The report's figures but the map's are drawn by the odometry process, done
-                # with the scans, while this one writes the map and map.db. Not before the
-                # map is assembled: the two processes' memory would then peak together.
-                report = report_context.enter_context(self._start_report(staging, front_end)) if self.report else None
-                self._write_map_and_summary(staging)
-                if report is not None:
-                    self._finish_report(report)
+        self._track()
+        self._optimize()
+        self._correct_trajectory()
+        with staged_output_dir(self.out_dir, self.force) as staging:
+            self._write_trajectories_and_loops(staging)
+            self._assemble_map()
+            self.wall_time = time.perf_counter() - start
+            self._write_map_and_summary(staging)
+            if self.report:
+                self._write_report(staging)
         return self.summary
 
-    def _track(self, front_end: OdometryProcess) -> None:
-        """One pass over the scans: reading and odometry in a process of their own
-        (``slam.odometry_process``), keyframes, places and loop candidates here, at once."""
+    def _track(self) -> None:
+        """One pass over the scans: reading, odometry (``slam.odometry.make_odometry``),
+        keyframes, places and loop candidates, scan by scan."""
         from slam.keyframes import KeyframeTracker
         from slam.loops import LoopDetector
+        from slam.odometry import make_odometry
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
 
+        odometry = make_odometry(self.config)
         uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
         self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
         detector = LoopDetector(self.config.loops, self.recognizer)
@@ -152,65 +134,46 @@ class BuildPipeline:
         # voxelize it coarser: keeping every place at full resolution was most of a long
         # build's memory.
         kept_place_voxel = min(self.config.loops.verification.voxel_size, self.config.database.place_voxel_size)
-        # Both processes draw report figures: the odometry process after its scans, this one
-        # the map's.
-        matplotlib = ("matplotlib.figure", "matplotlib.backends.backend_agg") if self.report else ()
+        scans = iter(self.source)
         with self._progress_bar() as advance:
-            scans = front_end.scans(
-                self.input_path, self.config.input.topic, self.scan_range, self.config.odometry,
-                self.config.input.min_points, sweep_voxel=self.tracker.sweep_voxel_size,
-                then_import=("pipelines.report", *matplotlib) if self.report else (),
-            )
-            importer = self._import_in_background(["scipy.spatial", "faiss", "open3d", "gtsam", *matplotlib])
-            for registered in scans:
-                advance()
-                step = registered.step
-                if step is None:
-                    self.skipped_scans += 1
-                    continue
-                self.scan_stamps.append(registered.stamp_ns)
-                self.scan_indices.append(registered.index)
-                self.scan_poses.append(step.pose)
-                self.scan_constraints.append(
-                    None if step.information is None
-                    else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
-                )
-                uncertainty.add(step.pose, step.information)
-                with self.timer("keyframes"):  # deskewing the scan included
-                    keyframe = self.tracker.add_sweep(registered.index, registered.stamp_ns, step.pose, step.sweep)
-                if keyframe is None:
-                    continue
-                self.odometry_shapes.append(uncertainty.take(keyframe.pose))
-                with self.timer("recognition"):
-                    keyframe.descriptor = self.recognizer.describe(keyframe.place)
-                    for name, recognizer in self.database_recognizers[1:]:
-                        keyframe.stored_descriptors[name] = recognizer.describe(keyframe.place)
-                keyframe.place = keyframe.place.thinned(kept_place_voxel)
-                with self.timer("loops"):
-                    self.loops.extend(detector.add(keyframe))
-        importer.join()
-        report = front_end.report
-        self.timer.seconds["read"] += report.read_seconds
-        self.timer.seconds["odometry"] += report.odometry_seconds
-        self.source.info.warnings[:] = report.warnings
+            while True:
+                with self.timer("read"):
+                    scan = next(scans, None)
+                with self.timer("odometry"):
+                    ready = odometry.add(scan) if scan is not None else odometry.finish()
+                for done, step in ready:
+                    advance()
+                    if step is None:
+                        self.skipped_scans += 1
+                        continue
+                    self.scan_stamps.append(done.stamp_ns)
+                    self.scan_indices.append(done.index)
+                    self.scan_poses.append(step.pose)
+                    self.scan_constraints.append(
+                        None if step.information is None
+                        else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
+                    )
+                    uncertainty.add(step.pose, step.information)
+                    with self.timer("keyframes"):  # deskewing the scan included
+                        keyframe = self.tracker.add_sweep(done.index, done.stamp_ns, step.pose, step.sweep)
+                    if keyframe is None:
+                        continue
+                    self.odometry_shapes.append(uncertainty.take(keyframe.pose))
+                    with self.timer("recognition"):
+                        keyframe.descriptor = self.recognizer.describe(keyframe.place)
+                        for name, recognizer in self.database_recognizers[1:]:
+                            keyframe.stored_descriptors[name] = recognizer.describe(keyframe.place)
+                    keyframe.place = keyframe.place.thinned(kept_place_voxel)
+                    with self.timer("loops"):
+                        self.loops.extend(detector.add(keyframe))
+                if scan is None:
+                    break
         with self.timer("keyframes"):
             self.tracker.finish()
         if not self.scan_poses:
             raise InputError(
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
-
-    @staticmethod
-    def _import_in_background(modules: list[str]) -> threading.Thread:
-        """Import ``modules`` in a thread (returned, started), beside other work. Imported where
-        first used, they cost their time again (open3d alone ~0.7 s); imported before the
-        first scan, they kept this process from taking the odometry's scans for a second, and
-        the odometry waited once its queue was full."""
-        from slam import preload_modules
-
-        importer = threading.Thread(target=preload_modules, args=(modules,), name="loopmap-imports", daemon=True)
-        importer.start()
-        return importer
 
     def _optimize(self) -> None:
         from slam.graph import optimize
@@ -241,10 +204,8 @@ class BuildPipeline:
                 self.tracker.segments, self.graph.poses, self.config.mapping.voxel_size
             )
         # The segments are in the map now; the outputs still to write (map.db, the report)
-        # need the places only, and the segments are the largest thing the build holds:
-        # handed back, not only freed, as the odometry process draws the report meanwhile.
+        # need the places only, and the segments are the largest thing the build holds.
         self.tracker.segments.clear()
-        release_freed_memory()
 
     def _write_trajectories_and_loops(self, staging: Path) -> None:
         """The outputs known once the graph is optimized: all the report reads but the map
@@ -336,28 +297,13 @@ class BuildPipeline:
 
     # The report is derived from the other outputs: a failure in it must not throw away the
     # map (`map report OUT_DIR` can write it again).
-    @contextmanager
-    def _start_report(self, staging: Path, front_end: OdometryProcess):
-        """A ``ReportWriter`` whose figures but the map's the odometry process draws, or None
-        when it could not start (said on stderr)."""
-        from pipelines.report import FIGURES, ReportWriter
+    def _write_report(self, staging: Path) -> None:
+        """report.html and its figures from the outputs written into ``staging``, or a warning."""
+        from pipelines.report import write_report
 
         try:
-            writer = ReportWriter(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path,
-                                  summary={})
-        except Exception as exc:  # noqa: BLE001
-            self._report_failed(exc)
-            yield None
-            return
-        with writer:
-            writer.draw_elsewhere(tuple(key for key in FIGURES if key != "map"), front_end.call)
-            yield writer
-
-    def _finish_report(self, writer) -> None:
-        try:
-            writer.complete(self.summary, self.map_points)
-            writer.draw(("map",))
-            writer.finish()
+            write_report(staging, ground_truth=self.ground_truth, ground_truth_path=self.ground_truth_path,
+                         map_points=self.map_points)
         except Exception as exc:  # noqa: BLE001
             self._report_failed(exc)
 

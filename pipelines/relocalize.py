@@ -127,9 +127,8 @@ class RelocalizePipeline:
         with self._progress_bar() as advance:
             for scan in self.source:
                 advance()
-                if len(scan.points) < self.config.input.min_points:
-                    continue
-                self.results.append(self.relocalizer.process(scan))
+                self.results += self.relocalizer.add(scan)
+            self.results += self.relocalizer.finish()
         if not self.results:
             raise InputError(f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points")
         self.wall_time = time.perf_counter() - start

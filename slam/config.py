@@ -140,17 +140,6 @@ class VerificationConfig(_Section):
     effective_points: int = Field(
         50, ge=1, description="independent correspondences assumed when scaling ICP information"
     )
-    ambiguity_distances: list[float] | None = Field(
-        None, description="a fit that passed every gate is aligned again from these offsets (m) along both "
-        "horizontal principal directions of its information, both ways; a restart that ends at another pose "
-        "fitting about as well makes the loop ambiguous and rejected. Default: max_correspondence / 2 and "
-        "max_correspondence; [] turns the check off"
-    )
-    ambiguity_chi2: float = Field(
-        16.81, gt=0, description="two fits are the same measurement when their poses differ by at most this "
-        "squared Mahalanobis distance in the loop's information (16.81: 99 % of chi-square, 6 dof), or by less "
-        "than the inlier distance"
-    )
 
 
 class LoopConfig(_Section):
@@ -323,8 +312,6 @@ class LoopmapConfig(_Section):
             ver.inlier_distance = ver.voxel_size
         if ver.max_rmse is None:
             ver.max_rmse = 0.6 * ver.inlier_distance
-        if ver.ambiguity_distances is None:
-            ver.ambiguity_distances = [ver.max_correspondence / 2, ver.max_correspondence]
         if self.mapping.voxel_size is None:
             self.mapping.voxel_size = float(min(max(odo.voxel_size / 2.0, 0.1), 0.25))
         if self.mapping.max_range is None:
@@ -374,7 +361,7 @@ def _deep_merge(base: dict, override: dict) -> dict:
 def _read_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except (yaml.YAMLError, ValueError, OSError) as exc:  # ValueError: not UTF-8 text
+    except yaml.YAMLError as exc:
         raise LoopmapError(f"config {path} is not valid YAML: {exc}".replace("\n", " ")) from None
     if not isinstance(data, dict):
         raise LoopmapError(f"config {path} must be a mapping of sections")
@@ -395,17 +382,8 @@ def _config_data(name_or_path: str | Path) -> dict:
     data = _read_yaml(candidate)
     preset = data.pop("preset", None)
     if preset is not None:
-        if Path(str(preset)).resolve() in _reading:
-            raise LoopmapError(f"config {candidate}: its preset chain comes back to {preset}")
-        _reading.add(candidate.resolve())
-        try:
-            data = _deep_merge(_config_data(str(preset)), data)
-        finally:
-            _reading.discard(candidate.resolve())
+        data = _deep_merge(_config_data(str(preset)), data)
     return data
-
-
-_reading: set[Path] = set()  # the YAML files of the preset chain being read (a loop is an error)
 
 
 def config_overrides(name_or_path: str | Path) -> dict:

@@ -17,8 +17,9 @@ Two layers:
   nearest map places, from the tracked pose; a check that fits updates the correction,
   ``max_failures`` failed checks in a row (one on probation) drop the lock (a wrong lock or a
   part of the world the map does not hold) and global search starts again.
-* ``ScanRelocalizer`` feeds it from scans: odometry (the database's configured backend) and
-  the same keyframe/place tracker as ``map build``, so query places look like map places.
+* ``ScanRelocalizer`` feeds it from scans: the odometry and the keyframe/place tracker of
+  ``map build`` (``make_odometry`` of the database's config), so query places look like map
+  places.
 
 Measured gate values: docs/relocalization.md.
 """
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -36,6 +38,9 @@ from slam.errors import InputError
 from slam.geometry import rotation_angle, yaw_rotation
 from slam.registration import align_clouds, ensure_normals, prepare_cloud
 from slam.types import Place, Scan
+
+if TYPE_CHECKING:
+    from slam.odometry import OdometryStep
 
 LOCALIZED, LOST = "localized", "lost"
 
@@ -360,14 +365,36 @@ class ScanRelocalizer:
         from slam.odometry import make_odometry
 
         self.config = config
-        self.odometry = make_odometry(config.odometry)
+        self.odometry = make_odometry(config)
         self.tracker = KeyframeTracker(config.keyframes, config.mapping.voxel_size)
         self.localizer = MapLocalizer(database, config.relocalization, config.loops.verification, recognizer)
+        self._odometry_seconds = [0.0, 0.0]  # wall and CPU, since the last scan with a result
 
-    def process(self, scan: Scan) -> ScanResult:
+    def add(self, scan: Scan) -> list[ScanResult]:
+        """The results of the scans whose odometry is known now (``OdometryStream.add``):
+        none while this one waits to be interpolated or has too few points, else this one's
+        and those of the scans that waited for it."""
+        return self._results(lambda: self.odometry.add(scan))
+
+    def finish(self) -> list[ScanResult]:
+        """The results of the scans still waiting at the end of the query."""
+        return self._results(self.odometry.finish)
+
+    def _results(self, odometry_call: Callable[[], list]) -> list[ScanResult]:
         start, cpu_start = time.perf_counter(), time.process_time()
-        step = self.odometry.register(scan)
-        odometry_done, odometry_cpu = time.perf_counter(), time.process_time()
+        ready = [(scan, step) for scan, step in odometry_call() if step is not None]
+        self._odometry_seconds[0] += time.perf_counter() - start
+        self._odometry_seconds[1] += time.process_time() - cpu_start
+        if not ready:
+            return []
+        # The odometry's time since the last results is shared by the scans it made ready
+        # (a scan left out to be interpolated costs little, the registered one after it all).
+        wall, cpu = (seconds / len(ready) for seconds in self._odometry_seconds)
+        self._odometry_seconds = [0.0, 0.0]
+        return [self._locate(scan, step, wall, cpu) for scan, step in ready]
+
+    def _locate(self, scan: Scan, step: OdometryStep, odometry_seconds: float, odometry_cpu_seconds: float) -> ScanResult:
+        start, cpu_start = time.perf_counter(), time.process_time()
         keyframe = self.tracker.add_sweep(scan.index, scan.stamp_ns, step.pose, step.sweep)
         places_done, places_cpu = time.perf_counter(), time.process_time()
         event, match = "", None
@@ -380,13 +407,12 @@ class ScanRelocalizer:
         return ScanResult(
             index=scan.index, stamp_ns=scan.stamp_ns, status=LOCALIZED if pose is not None else LOST,
             pose=pose, odometry_pose=step.pose, event=event, match=match,
-            seconds=end - start, cpu_seconds=end_cpu - cpu_start,
+            seconds=odometry_seconds + end - start, cpu_seconds=odometry_cpu_seconds + end_cpu - cpu_start,
             stage_seconds={
-                "odometry": odometry_done - start, "places": places_done - odometry_done,
-                "localization": end - places_done,
+                "odometry": odometry_seconds, "places": places_done - start, "localization": end - places_done,
             },
             stage_cpu_seconds={
-                "odometry": odometry_cpu - cpu_start, "places": places_cpu - odometry_cpu,
+                "odometry": odometry_cpu_seconds, "places": places_cpu - cpu_start,
                 "localization": end_cpu - places_cpu,
             },
         )

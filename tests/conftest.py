@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import slam  # noqa: F401  first: it sets OMP_WAIT_POLICY before torch or small_gicp load OpenMP
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
@@ -57,6 +57,11 @@ def orchard_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
     )
     assert result.returncode == 0, result.stderr
     return root / "sim", out
+
+
+# As `map` does (pipelines/cli.py), before any test imports a library that loads OpenMP:
+# libgomp's spin-wait would burn the other core between OpenMP regions. A user's own wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def simulated_map(world: str, every: int = 3, voxel_size: float = 0.125, **options):

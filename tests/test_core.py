@@ -252,10 +252,10 @@ def short_orchard(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_odometry_with_deskew_tracks_a_simulated_orchard(short_orchard: Path, backend: str) -> None:
     """Deskewed VLP-16 sweeps along tree rows; the deskew feedback must not oscillate."""
     from slam.io import open_source
-    from slam.odometry import make_odometry
+    from slam.odometry import make_backend
     from slam.trajectory import read_tum
 
-    odometry = make_odometry(load_config("orchard", {"odometry": {"backend": backend}}).odometry)
+    odometry = make_backend(load_config("orchard", {"odometry": {"backend": backend}}).odometry)
     stamps, poses = [], []
     for scan in open_source(short_orchard / "bag"):
         assert scan.time is not None

@@ -8,8 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import slam  # noqa: E402,F401  (before torch: sets OMP_WAIT_POLICY=PASSIVE, 10x faster on a loaded machine)
-
 torch = pytest.importorskip("torch")
 
 from descriptors.learned.triloc_netvlad import TriLocNetVLAD  # noqa: E402

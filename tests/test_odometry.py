@@ -1,4 +1,5 @@
-"""Odometry backends in a featureless corridor, where point-to-point ICP stalls.
+"""Odometry backends in a featureless corridor, where point-to-point ICP stalls, and the
+odometry stream every command runs (``make_odometry``).
 
 The corridor is a simulated office floor with 120 m long corridors, pillars and doors only every
 15 m and no cabinets: for long stretches the walls, floor and ceiling are all a scan sees.
@@ -6,17 +7,18 @@ The corridor is a simulated office floor with 120 m long corridors, pillars and 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from slam.config import load_config
+from slam.config import LoopmapConfig, load_config
 from slam.evaluation import absolute_trajectory_error
 from slam.graph import odometry_covariance
 from slam.io import open_source
-from slam.odometry import IntervalRegistration, make_odometry
+from slam.odometry import make_backend, make_odometry
 from slam.odometry.degeneracy import OdometryUncertainty, covariance_shape, scan_constraint
 from slam.trajectory import read_tum
 
@@ -46,7 +48,7 @@ def corridor(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _odometry(corridor: Path, backend: str) -> Run:
     config = load_config("indoor", {"odometry": {"backend": backend}})
-    odometry = make_odometry(config.odometry)
+    odometry = make_backend(config.odometry)
     stamps, poses, information = [], [], []
     for scan in open_source(corridor / "bag"):
         step = odometry.register(scan)
@@ -125,8 +127,9 @@ def test_covariance_shape_of_an_isotropic_hessian_is_the_identity() -> None:
 
 
 
-def _interval_run(scans: list, every: int) -> list:
-    odometry = IntervalRegistration(make_odometry(load_config("indoor").odometry), every, min_points=100)
+def _interval_run(scans: list, every: int, preset: str = "indoor", backend: str = "gicp") -> list:
+    config = load_config(preset, {"odometry": {"register_every": every, "backend": backend}, "input": {"min_points": 100}})
+    odometry = make_odometry(config)
     steps = []
     for scan in scans:
         steps += odometry.add(scan)
@@ -169,3 +172,73 @@ def test_scans_without_points_keep_their_place_among_waiting_scans(corridor: Pat
     assert [scan.index for scan, _ in steps] == [scan.index for scan in scans]
     assert {scan.index for scan, step in steps if step is None} == empty
     assert steps[38][1].information is not None  # the newest scan with points, registered at the end
+
+
+@pytest.fixture(scope="module")
+def rows(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short simulated orchard (3 rows of 20 m), where both backends track."""
+    from pipelines.simulate import run_simulate
+
+    out = tmp_path_factory.mktemp("rows") / "sim"
+    run_simulate("orchard", out, seed=5, scans=120, rows=3, row_length=20.0, progress=False)
+    return out
+
+
+def test_kiss_icp_leaves_scans_out_too(rows: Path) -> None:
+    """The stream asks any backend whether the motion is smooth: KISS-ICP answers by its own
+    adaptive threshold; interpolating the scans it leaves out costs little accuracy, and with
+    ``register_every: 1`` the stream is plain registration."""
+    scans = list(open_source(rows / "bag"))
+    truth = read_tum(rows / "ground_truth.tum")
+    kiss = make_backend(load_config("orchard", {"odometry": {"backend": "kiss-icp"}}).odometry)
+    plain = np.stack([kiss.register(scan).pose for scan in scans])
+    every_scan = _interval_run(scans, every=1, preset="orchard", backend="kiss-icp")
+    # KISS-ICP's multi-threaded reductions differ in the last bits from run to run
+    assert np.allclose(np.stack([step.pose for _, step in every_scan]), plain, atol=1e-6)
+
+    config = load_config("orchard", {"odometry": {"backend": "kiss-icp", "register_every": 2}})
+    odometry = make_odometry(config)
+    interval, waited = [], 0
+    for scan in scans:
+        ready = odometry.add(scan)
+        waited += not ready  # left out: its step comes with the next registered scan's
+        interval += ready
+    interval += odometry.finish()
+    assert [scan.index for scan, _ in interval] == [scan.index for scan in scans]
+    assert 0.2 * len(scans) < waited <= len(scans) / 2
+    stamps = np.array([scan.stamp_ns for scan in scans])
+    errors = [
+        absolute_trajectory_error((stamps, poses), truth).rmse
+        for poses in (plain, np.stack([step.pose for _, step in interval]))
+    ]
+    assert errors[1] < 1.5 * errors[0] + 0.02
+
+
+def test_register_every_changes_the_steps_and_one_registers_each_scan(corridor: Path) -> None:
+    """``make_odometry`` honours ``odometry.register_every`` for every command that runs it."""
+    scans = [scan for _, scan in zip(range(60), open_source(corridor / "bag"))]
+    config = load_config("indoor")
+    assert config.odometry.register_every == 1
+    every = [step for scan in scans for _, step in make_odometry(config).add(scan)]
+    assert all(step.information is not None for step in every[1:])
+    halved = _interval_run(scans, every=2)
+    assert sum(step.information is None for _, step in halved) > 20
+
+
+def test_a_config_without_a_preset_runs_the_default_preset() -> None:
+    assert LoopmapConfig().model_dump() == load_config("default").model_dump()
+    assert LoopmapConfig().odometry.backend == "gicp"
+    for preset in ("default", "orchard", "indoor"):
+        assert load_config(preset).odometry.register_every == 1
+
+
+def test_max_threads_zero_is_all_cores_resolved_once_in_the_config() -> None:
+    cores = os.cpu_count()
+    assert load_config("default").odometry.max_threads == cores
+    assert load_config("default", {"odometry": {"max_threads": 0}}).odometry.max_threads == cores
+    for backend in ("gicp", "kiss-icp"):
+        config = load_config("default", {"odometry": {"backend": backend}})
+        odometry = make_odometry(config).odometry
+        threads = odometry.threads if backend == "gicp" else odometry.kiss.config.registration.max_num_threads
+        assert threads == cores
+    assert load_config("default", {"odometry": {"max_threads": 1}}).odometry.max_threads == 1

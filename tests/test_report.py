@@ -212,58 +212,6 @@ def test_degeneracy_is_plotted_when_the_build_wrote_it(orchard_build, tmp_path: 
     assert "report_errors.png" in page.images
 
 
-def _report_copy(out: Path, tmp_path: Path, name: str) -> Path:
-    copy = tmp_path / name
-    copy.mkdir()
-    for path in out.iterdir():
-        if not path.name.startswith("report"):
-            shutil.copy(path, copy)
-    return copy
-
-
-def test_figures_drawn_by_the_odometry_process_are_those_drawn_here(orchard_build, tmp_path: Path) -> None:
-    """`map build` has the odometry process, done with the scans, draw the report's figures
-    while it writes the map: the page and its images are those `map report` draws alone."""
-    from pipelines.report import FIGURES, ReportWriter
-    from slam.odometry_process import OdometryProcess
-
-    _, out = orchard_build
-    here, elsewhere = _report_copy(out, tmp_path, "here"), _report_copy(out, tmp_path, "elsewhere")
-    write_report(here)
-    calls = []
-    with OdometryProcess() as worker, ReportWriter(elsewhere) as writer:
-        def call(function, *arguments):
-            calls.append(function.__name__)
-            return worker.call(function, *arguments)
-
-        writer.draw_elsewhere(FIGURES, call)
-        writer.finish()
-    assert calls == ["draw_figures"]
-    images = sorted(path.name for path in here.glob("report_*.png"))
-    assert len(images) >= 5 and images == sorted(path.name for path in elsewhere.glob("report_*.png"))
-    for name in images:
-        assert (here / name).read_bytes() == (elsewhere / name).read_bytes(), name
-    assert [path.name for path in elsewhere.iterdir() if path.name.startswith(".report-")] == []
-    _check_page(elsewhere)
-
-
-def test_figures_are_drawn_here_when_the_other_process_is_gone(orchard_build, tmp_path: Path) -> None:
-    """An odometry process killed (for memory) before it answered: the build process draws
-    the figures itself, and the report is whole."""
-    from pipelines.report import FIGURES, ReportWriter
-    from slam.odometry_process import OdometryProcess
-
-    _, out = orchard_build
-    folder = _report_copy(out, tmp_path, "gone")
-    with OdometryProcess() as worker, ReportWriter(folder) as writer:
-        worker._process.kill()
-        worker._process.join()
-        writer.draw_elsewhere(FIGURES, worker.call)
-        writer.finish()
-    page, _ = _check_page(folder)
-    assert {"report_top_view.png", "report_map.png", "report_drift.png"} <= set(page.images)
-
-
 # -- the real balm bag --------------------------------------------------------------------
 
 def test_balm_build_report_renders_without_ground_truth(balm_build: Path) -> None:

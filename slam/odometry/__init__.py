@@ -1,4 +1,5 @@
-"""Odometry backends behind one interface: a scan in, its pose and deskewed points out."""
+"""Odometry: backends behind one protocol (``Odometry``), and the stream every command runs
+(``make_odometry``): scans in order in, each with its pose and deskewed sweep out."""
 
 from __future__ import annotations
 
@@ -10,8 +11,8 @@ import numpy as np
 from slam.geometry import MotionModel, crop_range, deskew, scaled_motion, voxel_centroids, voxel_downsample
 from slam.types import Scan
 
-if TYPE_CHECKING:  # annotations only: `map build` spawns the odometry process before pydantic is imported
-    from slam.config import OdometryConfig
+if TYPE_CHECKING:
+    from slam.config import LoopmapConfig, OdometryConfig
 
 
 class Sweep:
@@ -30,42 +31,14 @@ class Sweep:
         self._motion = motion
         self._period = period
         self._deskewed: np.ndarray | None = None
-        self._sample: tuple[float, np.ndarray, np.ndarray | None] | None = None  # see keep_sample
 
     def _deskew(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         if times is None:
             return points
         return deskew(points, times, self._motion, self._period)
 
-    def __getstate__(self) -> dict:
-        # Sent to another process (``slam.odometry_process``): the raw points only when they
-        # are still to be deskewed, and as float32 when that loses nothing (drivers write
-        # float32 coordinates): half the bytes through the pipe.
-        state = dict(self.__dict__)
-        if self._deskewed is not None:
-            state["raw_points"] = state["_times"] = None
-        elif self.raw_points is not None:
-            single = self.raw_points.astype(np.float32)
-            if np.array_equal(single, self.raw_points):
-                state["raw_points"] = single
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        if state["raw_points"] is not None:
-            state["raw_points"] = state["raw_points"].astype(np.float64)
-        self.__dict__.update(state)
-
-    def keep_sample(self, voxel_size: float) -> None:
-        """Compute ``deskewed_sample(voxel_size)`` now and keep only that: all the keyframes
-        take of a sweep. The odometry process does this for the build process when that
-        falls behind (``slam.odometry_process``); the points are the same either way."""
-        self._sample = (voxel_size, *self.deskewed_sample(voxel_size))
-        self.raw_points = self.intensity = self._times = self._deskewed = None
-
     def deskew_all(self) -> np.ndarray:
         """(N,3) every point, deskewed (computed once, on the first call or use of ``points``)."""
-        if self.raw_points is None and self._deskewed is None:
-            raise RuntimeError(f"this sweep keeps its {self._sample[0]} m sample only (keep_sample)")
         if self._deskewed is None:
             self._deskewed = self._deskew(self.raw_points, self._times)
         return self._deskewed
@@ -79,11 +52,6 @@ class Sweep:
         its intensity: the scan at that resolution for a fraction of deskewing every point
         (a voxel's points are a few centimetres of sweep apart, so its grid is that of the
         deskewed points but for those)."""
-        if self._sample is not None:
-            kept_voxel, points, intensity = self._sample
-            if voxel_size != kept_voxel:
-                raise RuntimeError(f"this sweep keeps its {kept_voxel} m sample only, not {voxel_size} m")
-            return points, intensity
         if self._deskewed is not None or self._times is None:
             return voxel_downsample(self.points, voxel_size, self.intensity)
         points, intensity, times = voxel_downsample(self.raw_points, voxel_size, self.intensity, self._times)
@@ -121,7 +89,10 @@ class SweepPreparer:
 
     def __init__(self, config: OdometryConfig) -> None:
         self.config = config
-        self.motion = MotionModel()
+        # The velocity is averaged over the same time whatever share of the scans registers:
+        # over four registered scans' poses when every second one is left out, it lagged in
+        # turns (the orchard's odometry ATE rose 0.0169 -> 0.0214 m instead of 0.0177 m).
+        self.motion = MotionModel(window=max(2, round(4 / config.register_every)))
         self._last_stamp_ns: int | None = None
         self._period = 0.0
 
@@ -144,11 +115,28 @@ class SweepPreparer:
 
 
 class Odometry(Protocol):
+    """A backend: each scan, in order, is either registered to the local map or left out.
+
+    ``register(scan)`` is ``register_sweep(scan.stamp_ns, prepare(scan))``. A left-out scan
+    (``leave_out``) has its sweep prepared as for registering, and the next registered scan's
+    constant-velocity guess spans it too. ``smooth`` says whether the last registered scan
+    agreed with its constant-velocity guess, by the backend's own measure of fit: only then
+    may the next scan be left out (``OdometryStream``)."""
+
+    smooth: bool
+
     def register(self, scan: Scan) -> OdometryStep: ...
 
+    def prepare(self, scan: Scan) -> Sweep: ...
 
-def make_odometry(config: OdometryConfig) -> Odometry:
-    """The backend the config names (``odometry.backend``)."""
+    def register_sweep(self, stamp_ns: int, sweep: Sweep) -> OdometryStep: ...
+
+    def leave_out(self, scan: Scan) -> Sweep: ...
+
+
+def make_backend(config: OdometryConfig) -> Odometry:
+    """The backend the config names (``odometry.backend``), unwrapped: ``make_odometry`` is
+    what the commands run."""
     if config.backend == "kiss-icp":
         from slam.odometry.kiss import KissOdometry
 
@@ -160,28 +148,31 @@ def make_odometry(config: OdometryConfig) -> Odometry:
     raise ValueError(f"unknown odometry backend {config.backend!r}")
 
 
-class IntervalRegistration:
-    """The scans in order in, each with its odometry step out, in the same order.
+def make_odometry(config: LoopmapConfig) -> OdometryStream:
+    """The odometry of `map build`, `map relocalize` and `map merge` alike: the configured
+    backend, scans with fewer than ``input.min_points`` points skipped, every
+    ``odometry.register_every``-th scan registered while the motion is smooth."""
+    return OdometryStream(make_backend(config.odometry), config.odometry.register_every, config.input.min_points)
+
+
+class OdometryStream:
+    """The scans in order in (``add``), each with its odometry step out, in the same order;
+    ``finish`` at the end gives the scans still waiting.
 
     Registering to the local map is most of the odometry's cost, and on a vehicle moving
     smoothly it can run at a fraction of the scan rate (as LOAM maps at 1 Hz from 10 Hz
-    scans). With ``every`` > 1 a scan is left unregistered when the one before registered from
-    the constant-velocity guess, and at most ``every`` - 1 in a row: it waits for the next
-    registered scan and gets the pose between the two at its stamp, its sweep deskewed with
-    the same recent motion as a registered one, and no registration Hessian. ``every`` = 1
-    registers every scan (any backend); more needs one with ``leave_out``, ``register_sweep`` and ``smooth``
-    (the GICP backend). A scan with fewer than ``min_points`` points gets no step (None).
+    scans). With ``every`` > 1 a scan is left unregistered when the one before registered
+    from the constant-velocity guess (``Odometry.smooth``), and at most ``every`` - 1 in a
+    row: it waits for the next registered scan and gets the pose between the two at its
+    stamp, its sweep deskewed with the same recent motion as a registered one, and no
+    registration Hessian. Whenever the motion is not smooth every scan registers.
+    ``every`` = 1 registers every scan. A scan with fewer than ``min_points`` points gets no
+    step (None).
     """
 
     def __init__(self, odometry: Odometry, every: int, min_points: int) -> None:
         self.odometry = odometry
         self.every = every
-        if every > 1:
-            # The deskewing velocity is averaged over the same time as when every scan is
-            # registered (fewer registered scans): over four scans' poses it lagged in turns,
-            # and the orchard's odometry ATE rose 0.0169 -> 0.0214 m instead of 0.0177 m.
-            motion = odometry.sweeps.motion
-            motion.window = max(2, round(motion.window / every))
         self.min_points = min_points
         self._last: tuple[int, np.ndarray] | None = None  # stamp and pose of the last registered scan
         self._waiting: list[tuple[Scan, Sweep | None]] = []  # sweep None: too few points
@@ -194,13 +185,11 @@ class IntervalRegistration:
                 self._waiting.append((scan, None))
                 return []
             return [(scan, None)]
-        if self.every == 1:
-            return [(scan, self.odometry.register(scan))]
         left_out = sum(sweep is not None for _, sweep in self._waiting)
         if self._last is not None and left_out < self.every - 1 and self.odometry.smooth:
             self._waiting.append((scan, self.odometry.leave_out(scan)))
             return []
-        return self._register(scan, self.odometry.sweeps.prepare(scan))
+        return self._register(scan, self.odometry.prepare(scan))
 
     def finish(self) -> list[tuple[Scan, OdometryStep | None]]:
         """The scans still waiting at the end: the newest with points is registered."""

@@ -11,7 +11,6 @@ which directions the scene constrains (the corridor problem) and feeds the pose 
 
 from __future__ import annotations
 
-import os
 import statistics
 from collections import deque
 
@@ -32,7 +31,7 @@ class GicpOdometry:
         gicp = config.gicp
         self.local_map = small_gicp.GaussianVoxelMap(gicp.map_voxel_size)
         self.local_map.set_lru(horizon=gicp.map_horizon, clear_cycle=10)
-        self.threads = config.max_threads or os.cpu_count() or 1
+        self.threads = config.max_threads
         self.pose = np.eye(4)
         self.delta = np.eye(4)  # motion between the last two registered scans ...
         self._last_steps = 1  # ... which were this many scans apart
@@ -40,7 +39,7 @@ class GicpOdometry:
         self._started = False
         self.sweeps = SweepPreparer(config)
         # Whether the last scan registered from the constant-velocity guess: the motion is
-        # smooth enough to interpolate over a scan left unregistered (IntervalRegistration).
+        # smooth enough to interpolate over a scan left unregistered (OdometryStream).
         self.smooth = False
         self.hypotheses_tried = 0
         # Inlier shares of the last scans: what "explains the scan well" means in this scene.
@@ -81,11 +80,14 @@ class GicpOdometry:
         return share(result), result
 
     def register(self, scan: Scan) -> OdometryStep:
-        return self.register_sweep(scan.stamp_ns, self.sweeps.prepare(scan))
+        return self.register_sweep(scan.stamp_ns, self.prepare(scan))
+
+    def prepare(self, scan: Scan) -> Sweep:
+        return self.sweeps.prepare(scan)
 
     def leave_out(self, scan: Scan) -> Sweep:
         """The scan's sweep, prepared as for registering it, when it is left unregistered
-        (IntervalRegistration): the next guess then spans the scans left out too."""
+        (OdometryStream): the next guess then spans the scans left out too."""
         self._left_out += 1
         return self.sweeps.prepare(scan)
 
@@ -99,7 +101,7 @@ class GicpOdometry:
         return self.pose @ scaled_motion(self.delta, steps / self._last_steps)
 
     def register_sweep(self, stamp_ns: int, sweep: Sweep) -> OdometryStep:
-        """Register a sweep ``self.sweeps`` prepared (``register`` does both)."""
+        """Register a sweep ``prepare`` made (``register`` does both)."""
         cfg = self.config
         source = self._source(sweep)
         information = None

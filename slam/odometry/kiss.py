@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.odometry import OdometryStep, SweepPreparer
+from slam.geometry import rotation_angle, scaled_motion
+from slam.odometry import OdometryStep, Sweep, SweepPreparer
 from slam.types import Scan
 
 
@@ -40,9 +41,46 @@ class KissOdometry:
         self.config = config
         self.kiss = KissICP(kiss_config(config))
         self.sweeps = SweepPreparer(config)
+        # Whether the last registration's correction of the constant-velocity guess was
+        # within KISS-ICP's own estimate of its prediction error (the adaptive threshold's
+        # sigma), measured as KISS-ICP measures it (``_model_error``).
+        self.smooth = False
+        self._delta = np.eye(4)  # motion between the last two registered scans ...
+        self._last_steps = 1  # ... which were this many scans apart
+        self._left_out = 0  # scans left unregistered since the last registered one
+        self._started = False
 
     def register(self, scan: Scan) -> OdometryStep:
-        sweep = self.sweeps.prepare(scan)
-        self.kiss.register_frame(sweep.points, np.empty(0))
-        self.sweeps.record(scan.stamp_ns, self.kiss.last_pose)
-        return OdometryStep(pose=self.kiss.last_pose.copy(), sweep=sweep)
+        return self.register_sweep(scan.stamp_ns, self.prepare(scan))
+
+    def prepare(self, scan: Scan) -> Sweep:
+        return self.sweeps.prepare(scan)
+
+    def leave_out(self, scan: Scan) -> Sweep:
+        """The scan's sweep, prepared as for registering it, when it is left unregistered
+        (OdometryStream): the next guess then spans the scans left out too."""
+        self._left_out += 1
+        return self.sweeps.prepare(scan)
+
+    def register_sweep(self, stamp_ns: int, sweep: Sweep) -> OdometryStep:
+        """Register a sweep ``prepare`` made (``register`` does both)."""
+        kiss = self.kiss
+        steps = self._left_out + 1
+        if steps != self._last_steps:
+            # KISS-ICP's guess repeats the last registered motion: scaled to the scans since.
+            kiss.last_delta = scaled_motion(self._delta, steps / self._last_steps)
+        guess = kiss.last_pose @ kiss.last_delta
+        sigma = kiss.adaptive_threshold.get_threshold()
+        kiss.register_frame(sweep.points, np.empty(0))
+        error = _model_error(np.linalg.inv(guess) @ kiss.last_pose, self.config.max_range)
+        self.smooth = self._started and error <= sigma
+        self._started = True
+        self._delta, self._last_steps, self._left_out = kiss.last_delta, steps, 0
+        self.sweeps.record(stamp_ns, kiss.last_pose)
+        return OdometryStep(pose=kiss.last_pose.copy(), sweep=sweep)
+
+
+def _model_error(deviation: np.ndarray, max_range: float) -> float:
+    """How far a pose correction moves a point at ``max_range`` at most: KISS-ICP's measure of
+    its constant-velocity prediction's error, which its adaptive threshold is the spread of."""
+    return float(2.0 * max_range * np.sin(rotation_angle(deviation) / 2.0) + np.linalg.norm(deviation[:3, 3]))

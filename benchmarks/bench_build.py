@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -45,22 +46,17 @@ def main() -> None:
     parser.add_argument("--topic", default=None)
     parser.add_argument("--gt", type=Path, default=None)
     args = parser.parse_args()
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the `map` command sets it (pipelines/cli.py)
 
     from pipelines.build import BuildPipeline
     from slam.config import load_config
     from slam.evaluation import absolute_trajectory_error
-    from slam.odometry_process import OdometryProcess
     from slam.trajectory import read_tum
 
     config = load_config(args.config, {"input": {"topic": args.topic}} if args.topic else None)
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
-        # As `map build` runs it: the odometry process spawned first, starting while the
-        # pipeline is set up.
-        with OdometryProcess() as front_end:
-            summary = BuildPipeline(
-                args.bag, config, Path(tmp) / "out", ground_truth=args.gt, progress=False, front_end=front_end,
-            ).run()
+        summary = BuildPipeline(args.bag, config, Path(tmp) / "out", ground_truth=args.gt, progress=False).run()
         loopmap_seconds = time.perf_counter() - start
     kiss_seconds, kiss_scans, kiss_stamps, kiss_poses = kiss_icp_alone(args.bag, args.topic)
 

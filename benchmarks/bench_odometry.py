@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import time
 from pathlib import Path
 
@@ -29,12 +30,13 @@ def main() -> None:
     parser.add_argument("--scans", type=int, default=None, help="only the first N scans")
     parser.add_argument("--backend", action="append", choices=["gicp", "kiss-icp"], default=None)
     args = parser.parse_args()
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the `map` command sets it (pipelines/cli.py)
 
     from slam.config import load_config
     from slam.evaluation import absolute_trajectory_error
     from slam.geometry import interpolate_poses
     from slam.io import open_source
-    from slam.odometry import make_odometry
+    from slam.odometry import make_backend
     from slam.odometry.degeneracy import scan_constraint
     from slam.trajectory import read_tum
 
@@ -44,7 +46,7 @@ def main() -> None:
     ground_truth = read_tum(args.gt) if args.gt else None
     for backend in args.backend or ["gicp", "kiss-icp"]:
         config = load_config(args.config, {"odometry": {"backend": backend}})
-        odometry = make_odometry(config.odometry)
+        odometry = make_backend(config.odometry)
         steps = []
         start, start_cpu = time.perf_counter(), time.process_time()
         for scan in scans:

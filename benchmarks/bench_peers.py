@@ -102,7 +102,7 @@ def bag_catalogue(work: Path) -> dict[str, Bag]:
 DEFAULT_BAGS = ["orchard-summer", "orchard-spring", "indoor", "balm", "hku"]
 SYSTEMS = ["loopmap", "kiss-icp", "kiss-slam", "kiss-slam-short"]
 PEERS = ["kiss-icp", "kiss-slam", "kiss-slam-short"]
-# loopmap sets OMP_WAIT_POLICY=PASSIVE itself (slam/__init__.py); the earlier `loopmap-passive`
+# loopmap sets OMP_WAIT_POLICY=PASSIVE itself (the `map` command); the earlier `loopmap-passive`
 # system, which set it from outside, is therefore the same run as `loopmap` and is gone.
 OURS = ["loopmap"]
 

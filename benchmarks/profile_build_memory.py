@@ -3,8 +3,8 @@ pipeline holds when tracking ends.
 
     .venv/bin/python benchmarks/profile_build_memory.py BAG --config orchard
 
-Runs BuildPipeline in this process, samples its RSS (with that of its odometry process,
-``slam.odometry_process``) every 0.1 s and attributes each sample to
+Runs BuildPipeline in this process, samples its RSS (with its children's) every 0.1 s and
+attributes each sample to
 the step running (`_track`, `_optimize`, `_correct_trajectory`, `_assemble_map`,
 `_write_outputs`, the report); after `_track` it sums the bytes of the numpy arrays reachable
 from the pipeline's attributes, per attribute. Prints JSON.
@@ -28,7 +28,7 @@ STEPS = ("_track", "_optimize", "_correct_trajectory", "_assemble_map", "_write_
 
 
 def rss_mib() -> float:
-    """RSS of this process plus its children's (the build's odometry process)."""
+    """RSS of this process plus its children's."""
     return tree_rss_mib(os.getpid())
 
 
@@ -66,6 +66,7 @@ def main() -> None:
     parser.add_argument("bag", type=Path)
     parser.add_argument("--config", default="default")
     args = parser.parse_args()
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the `map` command sets it (pipelines/cli.py)
 
     from pipelines.build import BuildPipeline
     from slam.config import load_config

@@ -1,4 +1,5 @@
-"""The interface every place recognizer implements.
+"""The interface every place recognizer implements: ``slam.types.Recognizer`` (defined there,
+so that ``slam`` takes recognizers without importing this package), plus ``Calibratable``.
 
 A recognizer turns a ``slam.types.Place`` (cloud in the keyframe frame, optional intensity)
 into a descriptor, exposes a float32 ``retrieval_key`` that faiss searches, and re-ranks the
@@ -18,36 +19,19 @@ Two optional parts, found by duck typing so the protocol stays small:
 * ``sequence_length`` / ``sequence_stride`` attributes (``int``, 0 / 1 when absent): the
   method matches a place together with its ``sequence_length`` previous places,
   ``sequence_stride`` places apart (cylindrical Gabor's sequence-based temporal consistency).
-  ``descriptors.sequence`` builds and compares such sequences from per-place descriptors,
+  ``slam.sequences`` builds and compares such sequences from per-place descriptors,
   so ``describe`` itself stays a pure function of one place.
 """
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from slam.types import Place
+from slam.types import Place, Recognizer
 
-
-@runtime_checkable
-class Recognizer(Protocol):
-    name: ClassVar[str]
-
-    def describe(self, place: Place) -> np.ndarray:
-        """Descriptor of a place (fixed shape for a given configuration)."""
-
-    def retrieval_key(self, descriptor: np.ndarray) -> np.ndarray:
-        """(D,) float32 vector for nearest-neighbour search (L2)."""
-
-    def compare(self, query: np.ndarray, candidate: np.ndarray) -> tuple[float, float | None]:
-        """Distance (lower = more alike) and the yaw (rad) that turns the query place's frame
-        into the candidate's, or ``None`` when the method gives none."""
-
-    def state(self) -> dict[str, Any]:
-        """Constructor keyword arguments that rebuild this recognizer (JSON values and numpy
-        arrays)."""
+__all__ = ["Calibratable", "Recognizer"]
 
 
 @runtime_checkable

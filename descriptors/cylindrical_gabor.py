@@ -31,7 +31,7 @@ canopy (more occupied pixels) does not by itself move a place away (distances th
 
 Sequence-based temporal consistency: ``sequence_length`` (k) previous places,
 ``sequence_stride`` places apart, are matched with the current one
-(``descriptors.sequence``; reversed for an opposite-direction traversal).
+(``slam.sequences``; reversed for an opposite-direction traversal).
 
 The descriptor array is the feature vector followed by one value: the yaw of the image's
 column 0 in the place frame (the principal axis with PCA, else 0), from which ``compare``
@@ -45,7 +45,6 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from slam.geometry import squared_norms
 from slam.types import Place
 
 BLOCKS = 4  # the paper's 4 x 4 grid of blocks per filter response
@@ -128,7 +127,8 @@ class CylindricalGabor:
         column = np.minimum(((azimuth + np.pi) / (2 * np.pi) * self.columns).astype(np.int64), self.columns - 1)
         row = np.minimum((height / np.pi * self.rows).astype(np.int64), self.rows - 1)
         voxel = row * self.columns + column
-        distance = squared_norms(points)
+        x, y, z = points[:, 0], points[:, 1], points[:, 2]
+        distance = x * x + y * y + z * z  # squared range, summed as slam.geometry.squared_norms does
         # Sort by voxel, then by distance: the first point of each voxel run is its closest.
         order = np.lexsort((distance, voxel))
         first = order[np.r_[True, voxel[order][1:] != voxel[order][:-1]]]

@@ -239,10 +239,10 @@ class Retrieval:
 
 
 def sequence_keys(recognizer, descriptors: list[np.ndarray], keys: np.ndarray, direction: int) -> np.ndarray:
-    """(P, D') retrieval keys of every place's sequence (``descriptors.sequence``); a place
+    """(P, D') retrieval keys of every place's sequence (``slam.sequences``); a place
     whose sequence leaves the session uses its own key repeated, which keeps the dimension
     and the distance scale (``compare_sequences`` then compares the places alone)."""
-    from descriptors.sequence import sequence_key, sequence_settings
+    from slam.sequences import sequence_key, sequence_settings
 
     length, _ = sequence_settings(recognizer)
     if length == 0:
@@ -260,8 +260,8 @@ def retrieve(recognizer, db: DescribedSession, query: DescribedSession, label: s
 
     ``excluded``: (Q, D) bool, database places a query must not retrieve (same session).
     """
-    from descriptors.retrieval import KeyIndex
-    from descriptors.sequence import BACKWARD, FORWARD, compare_sequences, sequence_settings
+    from slam.retrieval import KeyIndex
+    from slam.sequences import BACKWARD, FORWARD, compare_sequences, sequence_settings
 
     db_descriptors, query_descriptors = db.descriptors[label], query.descriptors[label]
     matches_sequences = sequence_settings(recognizer)[0] > 0

@@ -117,9 +117,10 @@ class RelocalizePipeline:
             map_reference = read_reference(map_ground_truth) if map_ground_truth is not None else None
             self.truth, self.truth_note = truth_in_map(self.database, query_reference, map_reference)
         self.source = open_source(query_path, topic=topic or self.config.input.topic, scan_range=scan_range)
+        from descriptors import from_state
         from slam.relocalization import ScanRelocalizer
 
-        self.relocalizer = ScanRelocalizer(self.database, self.config, recognizer)
+        self.relocalizer = ScanRelocalizer(self.database, self.config, recognizer, restore=from_state)
         self.results = []
 
     def run(self) -> dict:

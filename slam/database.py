@@ -29,6 +29,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from slam.errors import InputError
+from slam.types import Recognizer, RecognizerFactory
 
 FORMAT = "loopmap-map-db"
 FORMAT_VERSION = 1
@@ -47,22 +48,29 @@ def _software_version() -> str:
 
 @dataclass
 class RecognizerData:
-    """One recognizer's parameters and the descriptors of every keyframe."""
+    """One recognizer's parameters, the descriptors of every keyframe and their retrieval keys.
+
+    The entry is data only: ``recognizer(restore)`` rebuilds the recognizer with the factory
+    the caller passes (``descriptors.from_state``), so this module never imports ``descriptors``.
+    """
 
     name: str
     state: dict[str, Any]
     descriptors: np.ndarray  # (K, ...) one per keyframe, in keyframe order
-    index: Any = None  # descriptors.retrieval.KeyIndex over the retrieval keys, ids = keyframe rows
+    keys: np.ndarray  # (K, D) float32 retrieval_key of each descriptor
+    index: Any = None  # slam.retrieval.KeyIndex over the keys, ids = keyframe rows
 
-
-    def recognizer(self):
-        """The recognizer rebuilt from its stored parameters."""
-        return restore_recognizer(self.name, self.state)
+    def recognizer(self, restore: RecognizerFactory) -> Recognizer:
+        """The recognizer rebuilt from its stored parameters by ``restore``."""
+        try:
+            return restore(self.name, self.state)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"recognizer {self.name!r} cannot be rebuilt from the database: {exc}") from None
 
     def search_index(self):
         """The faiss ``KeyIndex`` over this recognizer's keys (built when missing)."""
         if self.index is None:
-            self.index = build_index(self.recognizer(), self.descriptors)
+            self.index = _key_index(np.arange(len(self.keys)), self.keys)
         return self.index
 
 
@@ -163,10 +171,10 @@ def database_from_keyframes(
     loops: Sequence,
     config,
     source_info,
-    recognizers: Sequence[tuple[str, Any]],
+    recognizers: Sequence[tuple[str, Recognizer]],
     scans: int,
 ) -> MapDatabase:
-    """A one-session database from a mapping run's keyframes (``slam.loops.Keyframe``).
+    """A one-session database from a mapping run's keyframes (``slam.types.Keyframe``).
 
     ``recognizers`` are (registry name, recognizer) pairs; the first is the one the run used
     (its descriptors are on the keyframes), the others' descriptors are taken from the
@@ -182,7 +190,7 @@ def database_from_keyframes(
             descriptors = np.stack([kf.stored_descriptors[name] for kf in keyframes])
         else:
             descriptors = np.stack([recognizer.describe(place) for place in places])
-        entries[name] = RecognizerData(name, recognizer.state(), descriptors)
+        entries[name] = RecognizerData(name, recognizer.state(), descriptors, retrieval_keys(recognizer, descriptors))
     voxel = float(config.database.place_voxel_size)
     points, offsets, quantum, intensity = quantize_places(
         [p.points for p in places], voxel, [p.intensity for p in places]
@@ -210,24 +218,13 @@ def database_from_keyframes(
     )
 
 
-def restore_recognizer(name: str, state: dict[str, Any]):
-    """A registered recognizer rebuilt from its stored ``state()``."""
-    from descriptors import from_state
-
-    try:
-        return from_state(name, state)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"recognizer {name!r} cannot be rebuilt from the database: {exc}") from None
-
-
-def build_index(recognizer, descriptors: np.ndarray):
-    """A ``descriptors.retrieval.KeyIndex`` over the retrieval keys of ``descriptors`` (ids = rows)."""
-    keys = np.stack([recognizer.retrieval_key(d) for d in descriptors]).astype(np.float32)
-    return _key_index(np.arange(len(keys)), keys)
+def retrieval_keys(recognizer: Recognizer, descriptors: np.ndarray) -> np.ndarray:
+    """(K, D) float32 retrieval keys of ``descriptors``, one row per keyframe."""
+    return np.stack([recognizer.retrieval_key(d) for d in descriptors]).astype(np.float32)
 
 
 def _key_index(ids: np.ndarray, keys: np.ndarray):
-    from descriptors.retrieval import KeyIndex
+    from slam.retrieval import KeyIndex
 
     index = KeyIndex(keys.shape[1])
     for item_id, key in zip(ids, keys):
@@ -317,9 +314,9 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
             raise ValueError(f"recognizer {name}: {len(entry.descriptors)} descriptors for {len(database)} keyframes")
         state = _split_state(entry.state, f"recognizers/{name}/state", arrays)
         arrays[f"recognizers/{name}/descriptors.npy"] = np.asarray(entry.descriptors)
-        recognizer = entry.recognizer()
-        keys = np.stack([recognizer.retrieval_key(d) for d in entry.descriptors]).astype(np.float32)
-        arrays[f"recognizers/{name}/faiss.npy"] = _faiss_bytes(keys)
+        if len(entry.keys) != len(database):
+            raise ValueError(f"recognizer {name}: {len(entry.keys)} retrieval keys for {len(database)} keyframes")
+        arrays[f"recognizers/{name}/faiss.npy"] = _faiss_bytes(entry.keys)
         recognizers.append({
             "name": name, "state": state,
             "descriptor_shape": list(np.asarray(entry.descriptors).shape[1:]),
@@ -359,8 +356,7 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
         with zipfile.ZipFile(temp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
             archive.writestr("manifest.json", json.dumps(manifest, indent=1))
             for name, array in arrays.items():
-                # Quantized coordinates are close to random bytes: deflating them saved 5 % of
-                # the place points' size for most of map.db's writing time (0.2 s on hku_mb).
+                # Quantized coordinates are close to random bytes, which deflate barely: stored.
                 stored = zipfile.ZIP_STORED if name == "places/points.npy" else None
                 archive.writestr(name, _npy_bytes(array), compress_type=stored)
             archive.comment = f"{FORMAT}/{FORMAT_VERSION} sha256:".encode() + b"0" * _DIGEST_LENGTH
@@ -468,7 +464,9 @@ def _from_arrays(manifest: dict[str, Any], arrays: dict[str, np.ndarray], digest
         ids, keys = _faiss_keys(arrays[entry["faiss"]])
         if len(ids) != len(descriptors):
             raise InputError(f"recognizer {name}: faiss index holds {len(ids)} keys for {len(descriptors)} keyframes")
-        recognizers[name] = RecognizerData(name, _join_state(entry["state"], arrays), descriptors, _key_index(ids, keys))
+        recognizers[name] = RecognizerData(
+            name, _join_state(entry["state"], arrays), descriptors, keys, _key_index(ids, keys)
+        )
     place = manifest["place"]
     return MapDatabase(
         stamps_ns=arrays["keyframes/stamps_ns.npy"],

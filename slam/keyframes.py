@@ -17,7 +17,7 @@ import numpy as np
 
 from slam.config import KeyframeConfig
 from slam.geometry import crop_range, rotation_angle, transform_points, voxel_downsample, voxel_keys
-from slam.loops import Keyframe
+from slam.types import Keyframe
 from slam.types import Place
 
 if TYPE_CHECKING:

@@ -6,54 +6,14 @@ reason, so reports can show what was rejected and why.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
-from descriptors.base import Recognizer
-from descriptors.retrieval import KeyIndex
-from descriptors.sequence import compare_sequences
 from slam.config import LoopConfig
 from slam.geometry import rotation_angle, yaw_rotation
 from slam.registration import align_clouds, prepare_cloud
-from slam.types import Place
-
-
-@dataclass
-class Keyframe:
-    """A keyframe: its scan, odometry pose, travelled distance and place cloud."""
-
-    id: int
-    scan_index: int
-    stamp_ns: int
-    pose: np.ndarray
-    travel: float
-    place: Place
-    descriptor: np.ndarray | None = None
-    # Descriptors of the other recognizers map.db stores (``database.recognizers``), by name.
-    stored_descriptors: dict[str, np.ndarray] = field(default_factory=dict)
-
-
-@dataclass
-class LoopEdge:
-    """A loop candidate between a query keyframe and an earlier match keyframe.
-
-    ``transform`` maps the query place frame into the match place frame (the measured
-    ``inv(pose_match) @ pose_query``); ``information`` is in GTSAM's Pose3 tangent order.
-    """
-
-    query_id: int
-    match_id: int
-    query_stamp_ns: int
-    match_stamp_ns: int
-    distance: float
-    yaw: float | None
-    accepted: bool = False
-    reason: str = ""
-    fitness: float = float("nan")
-    rmse: float = float("nan")
-    transform: np.ndarray = field(default_factory=lambda: np.eye(4))
-    information: np.ndarray = field(default_factory=lambda: np.eye(6))
+from slam.retrieval import KeyIndex
+from slam.sequences import compare_sequences
+from slam.types import Keyframe, LoopEdge, Recognizer
 
 
 class LoopDetector:
@@ -203,8 +163,8 @@ class LoopDetector:
         # fit is poor, which is when drift or a turned revisit put odometry off.
         source, target = self._prepared_cloud(query), self._prepared_cloud(match)
         # Most candidates in an orchard are the neighbouring aisle, where odometry and ICP's
-        # first stage agree that the places are a row apart: refining that only to reject it
-        # took 2.2 of orchard-summer's 7.2 s of verification.
+        # first stage agree that the places are a row apart: the finer stages could only
+        # refine that to reject it, so ICP stops after that stage.
         alignment = align_clouds(
             source, target, odometry_relative, ver, give_up_beyond=ver.max_separation + ver.separation_margin
         )

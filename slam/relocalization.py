@@ -37,7 +37,7 @@ from slam.database import MapDatabase
 from slam.errors import InputError
 from slam.geometry import rotation_angle, yaw_rotation
 from slam.registration import align_clouds, ensure_normals, prepare_cloud
-from slam.types import Place, Scan
+from slam.types import Place, RecognizerFactory, Scan
 
 if TYPE_CHECKING:
     from slam.odometry import OdometryStep
@@ -89,7 +89,11 @@ class MapLocalizer:
         config: RelocalizationConfig,
         verification: VerificationConfig,
         recognizer: str | None = None,
+        *,
+        restore: RecognizerFactory,
     ) -> None:
+        """``recognizer``: the stored recognizer to search with (default: the configured one,
+        else the database's default); ``restore`` rebuilds it (``descriptors.from_state``)."""
         name = recognizer or config.recognizer or database.default_recognizer
         if name not in database.recognizers:
             raise InputError(
@@ -100,7 +104,7 @@ class MapLocalizer:
         self.verification = verification
         self.recognizer_name = name
         self.entry = database.recognizers[name]
-        self.recognizer = self.entry.recognizer()
+        self.recognizer = self.entry.recognizer(restore)
         self.positions = database.poses[:, :3, 3]
         self.correction: np.ndarray | None = None  # map <- query odometry frame, while locked
         self.failures = 0
@@ -360,14 +364,18 @@ class ScanResult:
 class ScanRelocalizer:
     """Query scans in, map poses out: odometry + places as in ``map build`` + ``MapLocalizer``."""
 
-    def __init__(self, database: MapDatabase, config: LoopmapConfig, recognizer: str | None = None) -> None:
+    def __init__(
+        self, database: MapDatabase, config: LoopmapConfig, recognizer: str | None = None, *, restore: RecognizerFactory
+    ) -> None:
         from slam.keyframes import KeyframeTracker
         from slam.odometry import make_odometry
 
         self.config = config
         self.odometry = make_odometry(config)
         self.tracker = KeyframeTracker(config.keyframes, config.mapping.voxel_size)
-        self.localizer = MapLocalizer(database, config.relocalization, config.loops.verification, recognizer)
+        self.localizer = MapLocalizer(
+            database, config.relocalization, config.loops.verification, recognizer, restore=restore
+        )
         self._odometry_seconds = [0.0, 0.0]  # wall and CPU, since the last scan with a result
 
     def add(self, scan: Scan) -> list[ScanResult]:

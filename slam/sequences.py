@@ -19,7 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
-from descriptors.base import Recognizer
+from slam.types import Recognizer
 
 FORWARD, BACKWARD = 1, -1
 

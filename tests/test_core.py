@@ -14,7 +14,7 @@ from slam.evaluation import absolute_trajectory_error
 from slam.geometry import (
     deskew, interpolate_poses, transform_points, voxel_centroids, voxel_downsample, yaw_rotation,
 )
-from slam.loops import LoopEdge
+from slam.types import LoopEdge
 
 
 def _pose(x: float, y: float = 0.0, yaw: float = 0.0) -> np.ndarray:

@@ -14,13 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from descriptors import make_recognizer
+from descriptors import from_state, make_recognizer
 from slam.config import load_config
 from slam.database import database_from_keyframes, open_database, write_database
 from slam.errors import InputError
 from slam.geometry import transform_points, voxel_downsample, yaw_rotation
-from slam.loops import Keyframe, LoopEdge
-from slam.types import Place, SourceInfo
+from slam.types import Keyframe, LoopEdge, Place, SourceInfo
 
 
 def run_map(*args: str) -> subprocess.CompletedProcess:
@@ -70,7 +69,7 @@ def test_round_trip_keeps_poses_descriptors_places_and_parameters(
     assert database.recognizers["scan-context"].state == make_recognizer("scan-context").state()
     # The extra recognizer describes the same places as a fresh one built from its state.
     mscd = database.recognizers["mscd"]
-    rebuilt = mscd.recognizer()
+    rebuilt = mscd.recognizer(from_state)
     assert np.allclose(rebuilt.describe(keyframes[2].place), mscd.descriptors[2])
     # Places: voxelized at the stored voxel, every point within half a quantum of the original.
     voxel = database.place_voxel_size
@@ -82,7 +81,8 @@ def test_round_trip_keeps_poses_descriptors_places_and_parameters(
     assert database.place_intensity is not None and len(database.place_intensity) == len(database.place_points)
     # faiss: the stored index finds each keyframe's own key first.
     entry = database.recognizers["scan-context"]
-    recognizer = entry.recognizer()
+    recognizer = entry.recognizer(from_state)
+    assert np.array_equal(entry.keys, [recognizer.retrieval_key(d) for d in entry.descriptors])
     for k in range(4):
         assert entry.search_index().search(recognizer.retrieval_key(entry.descriptors[k]), 1)[0][0] == k
     assert database.loops.tolist() == [[0, 3]]

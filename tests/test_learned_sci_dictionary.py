@@ -15,7 +15,7 @@ import torch
 from descriptors import from_state
 from descriptors.learned.sci_dictionary import SECTOR_STRIDE, PlaceDictionary, SCIDictionary
 from descriptors.learned.training import TrainingSet, TrainingSettings
-from descriptors.retrieval import KeyIndex
+from slam.retrieval import KeyIndex
 from slam.geometry import transform_points, yaw_rotation
 from slam.types import Place
 

@@ -15,8 +15,8 @@ import pytest
 
 from descriptors import from_state, make_recognizer, recognizer_names
 from descriptors.layer_selection import read_layers_file, select_effective_layers, write_layers_file
-from descriptors.retrieval import KeyIndex
-from descriptors.sequence import BACKWARD, FORWARD, compare_sequences, sequence_key
+from slam.retrieval import KeyIndex
+from slam.sequences import BACKWARD, FORWARD, compare_sequences, sequence_key
 from slam.errors import InputError
 from slam.geometry import transform_points, yaw_rotation
 from slam.types import Place

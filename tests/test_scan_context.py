@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from descriptors import make_recognizer, recognizer_names
-from descriptors.retrieval import KeyIndex
+from slam.retrieval import KeyIndex
 from slam.geometry import transform_points, yaw_rotation
 from slam.types import Place
 

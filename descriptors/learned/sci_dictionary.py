@@ -268,7 +268,7 @@ class SCIDictionary(LearnedRecognizer):
                                np.asarray(images, np.float32).reshape(len(images), -1)], axis=1)
 
     def describe(self, place: Place) -> np.ndarray:
-        # One image at a time, as `map build` asks: on one thread (as descriptors.retrieval runs
+        # One image at a time, as `map build` asks: on one thread (as slam.retrieval runs
         # faiss), since torch's thread start-up costs more than the work, and far more on a
         # busy machine (measured: 55 ms vs 1.9 s per place at a load of 10 on 2 cores).
         with one_torch_thread():

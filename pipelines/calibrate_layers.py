@@ -32,7 +32,8 @@ def calibrate_layers(
     """Run the selection and write ``out``; returns (``LayerSelection``, recognizer label)."""
     from descriptors.layer_selection import select_effective_layers, write_layers_file
     from pipelines.eval_recognition import make_spec_recognizer, parse_recognizer_spec
-    from pipelines.places import PlaceSampler, read_reference_poses, scan_progress
+    from pipelines.places import PlaceSampler, read_reference_poses
+    from pipelines.progress import progress_bar
 
     out = Path(out)
     if out.exists() and (out.is_dir() or not force):
@@ -55,8 +56,8 @@ def calibrate_layers(
     reference = read_reference_poses(poses)
     sampler = PlaceSampler(bag, reference, config, topic=topic)
     stacks, positions = [], []
-    with scan_progress(progress, f"places: {Path(bag).name}", len(sampler)) as advance:
-        for sample in sampler.samples(advance):
+    with progress_bar(f"places: {Path(bag).name}", len(sampler), progress) as bar:
+        for sample in sampler.samples(bar.advance):
             stacks.append(model.layer_stack(sample.place.points))
             positions.append(sample.position.copy())
     # Positives must be revisits, not the next keyframe (which shares most of the place's scans).

@@ -197,7 +197,8 @@ def describe_session(bag: Path, poses: Path, config: LoopmapConfig, recognizers:
                      ) -> DescribedSession:
     """Sample the places of ``bag`` at ``poses`` and describe each with every recognizer
     (place clouds are dropped once described)."""
-    from pipelines.places import PlaceSampler, read_reference_poses, scan_progress
+    from pipelines.places import PlaceSampler, read_reference_poses
+    from pipelines.progress import progress_bar
 
     reference = read_reference_poses(poses)
     sampler = PlaceSampler(bag, reference, config, topic=topic)
@@ -207,8 +208,8 @@ def describe_session(bag: Path, poses: Path, config: LoopmapConfig, recognizers:
     keys: dict[str, list[np.ndarray]] = {label: [] for label in recognizers}
     seconds = dict.fromkeys(recognizers, 0.0)
     start = time.perf_counter()
-    with scan_progress(progress, f"{title}: {Path(bag).parent.name}/{Path(bag).name}", len(sampler)) as advance:
-        for sample in sampler.samples(advance):
+    with progress_bar(f"{title}: {Path(bag).parent.name}/{Path(bag).name}", len(sampler), progress) as bar:
+        for sample in sampler.samples(bar.advance):
             stamps.append(sample.stamp_ns)
             positions.append(sample.position.copy())
             for label, recognizer in recognizers.items():

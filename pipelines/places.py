@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -186,18 +185,3 @@ class PlaceSampler:
                 f"no scan of {self.source.info.path} lies within the poses of {self.reference.path} "
                 f"({first:.3f} s to {last:.3f} s): do the bag and the pose file belong together?"
             )
-
-
-@contextmanager
-def scan_progress(enabled: bool, title: str, total: int) -> Iterator[Callable[[], None] | None]:
-    """A progress bar over the scans of a sampling pass (on stderr); yields its ``advance``."""
-    if not enabled:
-        yield None
-        return
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    columns = (TextColumn(title), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
-        task = bar.add_task("scans", total=total or None)
-        yield lambda: bar.advance(task)

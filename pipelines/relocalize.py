@@ -258,13 +258,7 @@ class RelocalizePipeline:
 
     @contextmanager
     def _progress_bar(self):
-        if not self.progress:
-            yield lambda: None
-            return
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+        from pipelines.progress import progress_bar
 
-        columns = (TextColumn("map relocalize"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-        with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
-            task = bar.add_task("scans", total=len(self.source) or None)
-            yield lambda: bar.advance(task)
+        with progress_bar("map relocalize", len(self.source), self.progress) as bar:
+            yield bar.advance

@@ -61,13 +61,14 @@ def sample_training_set(recognizer, sessions: Sequence[tuple[Path, Path]], confi
                         topic: str | None = None, progress: bool = True):
     """Prepared inputs of every place of every session (``TrainingSet``) and what sampling saw."""
     from descriptors.learned.training import TrainingSet
-    from pipelines.places import PlaceSampler, read_reference_poses, scan_progress
+    from pipelines.places import PlaceSampler, read_reference_poses
+    from pipelines.progress import progress_bar
 
     inputs, positions, session_ids, stamps, counts = [], [], [], [], []
     for index, (bag, poses) in enumerate(sessions):
         sampler = PlaceSampler(bag, read_reference_poses(poses), config, topic=topic)
-        with scan_progress(progress, f"places of {Path(bag).name}", len(sampler)) as advance:
-            for sample in sampler.samples(advance):
+        with progress_bar(f"places of {Path(bag).name}", len(sampler), progress) as bar:
+            for sample in sampler.samples(bar.advance):
                 inputs.append(recognizer.prepare(sample.place))
                 positions.append(sample.position)
                 session_ids.append(index)
@@ -138,16 +139,9 @@ def _training_keys() -> set[str]:
 
 @contextmanager
 def _loss_progress(enabled: bool, title: str) -> Iterator[TrainingProgress | None]:
-    """A rich bar over training steps showing the running loss (stderr), like
-    ``pipelines.places.scan_progress``; yields the training's progress callback."""
-    if not enabled:
-        yield None
-        return
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    """A bar over training steps showing the running loss (stderr); yields the training's
+    progress callback, None when not ``enabled``."""
+    from pipelines.progress import progress_bar
 
-    columns = (TextColumn(title), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]:.4f}"),
-               TimeRemainingColumn())
-    with Progress(*columns, console=Console(stderr=True), transient=True) as bar:
-        task = bar.add_task("steps", total=None, loss=float("nan"))
-        yield lambda done, total, loss: bar.update(task, completed=done, total=total, loss=loss)
+    with progress_bar(title, None, enabled, loss=float("nan")) as bar:
+        yield (lambda done, total, loss: bar.update(done, total, loss=loss)) if enabled else None

@@ -8,7 +8,6 @@ the map, map.db and the summary, and the report (``pipelines.report``).
 
 from __future__ import annotations
 
-import csv
 import json
 import time
 from collections import defaultdict
@@ -21,15 +20,6 @@ from slam.config import LoopmapConfig
 from slam.errors import InputError
 from slam.geometry import rotation_angle
 from slam.types import SourceInfo
-
-DEGENERACY_COLUMNS = (
-    "scan_index", "stamp", "eig_min", "eig_max", "weak_x", "weak_y", "weak_z", "degenerate",
-)
-LOOP_COLUMNS = (
-    "query_id", "match_id", "query_stamp", "match_stamp", "distance", "yaw",
-    "fitness", "rmse", "accepted", "reason",
-)
-
 
 def default_output_dir(input_path: Path) -> Path:
     """``<input>_loopmap`` beside the input (a bag folder, a bag file or a scan folder)."""
@@ -210,6 +200,7 @@ class BuildPipeline:
     def _write_trajectories_and_loops(self, staging: Path) -> None:
         """The outputs known once the graph is optimized: all the report reads but the map
         and the summary."""
+        from pipelines.build_outputs import write_degeneracy, write_loop_details, write_loops
         from slam.graph import write_g2o
         from slam.trajectory import write_tum
 
@@ -218,13 +209,13 @@ class BuildPipeline:
         write_tum(staging / "trajectory.tum", stamps, self.optimized_poses)
         write_tum(staging / "odometry.tum", stamps, self.odometry_poses)
         write_tum(staging / "keyframes.tum", np.array([kf.stamp_ns for kf in keyframes]), self.graph.poses)
-        self._write_loops(staging / "loops.csv")
+        write_loops(staging / "loops.csv", self.loops)
         write_g2o(
             staging / "graph.g2o", self.graph.poses, self.keyframe_odometry, self.loops,
             self.config.graph, self.config.loops.verification, self.odometry_shapes,
         )
-        self._write_degeneracy(staging / "degeneracy.csv")
-        self._write_loop_details(staging / "loops_detail.json")
+        write_degeneracy(staging / "degeneracy.csv", self.scan_indices, self.scan_stamps, self.scan_constraints)
+        write_loop_details(staging / "loops_detail.json", self.loops, self.graph.loop_weights)
         (staging / "config.yaml").write_text(self.config.to_yaml())
 
     def _write_map_and_summary(self, staging: Path) -> None:
@@ -252,49 +243,6 @@ class BuildPipeline:
         )
         write_database(path, database)
 
-    def _write_degeneracy(self, path: Path) -> None:
-        """Per scan, how well its registration constrained translation (GICP backend only)."""
-        if not any(c is not None for c in self.scan_constraints):
-            return
-        with open(path, "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(DEGENERACY_COLUMNS)
-            for index, stamp, constraint in zip(self.scan_indices, self.scan_stamps, self.scan_constraints):
-                if constraint is None:
-                    continue
-                writer.writerow([
-                    index, f"{stamp * 1e-9:.9f}", f"{constraint.eigenvalues[0]:.6g}",
-                    f"{constraint.eigenvalues[2]:.6g}", *(f"{v:.4f}" for v in constraint.weak_direction),
-                    int(constraint.degenerate),
-                ])
-
-    def _degeneracy_summary(self) -> dict | None:
-        constraints = [c for c in self.scan_constraints if c is not None]
-        if not constraints:
-            return None
-        ratios = np.array([c.ratio for c in constraints])
-        return {
-            "scans_analysed": len(constraints),
-            "degenerate_scans": int(sum(c.degenerate for c in constraints)),
-            "degenerate_share": round(float(np.mean([c.degenerate for c in constraints])), 4),
-            "median_ratio": round(float(np.median(ratios)), 5),
-            "threshold_ratio": self.config.odometry.degenerate_ratio,
-        }
-
-    def _write_loops(self, path: Path) -> None:
-        with open(path, "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(LOOP_COLUMNS)
-            for edge in self.loops:
-                writer.writerow([
-                    edge.query_id, edge.match_id, f"{edge.query_stamp_ns * 1e-9:.9f}",
-                    f"{edge.match_stamp_ns * 1e-9:.9f}", f"{edge.distance:.5f}",
-                    "" if edge.yaw is None else f"{edge.yaw:.5f}",
-                    "" if np.isnan(edge.fitness) else f"{edge.fitness:.4f}",
-                    "" if np.isnan(edge.rmse) else f"{edge.rmse:.4f}",
-                    int(edge.accepted), edge.reason,
-                ])
-
     # The report is derived from the other outputs: a failure in it must not throw away the
     # map (`map report OUT_DIR` can write it again).
     def _write_report(self, staging: Path) -> None:
@@ -313,24 +261,9 @@ class BuildPipeline:
         print(f"warning: report.html not written ({type(exc).__name__}: {exc}); "
               f"run `map report {self.out_dir}`", file=sys.stderr)
 
-    def _write_loop_details(self, path: Path) -> None:
-        """What the report needs beyond loops.csv, row for row: the measured relative pose of
-        each verified candidate (match <- query, TUM order ``x y z qx qy qz qw``) and the
-        graph's weight of each accepted loop (GNC: near 0 = overruled by the graph)."""
-        from slam.trajectory import poses_to_tum_rows
-
-        weights = iter(self.graph.loop_weights)
-        rows = []
-        for edge in self.loops:
-            measured = None
-            if not np.isnan(edge.fitness):
-                measured = [round(float(v), 9) for v in poses_to_tum_rows([0], edge.transform[None])[0, 1:]]
-            weight = next(weights, 1.0) if edge.accepted else None
-            rows.append({"query_id": edge.query_id, "match_id": edge.match_id, "measured": measured, "graph_weight": weight})
-        path.write_text(json.dumps({"format": "loopmap-loops-detail-1", "loops": rows}) + "\n")
-
     def _summary(self) -> dict:
         import slam
+        from pipelines.build_outputs import degeneracy_summary
 
         info: SourceInfo = self.source.info
         final_correction = self.graph.poses[-1] @ np.linalg.inv(self.keyframe_odometry[-1])
@@ -356,7 +289,7 @@ class BuildPipeline:
                 "final_error": self.graph.final_error,
                 "iterations": self.graph.iterations,
             },
-            "degeneracy": self._degeneracy_summary(),
+            "degeneracy": degeneracy_summary(self.scan_constraints, self.config.odometry.degenerate_ratio),
             "map_points": int(len(self.map_points)),
             "stage_seconds": {k: round(v, 3) for k, v in self.timer.seconds.items()},
             "wall_seconds": round(self.wall_time, 3),
@@ -365,38 +298,12 @@ class BuildPipeline:
             "version": slam.__version__,
         }
         if self.ground_truth is not None:
-            summary["ground_truth"] = self._ground_truth_errors()
+            from slam.evaluation import build_errors
+
+            trajectories = {"odometry": self.odometry_poses, "optimized": self.optimized_poses}
+            errors = build_errors(np.array(self.scan_stamps), trajectories, self.loops, self.ground_truth)
+            summary["ground_truth"] = {**errors, "path": str(self.ground_truth_path)}
         return summary
-
-    def _ground_truth_errors(self) -> dict:
-        from slam.evaluation import absolute_trajectory_error
-
-        stamps = np.array(self.scan_stamps)
-        result = {}
-        for name, poses in (("odometry", self.odometry_poses), ("optimized", self.optimized_poses)):
-            error = absolute_trajectory_error((stamps, poses), self.ground_truth)
-            result[f"{name}_ate_rmse_m"] = round(error.rmse, 4)
-            result[f"{name}_ate_max_m"] = round(error.max, 4)
-        result["false_loops"] = self._false_loops()
-        result["path"] = str(self.ground_truth_path)
-        return result
-
-    def _false_loops(self, threshold_m: float = 3.0) -> int:
-        """Accepted loops whose two keyframes are more than ``threshold_m`` apart in truth."""
-        from slam.geometry import interpolate_poses
-
-        gt_stamps, gt_poses = self.ground_truth
-        origin = gt_stamps[0]
-        count = 0
-        for edge in self.loops:
-            if not edge.accepted:
-                continue
-            a, b = interpolate_poses(
-                (gt_stamps - origin) * 1e-9, gt_poses,
-                (np.array([edge.query_stamp_ns, edge.match_stamp_ns]) - origin) * 1e-9,
-            )
-            count += int(np.linalg.norm(a[:3, 3] - b[:3, 3]) > threshold_m)
-        return count
 
     @contextmanager
     def _progress_bar(self):

@@ -265,3 +265,39 @@ def wrong_loops(
 ) -> list[LoopError]:
     """The loops whose measurement misses the truth by more than either bound."""
     return [e for e in errors if e.wrong(max_translation_m, max_rotation_deg)]
+
+
+# An accepted loop whose two keyframes lie farther apart than this in the ground truth joins
+# places that are not the same: a false loop (the report's label, the build's count).
+FALSE_LOOP_M = 3.0
+
+
+def false_loops(loops: Sequence, gt: Trajectory, threshold_m: float = FALSE_LOOP_M) -> int:
+    """How many accepted ``slam.types.LoopEdge`` s join keyframes more than ``threshold_m``
+    apart in ``gt`` (interpolated at the two stamps, clamped at its ends)."""
+    from slam.geometry import interpolate_poses
+
+    gt_stamps, gt_poses = gt
+    origin = gt_stamps[0]
+    count = 0
+    for edge in loops:
+        if not edge.accepted:
+            continue
+        a, b = interpolate_poses(
+            (gt_stamps - origin) * 1e-9, gt_poses,
+            (np.array([edge.query_stamp_ns, edge.match_stamp_ns]) - origin) * 1e-9,
+        )
+        count += int(np.linalg.norm(a[:3, 3] - b[:3, 3]) > threshold_m)
+    return count
+
+
+def build_errors(stamps_ns: np.ndarray, trajectories: dict[str, np.ndarray], loops: Sequence, gt: Trajectory) -> dict:
+    """summary.json's ``ground_truth`` of a build: the ATE RMSE and maximum (m, SE(3)-aligned)
+    of each of ``trajectories`` (name -> (K,4,4) poses at ``stamps_ns``) and the false loops."""
+    result = {}
+    for name, poses in trajectories.items():
+        error = absolute_trajectory_error((stamps_ns, poses), gt)
+        result[f"{name}_ate_rmse_m"] = round(error.rmse, 4)
+        result[f"{name}_ate_max_m"] = round(error.max, 4)
+    result["false_loops"] = false_loops(loops, gt)
+    return result

@@ -315,7 +315,7 @@ def write_map_products(
         occupancy = occupancy_grid(
             points, height, resolution=grid.resolution, ground_tolerance=grid.ground_tolerance,
             obstacle_min_height=grid.obstacle_min_height, robot_height=grid.robot_height,
-            fill_radius=max(config.mapping.voxel_size, grid.resolution),
+            fill_radius=grid.fill_radius,
         )
         write_grid(staging, occupancy)
         products["grid"] = occupancy.counts()

@@ -199,6 +199,9 @@ class GridConfig(_Section):
     ground_tolerance: float = Field(0.15, ge=0, description="points this close to the fitted ground are ground (m)")
     obstacle_min_height: float = Field(0.25, gt=0, description="above the ground; lower points are traversable (m)")
     robot_height: float = Field(1.5, gt=0, description="above the ground; higher points are no obstacle (m)")
+    fill_radius: float = Field(
+        0.3, ge=0, description="gaps in the observed ground up to twice this wide are free (m): between a LiDAR's ground rings"
+    )
     trunks: bool = Field(False, description="also write trunks.csv: trunk positions and rows (orchards)")
     trunk_band: tuple[float, float] = Field(
         (0.35, 0.65), description="height above the ground where trunks are looked for: above weeds, below the canopy (m)"

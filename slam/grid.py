@@ -5,9 +5,10 @@ Heights are above the fitted ground (``slam.ground``), so a slope is neither an 
 hides one. Occupied: at least ``min_obstacle_points`` points between ``obstacle_min_height``
 (above grass and clods) and ``robot_height`` (what the robot would hit; a canopy or a
 ceiling above it is not an obstacle). Free: ground observed in the cell, and no obstacle. The
-map keeps one point per map voxel, so at a grid finer than the voxel the ground points leave
-gaps between them: the observed-ground mask is closed (dilated, then eroded) by
-``fill_radius``, which fills those gaps without growing the free area past its edge.
+ground points leave gaps between them (one point per map voxel, and the rings a spinning
+LiDAR draws on the ground are tens of centimetres apart a few metres out): the
+observed-ground mask is closed (dilated, then eroded) by ``fill_radius``, which fills gaps up
+to twice that wide without growing the free area past its edge.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def occupancy_grid(
     obstacle_min_height: float = 0.25,
     robot_height: float = 1.5,
     min_obstacle_points: int = 2,
-    fill_radius: float = 0.15,
+    fill_radius: float = 0.3,
     margin: float = 1.0,
 ) -> OccupancyGrid:
     """The grid of a map cloud, given each point's height above the ground (see the module

@@ -2,13 +2,11 @@
 
 Trunks: the map points in a height band above the ground (``slam.ground``) that is clear of
 grass and weeds below and of the canopy above (0.35-0.65 m by default: a trained apple
-trunk's clear stem), linked into clusters by ``link_distance`` (only points in a vertical stem of points: see
-``detect_trunks``); a cluster is a trunk when it
-is trunk-sized (every point within ``max_radius`` of its centre), has ``min_points`` points
-and rises through at least half the band (a weed tuft poking into its bottom does not). Its
-centre is a least-squares circle fit (Kasa) where the points go round enough of the trunk to
-fix one, else their centroid (a trunk seen from one side; biased towards the sensor by less
-than its radius).
+trunk's clear stem), linked into clusters by ``link_distance`` (only the points of vertical
+stems: see ``detect_trunks``); a cluster is a trunk when it is trunk-sized (90 % of its points within ``max_radius`` of its centre), has ``min_points``
+points, rises through 40 % of the band (a weed tuft poking into its bottom does not)
+and has a canopy above it (fence posts have none). Its centre and radius are medians of its
+points (see ``_trunk_centre``): rough at the map voxel's resolution.
 
 Rows: the along-row direction is the dominant orientation of each trunk's links to its two
 nearest trunks (neighbours in a row stand closer than rows do: the doubled-angle mean of
@@ -45,8 +43,13 @@ def detect_trunks(
     min_points: int = 3,
     row_gap: float = 0.5,
     min_row_trunks: int = 3,
+    canopy_band: tuple[float, float] = (1.8, 3.5),
+    canopy_radius: float = 0.6,
+    min_canopy_points: int = 10,
 ) -> Trunks:
-    """Trunks and their rows (see the module docstring)."""
+    """Trunks and their rows (see the module docstring). A stem is a trunk only with a
+    canopy over it: ``min_canopy_points`` map points in ``canopy_band`` within
+    ``canopy_radius`` of its centre (0: no such check), which fence and gate posts lack."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -68,7 +71,7 @@ def detect_trunks(
     for a, b in (pairs.T, pairs.T[::-1]):
         np.maximum.at(top, a, h[b])
         np.minimum.at(bottom, a, h[b])
-    vertical = top - bottom >= 0.5 * (high - low)
+    vertical = top - bottom >= 0.4 * (high - low)
     xy, h = xy[vertical], h[vertical]
     if len(xy) < min_points:
         return empty
@@ -81,40 +84,39 @@ def detect_trunks(
     for members in np.split(order, starts[1:]):
         if len(members) < min_points:
             continue
-        if h[members].max() - h[members].min() < 0.5 * (high - low):
+        if h[members].max() - h[members].min() < 0.4 * (high - low):
             continue
         fit = _trunk_centre(xy[members])
-        if fit is None or np.linalg.norm(xy[members] - fit[0], axis=1).max() > max_radius:
+        # Trunk-sized: a stray weed blade linked to it may stick out, 90 % of it may not.
+        if np.percentile(np.linalg.norm(xy[members] - fit[0], axis=1), 90) > max_radius:
             continue
         centres.append(fit[0])
         radii.append(fit[1])
         sizes.append(len(members))
     if not centres:
         return empty
-    centres = np.array(centres)
+    centres, radii, sizes = np.array(centres), np.array(radii), np.array(sizes, dtype=np.int64)
+    if min_canopy_points > 0:
+        all_points = np.asarray(points, dtype=np.float64)
+        above = (height_above >= canopy_band[0]) & (height_above <= canopy_band[1])
+        canopy = cKDTree(all_points[above, :2]).query_ball_point(centres, canopy_radius, return_length=True) \
+            if above.any() else np.zeros(len(centres), dtype=np.int64)
+        keep = np.asarray(canopy) >= min_canopy_points
+        centres, radii, sizes = centres[keep], radii[keep], sizes[keep]
+        if not len(centres):
+            return empty
     rows, direction = assign_rows(centres, row_gap=row_gap, min_row_trunks=min_row_trunks)
-    return Trunks(centres, np.array(radii), np.array(sizes, dtype=np.int64), rows, direction)
+    return Trunks(centres, radii, sizes, rows, direction)
 
 
-def _trunk_centre(xy: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """(centre, radius) of a cluster: the Kasa circle fit when the points span at least a
-    third of a circle round it with a plausible radius, else the centroid and the points'
-    RMS distance from it."""
-    centroid = xy.mean(axis=0)
-    if len(xy) >= 5:
-        d = xy - centroid
-        A = np.column_stack([2 * d, np.ones(len(d))])
-        b = (d * d).sum(axis=1)
-        solution, *_ = np.linalg.lstsq(A, b, rcond=None)
-        centre = centroid + solution[:2]
-        radius_sq = solution[2] + solution[:2] @ solution[:2]
-        if radius_sq > 0:
-            radius = float(np.sqrt(radius_sq))
-            angles = np.sort(np.arctan2(*(xy - centre).T[::-1]))
-            largest_gap = np.max(np.diff(np.concatenate([angles, angles[:1] + 2 * np.pi])))
-            if 0.02 <= radius <= 0.3 and largest_gap <= 2 * np.pi * 2 / 3:
-                return centre, radius
-    return centroid, float(np.sqrt(((xy - centroid) ** 2).sum(axis=1).mean()))
+def _trunk_centre(xy: np.ndarray) -> tuple[np.ndarray, float]:
+    """(centre, radius) of a cluster: the coordinate-wise median and the median distance
+    from it. At the map's one point per voxel (0.125 m against a 5 cm trunk) a circle fit
+    has too few points on the bark: on a simulated orchard's build (tests/test_grid.py) it
+    put the centres 4.5 cm off (median) and doubled the 5 cm radii, where the medians are
+    3.8 cm off and 1.9 cm off the radius."""
+    centre = np.median(xy, axis=0)
+    return centre, float(np.median(np.linalg.norm(xy - centre, axis=1)))
 
 
 def assign_rows(xy: np.ndarray, row_gap: float = 0.5, min_row_trunks: int = 3) -> tuple[np.ndarray, np.ndarray | None]:

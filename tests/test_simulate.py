@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from pipelines.simulate import run_simulate
 from slam.errors import LoopmapError
+from slam.simulator.scenario import RANDOM_CHOICES, RANDOM_RANGES
 from slam.simulator.session import Simulation, SimulationConfig
 from slam.simulator.world import (
     CANOPY_MATERIALS,
@@ -341,6 +342,73 @@ def test_random_scenarios_are_deterministic_per_seed() -> None:
     assert random_scenario(5).to_yaml() == random_scenario(5).to_yaml()
     texts = {random_scenario(seed).to_yaml() for seed in range(20)}
     assert len(texts) == 20  # every seed its own scenario
+
+
+def _drawn_values(scenario) -> list[tuple[str, object]]:
+    """(range key, value) of every value a random scenario draws (see RANDOM_RANGES)."""
+    platform = "handheld" if scenario.motion.swing > 0 else "robot"
+    values: list[tuple[str, object]] = [("route.scans", scenario.scans), ("route.cruises", scenario.cruises),
+                                        ("route.cruise_offset", scenario.cruise_offset),
+                                        ("sensor.range_noise", scenario.sensor_setup.range_noise),
+                                        ("sensor.dropout", scenario.sensor_setup.dropout)]
+    for key in ("max_speed", "max_turn_rate", "max_accel", "max_lateral_accel", "mount_height", "mount_pitch", "mount_roll"):
+        values.append((f"{platform}.{key}", scenario.vehicle[key]))
+    motion = scenario.motion
+    values += [("motion.stops", motion.stops), ("motion.stop_duration", motion.stop_duration),
+               ("motion.reversal_length", motion.reversal_length), (f"{platform}.reversals", motion.reversals)]
+    if platform == "handheld":
+        values += [("handheld.swing", motion.swing), ("handheld.swing_hz", motion.swing_hz), ("handheld.bob", motion.bob)]
+    else:
+        values += [("robot.vibration", motion.vibration)]
+    for key, value in scenario.layout.items():
+        if key in ("turn_style", "landmarks"):
+            continue
+        group = scenario.world if scenario.world == "indoor" else (
+            scenario.world if f"{scenario.world}.{key}" in RANDOM_RANGES else "block")
+        values.append((f"{group}.{key}", value))
+    return values
+
+
+def test_every_drawn_value_lies_in_its_documented_range() -> None:
+    """200 seeds, drawing only: each value within RANDOM_RANGES, and docs/simulator.md lists every range."""
+    from slam.simulator.scenario import random_scenario
+
+    seen: dict[str, set] = {"world": set(), "sensor": set(), "rate_hz": set(), "season": set(), "turn_style": set(),
+                            "platform": set(), "per_point_time": set(), "landmarks": set()}
+    for seed in range(200):
+        scenario = random_scenario(seed)
+        scenario.check()
+        for key, value in _drawn_values(scenario):
+            low, high = RANDOM_RANGES[key]
+            assert low - 1e-9 <= value <= high + 1e-9, (seed, key, value)
+        seen["world"].add(scenario.world)
+        seen["sensor"].add(scenario.sensor)
+        seen["rate_hz"].add(f"{scenario.sensor_setup.rate_hz:g}")
+        seen["season"].add(scenario.season)
+        seen["platform"].add("handheld" if scenario.motion.swing > 0 else "robot")
+        seen["per_point_time"].add(scenario.sensor_setup.per_point_time)
+        if scenario.world != "indoor":
+            seen["turn_style"].add(scenario.layout["turn_style"])
+            seen["landmarks"].add(scenario.layout["landmarks"])
+    for key in ("world", "sensor", "rate_hz", "season", "turn_style", "platform"):
+        assert seen[key] == set(RANDOM_CHOICES[key]), key  # every kind is drawn by some seed
+    assert seen["per_point_time"] == {True, False} and seen["landmarks"] == {True, False}
+    docs = (Path(__file__).parents[1] / "docs" / "simulator.md").read_text()
+    missing = [key for key in [*RANDOM_RANGES, *RANDOM_CHOICES] if f"`{key}`" not in docs]
+    assert not missing, f"docs/simulator.md does not list {missing}"
+
+
+@pytest.mark.parametrize("seed", [1, 4, 22])  # a vineyard with a Livox at 20 Hz and no per-point
+def test_random_scenarios_build_and_cast(seed: int) -> None:  # time; a hand-held orchard; an office with people
+    from slam.simulator.scenario import random_scenario
+
+    scenario = random_scenario(seed).resolved()
+    simulation = Simulation(scenario)
+    assert simulation.n_scans == scenario.scans >= 150
+    scan = simulation.scan(min(60, simulation.n_scans - 1))
+    assert len(scan.points) > 1000
+    assert (scan.time is None) == (not scenario.sensor_setup.per_point_time)
+    assert simulation.preset.rate_hz == scenario.sensor_setup.rate_hz
 
 
 def test_randomized_run_replays_byte_identically(tmp_path: Path) -> None:

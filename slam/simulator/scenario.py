@@ -209,44 +209,91 @@ def load_scenario(path: Path) -> Scenario:
 # ---------------------------------------------------------------------------------------------
 # Randomized scenarios
 
-# Every range drawn (docs/simulator.md, "Randomized scenarios", lists the same table); the
-# tests check each drawn value against it.
+# Every range drawn, by group (docs/simulator.md, "Randomized scenarios", lists the same
+# table; the tests check every drawn value against it).  Integers are inclusive.
 RANDOM_RANGES: dict[str, tuple[float, float]] = {
-    "scans": (150, 600),
-    "max_speed": (0.3, 2.5),
-    "max_turn_rate": (0.3, float(np.deg2rad(60.0))),
-    "max_accel": (0.3, 1.5),
-    "max_lateral_accel": (0.5, 2.0),
-    "mount_height": (0.5, 2.0),
-    "mount_pitch": (-10.0, 20.0),
-    "mount_roll": (-5.0, 5.0),
-    "range_noise": (0.005, 0.04),
-    "dropout": (0.0, 0.1),
-    "row_spacing": (2.5, 6.0),
-    "row_length": (20.0, 150.0),
-    "tree_spacing": (0.8, 5.0),
-    "post_spacing": (5.0, 15.0),
-    "tree_height": (2.5, 4.5),
-    "terrain_relief": (0.0, 2.0),
-    "grass_density": (0.0, 10.0),
-    "ground_roughness": (0.01, 0.06),
-    "rows": (2, 8),
-    "corridor_width": (1.6, 4.0),
-    "ring_length": (20.0, 80.0),
-    "ring_width": (10.0, 30.0),
-    "bay": (3.6, 15.0),
-    "cabinets_per_10m": (0.0, 3.0),
-    "ceiling_height": (2.4, 4.0),
-    "cruises": (1, 3),
+    "route.scans": (150, 600),
+    "route.cruises": (1, 3),
+    "route.cruise_offset": (0.0, 0.4),
+    "sensor.range_noise": (0.005, 0.04),
+    "sensor.dropout": (0.0, 0.1),
+    # Ground robot.
+    "robot.max_speed": (0.3, 2.5),
+    "robot.max_turn_rate": (0.3, float(np.deg2rad(60.0))),
+    "robot.max_accel": (0.3, 1.5),
+    "robot.max_lateral_accel": (0.5, 2.0),
+    "robot.mount_height": (0.5, 2.0),
+    "robot.mount_pitch": (-10.0, 20.0),
+    "robot.mount_roll": (-5.0, 5.0),
+    "robot.vibration": (0.0, 1.0),
+    "robot.reversals": (0, 2),
+    # A person walking with the sensor.
+    "handheld.max_speed": (0.5, 1.6),
+    "handheld.max_turn_rate": (0.5, float(np.deg2rad(60.0))),
+    "handheld.max_accel": (0.3, 0.8),
+    "handheld.max_lateral_accel": (0.5, 1.5),
+    "handheld.mount_height": (1.1, 1.6),
+    "handheld.mount_pitch": (-10.0, 20.0),
+    "handheld.mount_roll": (-5.0, 5.0),
+    "handheld.swing": (2.0, 10.0),
+    "handheld.swing_hz": (0.8, 1.0),
+    "handheld.bob": (0.01, 0.04),
+    "handheld.reversals": (0, 1),
+    "motion.stops": (0, 3),
+    "motion.stop_duration": (1.0, 5.0),
+    "motion.reversal_length": (0.5, 3.0),
+    # Orchards and vineyards.
+    "orchard.row_spacing": (2.5, 6.0),
+    "vineyard.row_spacing": (2.5, 4.0),
+    "orchard.tree_spacing": (0.8, 5.0),
+    "vineyard.tree_spacing": (0.8, 2.0),
+    "orchard.tree_height": (2.5, 4.5),
+    "vineyard.tree_height": (1.5, 2.5),
+    "block.row_length": (20.0, 150.0),
+    "block.rows": (2, 8),
+    "block.post_spacing": (5.0, 15.0),
+    "block.canopy_density": (0.5, 1.3),
+    "block.missing_trees": (0.0, 0.3),
+    "block.grass_density": (0.0, 10.0),
+    "block.grass_height": (0.3, 3.0),
+    "block.ground_roughness": (0.01, 0.06),
+    "block.terrain_relief": (0.0, 2.0),
+    "block.bumps": (0.0, 3.0),
+    "block.slope": (0.0, 10.0),
+    "block.slope_azimuth": (0.0, 360.0),
+    "block.headland": (3.0, 15.0),
+    "block.turn_radius": (2.0, 10.0),
+    "block.aisle_overshoot": (0.5, 3.0),
+    "block.turn_transition": (0.3, 1.5),
+    # Office floors.
+    "indoor.corridor_width": (1.5, 4.0),
+    "indoor.ring_length": (20.0, 120.0),
+    "indoor.ring_width": (10.0, 30.0),
+    "indoor.ceiling_height": (2.4, 4.0),
+    "indoor.bay": (3.6, 15.0),
+    "indoor.cabinets_per_10m": (0.0, 3.0),
+    "indoor.wall_item_spacing": (2.0, 40.0),
+    "indoor.glass_share": (0.0, 0.8),
+    "indoor.hall_length": (0.0, 30.0),
+    "indoor.people": (0, 8),
 }
-RANDOM_WORLDS = {"orchard": 0.6, "indoor": 0.4}
-RANDOM_SENSORS = {"vlp16": 0.3, "hdl32": 0.25, "os1-64": 0.25, "livox": 0.2}
+RANDOM_CHOICES: dict[str, dict[str, float]] = {  # value: probability
+    "world": {"orchard": 0.4, "vineyard": 0.25, "indoor": 0.35},
+    "platform": {"robot": 0.7, "handheld": 0.3},
+    "sensor": {"vlp16": 0.28, "hdl32": 0.24, "os1-64": 0.24, "livox": 0.24},
+    "rate_hz": {"10": 0.65, "20": 0.35},
+    "season": {"spring": 1 / 3, "summer": 1 / 3, "autumn": 1 / 3},
+    "turn_style": {"u": 1 / 3, "bulb": 1 / 3, "three-point": 1 / 3},
+}
 STREAM_SCENARIO = 0x5CE0
+MAX_HEADLAND_M = RANDOM_RANGES["block.headland"][1]
 
 
-def _uniform(rng: np.random.Generator, key: str) -> float:
-    low, high = RANDOM_RANGES[key]
-    return float(np.round(rng.uniform(low, high), 4))
+def _uniform(rng: np.random.Generator, key: str, low: float | None = None, high: float | None = None) -> float:
+    """A value of range ``key`` (optionally narrowed to [low, high]), rounded to 0.1 mm."""
+    lo, hi = RANDOM_RANGES[key]
+    lo, hi = max(lo, low if low is not None else lo), min(hi, high if high is not None else hi)
+    return float(np.clip(np.round(rng.uniform(lo, max(lo, hi)), 4), lo, max(lo, hi)))
 
 
 def _integer(rng: np.random.Generator, key: str) -> int:
@@ -254,10 +301,16 @@ def _integer(rng: np.random.Generator, key: str) -> int:
     return int(rng.integers(int(low), int(high) + 1))
 
 
-def _choice(rng: np.random.Generator, weights: dict[str, float]) -> str:
+def _choice(rng: np.random.Generator, key: str, allowed: tuple[str, ...] | None = None) -> str:
+    weights = {k: v for k, v in RANDOM_CHOICES[key].items() if allowed is None or k in allowed}
     names = list(weights)
     p = np.array([weights[n] for n in names], dtype=np.float64)
     return str(names[int(rng.choice(len(names), p=p / p.sum()))])
+
+
+def _maybe(rng: np.random.Generator, probability: float, value: float, otherwise: float = 0.0) -> float:
+    """``value`` with ``probability``, else ``otherwise`` (the random draw happens either way)."""
+    return value if rng.random() < probability else otherwise
 
 
 def _turn_speed(vehicle: dict[str, float], radius: float) -> float:
@@ -279,71 +332,130 @@ def estimated_duration(world: str, layout: dict[str, Any], vehicle: dict[str, fl
     spacing, length = layout["row_spacing"], layout["row_length"]
     radius = layout.get("turn_radius") or spacing / 2
     aisles = layout["rows"] + 1 - (layout["rows"] + 1) % 2
-    straight = cruises * aisles * (length + 3.0) + 4.0 + (cruises - 1) * layout["rows"] * spacing
-    turn_length = np.pi * radius + max(spacing - 2 * radius, 0.0)
+    overshoot = layout.get("aisle_overshoot", 1.5)
+    straight = cruises * aisles * (length + 2 * overshoot) + 4.0 + (cruises - 1) * layout["rows"] * spacing
+    turn_length = np.pi * radius + abs(spacing - 2 * radius)
     turns = cruises * (aisles - 1) + 2 * (cruises - 1)
     return float(straight / speed + turns * turn_length / _turn_speed(vehicle, radius) + start_stop)
 
 
+def _headland_turns(rng: np.random.Generator, spacing: float) -> dict[str, Any]:
+    """Turn style, radius (2-10 m), overshoot, landmarks and a headland (<= 15 m) that holds them."""
+    overshoot = _uniform(rng, "block.aisle_overshoot")
+    transition = _uniform(rng, "block.turn_transition")
+    landmarks = bool(rng.random() < 0.7)
+    band = 4.9 if landmarks else 0.3  # what the landmarks (or the fence) need beyond the turns
+    room = MAX_HEADLAND_M - band - overshoot - transition / 2
+    omega_max = (room - 0.8) / (1 + np.sqrt(3.0))  # U- and bulb turns leave room for an omega loop
+    styles = []
+    if spacing / 2 >= 2.0 and omega_max >= 2.0:
+        styles.append("u")
+    if omega_max >= max(2.0, spacing / 2 + 0.05):
+        styles.append("bulb")
+    styles.append("three-point")  # fits any headland of the range with a 2 m radius
+    style = _choice(rng, "turn_style", tuple(styles))
+    if style == "u":
+        radius = _uniform(rng, "block.turn_radius", high=min(spacing / 2, omega_max))
+    elif style == "bulb":
+        radius = _uniform(rng, "block.turn_radius", low=spacing / 2 + 0.05, high=omega_max)
+    else:
+        radius = _uniform(rng, "block.turn_radius", high=room - 1.0)
+    layout = {"turn_style": style, "turn_radius": radius, "aisle_overshoot": overshoot, "turn_transition": transition,
+              "landmarks": landmarks}
+    from slam.simulator.world import OrchardLayout
+
+    need = OrchardLayout(row_spacing=spacing, **layout).min_headland
+    layout["headland"] = float(np.ceil(rng.uniform(need, max(need, MAX_HEADLAND_M)) * 100) / 100)
+    return layout
+
+
 def random_scenario(seed: int) -> Scenario:
-    """A whole scenario drawn from ``seed``: world kind, layout, season, sensor, vehicle, route.
+    """A whole scenario drawn from ``seed``: world kind, layout, season, sensor, platform, motion, route.
 
     Deterministic: the same seed gives the same scenario (and so the same bag).  The layout is
     sized so that the route takes about the drawn number of scans (150-600): small enough to map
     in well under a minute, and where it fits, long enough to come back to where it started.
+    Every range is in :data:`RANDOM_RANGES` / :data:`RANDOM_CHOICES`.
     """
     rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, STREAM_SCENARIO])
-    world = _choice(rng, RANDOM_WORLDS)
-    sensor = _choice(rng, RANDOM_SENSORS)
-    rate = float(rng.choice(RATES_HZ, p=[0.65, 0.35]))
-    setup = SensorSetup(rate_hz=rate, range_noise=_uniform(rng, "range_noise"), dropout=_uniform(rng, "dropout"),
-                        per_point_time=bool(rng.random() < 0.8))
-    vehicle = {key: _uniform(rng, key) for key in ("max_speed", "max_turn_rate", "max_accel", "max_lateral_accel",
-                                                    "mount_height", "mount_pitch", "mount_roll")}
-    budget = _integer(rng, "scans")
-    cruises = _integer(rng, "cruises")
-    season = str(rng.choice(SEASONS))
-    options: dict[str, Any] = {}
+    world = _choice(rng, "world")
+    platform = _choice(rng, "platform")
+    sensor = _choice(rng, "sensor")
+    rate = float(_choice(rng, "rate_hz"))
+    setup = SensorSetup(rate_hz=rate, range_noise=_uniform(rng, "sensor.range_noise"),
+                        dropout=_uniform(rng, "sensor.dropout"), per_point_time=bool(rng.random() < 0.8))
+    vehicle: dict[str, float] = {key: _uniform(rng, f"{platform}.{key}") for key in (
+        "max_speed", "max_turn_rate", "max_accel", "max_lateral_accel", "mount_height", "mount_pitch", "mount_roll")}
+    motion: dict[str, Any] = {
+        "stops": _integer(rng, "motion.stops"), "stop_duration": _uniform(rng, "motion.stop_duration"),
+        "reversals": _integer(rng, f"{platform}.reversals"), "reversal_length": _uniform(rng, "motion.reversal_length"),
+    }
+    if platform == "handheld":
+        vehicle["half_width"] = 0.3
+        vehicle["mount_forward"] = 0.3  # held in front of the walker
+        motion.update(swing=_uniform(rng, "handheld.swing"), swing_hz=_uniform(rng, "handheld.swing_hz"),
+                      bob=_uniform(rng, "handheld.bob"))
+    else:
+        motion["vibration"] = _uniform(rng, "robot.vibration")
+    budget = _integer(rng, "route.scans")
+    cruises = _integer(rng, "route.cruises")
+    season = _choice(rng, "season")
     if world == "indoor":
-        corridor = _uniform(rng, "corridor_width")
-        low, high = RANDOM_RANGES["ring_width"]
+        corridor = _uniform(rng, "indoor.corridor_width")
+        featureless = bool(rng.random() < 0.3)
         layout: dict[str, Any] = {
             "corridor_width": corridor,
-            "ring_width": float(np.round(rng.uniform(max(low, corridor + 5.5), high), 4)),
-            "ceiling_height": _uniform(rng, "ceiling_height"),
-            "bay": _uniform(rng, "bay"),
-            "cabinets_per_10m": _uniform(rng, "cabinets_per_10m"),
+            "ring_width": _uniform(rng, "indoor.ring_width", low=corridor + 5.5),
+            "ceiling_height": _uniform(rng, "indoor.ceiling_height"),
+            "bay": _uniform(rng, "indoor.bay", low=10.0 if featureless else None, high=None if featureless else 10.0),
+            "cabinets_per_10m": _uniform(rng, "indoor.cabinets_per_10m", high=0.3 if featureless else None),
+            "wall_item_spacing": _uniform(rng, "indoor.wall_item_spacing", low=15.0 if featureless else None,
+                                          high=None if featureless else 8.0),
+            "glass_share": _maybe(rng, 0.5, _uniform(rng, "indoor.glass_share")),
+            "people": int(_maybe(rng, 0.6, _integer(rng, "indoor.people"))),
         }
-        # The ring as long as the scan budget allows one lap (within the drawn range).
-        low, high = RANDOM_RANGES["ring_length"]
+        # One lap within the scan budget where the range allows it; long featureless rings otherwise.
         lap_fit = vehicle["max_speed"] * budget / rate / 2 - layout["ring_width"]
-        layout["ring_length"] = float(np.round(np.clip(rng.uniform(0.7, 1.0) * lap_fit, low, high), 4))
+        ring = rng.uniform(0.7, 1.0) * lap_fit if not featureless else rng.uniform(60.0, 120.0)
+        layout["ring_length"] = float(np.round(np.clip(ring, *RANDOM_RANGES["indoor.ring_length"]), 4))
+        layout["hall_length"] = _maybe(rng, 0.4, _uniform(rng, "indoor.hall_length", low=8.0,
+                                                          high=max(8.0, layout["ring_length"] - 8.0)))
         vehicle["mount_height"] = float(np.round(min(vehicle["mount_height"], layout["ceiling_height"] - 0.6), 4))
-        options["cruise_offset"] = float(np.round(rng.uniform(0.0, 0.3), 4))
+        vehicle["max_turn_rate"] = float(np.round(min(vehicle["max_turn_rate"], RANDOM_RANGES[f"{platform}.max_turn_rate"][1]), 4))
+        cruise_offset = _uniform(rng, "route.cruise_offset", high=0.3)
     else:
-        layout = {key: _uniform(rng, key) for key in ("row_spacing", "row_length", "tree_spacing", "post_spacing",
-                                                       "tree_height", "terrain_relief", "grass_density",
-                                                       "ground_roughness")}
+        block = "orchard" if world == "orchard" else "vineyard"
+        layout = {
+            "row_spacing": _uniform(rng, f"{block}.row_spacing"),
+            "tree_spacing": _uniform(rng, f"{block}.tree_spacing"),
+            "tree_height": _uniform(rng, f"{block}.tree_height"),
+            "row_length": _uniform(rng, "block.row_length"),
+        }
+        for key in ("post_spacing", "canopy_density", "grass_density", "grass_height", "ground_roughness",
+                    "terrain_relief", "bumps", "slope", "slope_azimuth"):
+            layout[key] = _uniform(rng, f"block.{key}")
+        layout["missing_trees"] = _maybe(rng, 0.6, _uniform(rng, "block.missing_trees"))
+        layout.update(_headland_turns(rng, layout["row_spacing"]))
         if rng.random() < 0.6:
             # Most blocks short enough for the whole route to fit the scan budget (two rows), so
             # the later cruises revisit the first; the rest as long as drawn (the route is cut).
-            low, high = RANDOM_RANGES["row_length"]
-            at_low, at_high = (estimated_duration(world, {**layout, "rows": 2, "row_length": length}, vehicle, cruises) * rate
-                               for length in (low, high))
+            low, high = RANDOM_RANGES["block.row_length"]
+            at_low, at_high = (estimated_duration(world, {**layout, "rows": 2, "row_length": length}, vehicle, cruises)
+                               * rate for length in (low, high))
             fit = low + (budget - at_low) / (at_high - at_low) * (high - low)
             layout["row_length"] = float(np.round(np.clip(layout["row_length"], low, max(fit, low)), 4))
         # As many rows as the scan budget allows for the cruises (at least two rows).
-        low, high = RANDOM_RANGES["rows"]
-        rows = int(low)
-        for candidate in range(int(low), int(high) + 1):
+        low, high = RANDOM_RANGES["block.rows"]
+        layout["rows"] = int(low)
+        for candidate in range(int(low) + 1, int(high) + 1):
             if estimated_duration(world, {**layout, "rows": candidate}, vehicle, cruises) * rate <= budget:
-                rows = candidate
-        layout["rows"] = rows
-        options["cruise_offset"] = float(np.round(rng.uniform(0.1, 0.4), 4))
+                layout["rows"] = candidate
+        cruise_offset = _uniform(rng, "route.cruise_offset", low=0.1)
     # Fewer scans than drawn where the whole route is shorter (never under the range's floor).
     full = estimated_duration(world, layout, vehicle, cruises) * rate
-    scans = int(min(budget, max(full * 0.95, RANDOM_RANGES["scans"][0])))
+    scans = int(min(budget, max(full * 0.95, RANDOM_RANGES["route.scans"][0])))
     return Scenario(
         world=world, season=season, seed=int(seed), sensor=sensor, sensor_setup=setup, cruises=cruises,
-        opposite_cruise=bool(rng.random() < 0.5), scans=scans, layout=layout, vehicle=vehicle, **options,
+        opposite_cruise=bool(rng.random() < 0.5), cruise_offset=cruise_offset, scans=scans, layout=layout,
+        vehicle=vehicle, motion=MotionOptions(**motion),
     )

@@ -91,7 +91,8 @@ def occupancy_grid(
     if radius > 0:
         disk = np.hypot(*np.mgrid[-radius:radius + 1, -radius:radius + 1]) <= radius + 1e-9
         # Padded so that the closing does not erode ground cells at the grid's edge.
-        ground = binary_closing(np.pad(ground, radius + 1), structure=disk)[radius + 1:-radius - 1, radius + 1:-radius - 1]
+        pad = radius + 1
+        ground = binary_closing(np.pad(ground, pad), structure=disk)[pad:-pad, pad:-pad]
     cells = np.full(shape, UNKNOWN, dtype=np.int8)
     cells[ground] = FREE
     cells[obstacle] = OCCUPIED

@@ -3,10 +3,11 @@
 Trunks: the map points in a height band above the ground (``slam.ground``) that is clear of
 grass and weeds below and of the canopy above (0.35-0.65 m by default: a trained apple
 trunk's clear stem), linked into clusters by ``link_distance`` (only the points of vertical
-stems: see ``detect_trunks``); a cluster is a trunk when it is trunk-sized (90 % of its points within ``max_radius`` of its centre), has ``min_points``
-points, rises through 40 % of the band (a weed tuft poking into its bottom does not)
-and has a canopy above it (fence posts have none). Its centre and radius are medians of its
-points (see ``_trunk_centre``): rough at the map voxel's resolution.
+stems: see ``detect_trunks``); a cluster is a trunk when it is trunk-sized (90 % of its
+points within ``max_radius`` of its centre), has ``min_points`` points, rises through 40 %
+of the band (a weed tuft poking into its bottom does not) and has a canopy above it (fence
+posts have none; trellis posts stand in the canopy and count). Its centre and radius are
+medians of its points (see ``_trunk_centre``): rough at the map voxel's resolution.
 
 Rows: the along-row direction is the dominant orientation of each trunk's links to its two
 nearest trunks (neighbours in a row stand closer than rows do: the doubled-angle mean of

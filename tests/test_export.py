@@ -147,7 +147,8 @@ def test_pcd_and_ply_read_back_with_open3d(orchard_map, tmp_path: Path, fmt: str
         header = (tmp_path / "map.pcd").read_bytes()[:400].split(b"DATA binary\n")[0].decode().splitlines()
         assert "VERSION 0.7" in header and "FIELDS x y z intensity" in header
         assert f"POINTS {len(points)}" in header and f"WIDTH {len(points)}" in header and "HEIGHT 1" in header
-        assert (tmp_path / "map.pcd").stat().st_size == len("\n".join(header)) + len("\nDATA binary\n") + 16 * len(points)
+        header_bytes = len("\n".join(header)) + len("\nDATA binary\n")
+        assert (tmp_path / "map.pcd").stat().st_size == header_bytes + 16 * len(points)  # 4 float32 a point
 
 
 @pytest.mark.parametrize("fmt", ["laz", "pcd"])
@@ -204,10 +205,11 @@ def test_build_config_selects_exports(orchard_map, tmp_path: Path) -> None:
     products = write_map_products(tmp_path, points, intensity, config)
     assert products["export"] == ["laz", "pcd"]
     assert len(laspy.read(tmp_path / "map.laz").points) == len(points)
-    assert (tmp_path / "map.pcd").is_file() and (tmp_path / "grid.pgm").is_file() and (tmp_path / "trunks.csv").is_file()
+    assert all((tmp_path / name).is_file() for name in ("map.pcd", "grid.pgm", "grid.yaml", "trunks.csv"))
     tiled = tmp_path / "tiled"
     tiled.mkdir()
-    write_map_products(tiled, points, intensity, load_config("orchard", {"mapping": {"export": ["las"], "export_tile": 20}}))
+    tiled_config = load_config("orchard", {"mapping": {"export": ["las"], "export_tile": 20}})
+    write_map_products(tiled, points, intensity, tiled_config)
     assert (tiled / "tiles_las" / "tiles.json").is_file() and not (tiled / "map.las").exists()
     assert not list(tmp_path.glob(".*tmp*")) and not list(tiled.glob(".*tmp*"))
 

@@ -199,15 +199,16 @@ def test_indoor_grid_walls_and_corridor(indoor_grid) -> None:
     rays = np.hstack([np.array(origins), np.array(directions)]).astype(np.float32)
     hit = simulation.world.raycasting_scene().cast_rays(o3d.core.Tensor(rays))
     distance = hit["t_hit"].numpy()
-    material = simulation.world.triangle_material[np.minimum(hit["primitive_ids"].numpy(), len(simulation.world.triangle_material) - 1)]
-    wall = np.isfinite(distance) & (distance < 6.0) & (material != GLASS)
+    wall = np.isfinite(distance) & (distance < 6.0)
+    material = np.full(len(distance), GLASS)
+    material[wall] = simulation.world.triangle_material[hit["primitive_ids"].numpy()[wall]]
+    wall &= material != GLASS  # the laser mostly passes glass: the surface behind answers
     assert wall.sum() > 50
     points = np.array(origins)[wall] + np.array(directions)[wall] * distance[wall, None]
-    # The cell just in front of the surface or the one behind it: probed 3 cm either side.
     wall_map = _to_map(points, first)[:, :2]
     occupied = (grid.at(wall_map, radius=1) == 100).any(axis=1)
     assert occupied.mean() >= 0.9, occupied.mean()
-    # The corridor where the robot drove is free, and so is the corridor's middle ahead of it.
+    # The corridor where the robot drove is free.
     path = _to_map(poses[:, :3, 3], first)[:, :2]
     assert (grid.at(path)[:, 0] == 0).mean() >= 0.95
     # No phantom obstacles: an occupied cell has a world surface within reach at some height
@@ -216,13 +217,11 @@ def test_indoor_grid_walls_and_corridor(indoor_grid) -> None:
     rows, cols = np.nonzero(state == 100)
     resolution, (ox, oy, _) = grid.meta["resolution"], grid.meta["origin"]
     centres = np.column_stack([ox + (cols + 0.5) * resolution, oy + (state.shape[0] - 1 - rows + 0.5) * resolution])
-    inverse_first = first
     probes = []
     for height in (0.3, 0.6, 0.9, 1.2):
-        in_map = np.column_stack([centres, np.zeros(len(centres))])
-        world_xy = in_map @ inverse_first[:3, :3].T + inverse_first[:3, 3]
-        world_xy[:, 2] = simulation.world.terrain.height(world_xy[:, 0], world_xy[:, 1]) + height
-        probes.append(world_xy)
+        in_world = np.column_stack([centres, np.zeros(len(centres))]) @ first[:3, :3].T + first[:3, 3]
+        in_world[:, 2] = simulation.world.terrain.height(in_world[:, 0], in_world[:, 1]) + height
+        probes.append(in_world)
     scene = simulation.world.raycasting_scene()
     nearest = np.min([scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy() for p in probes], axis=0)
     assert np.mean(nearest < 0.2) >= 0.95, np.mean(nearest < 0.2)

@@ -435,6 +435,9 @@ def test_scenario_yaml_of_a_plain_run_replays_it(small_runs: tuple[Path, Path, d
 
 
 def test_bad_scenario_file_is_a_one_line_error(tmp_path: Path) -> None:
+    from slam.errors import InputError
+    from slam.simulator.scenario import load_scenario
+
     bad = tmp_path / "bad.yaml"
     for text, message in [
         ("world: orchard\nrows: 3\n", "rows"),  # a layout key outside `layout:`
@@ -442,12 +445,138 @@ def test_bad_scenario_file_is_a_one_line_error(tmp_path: Path) -> None:
         ("world: desert\n", "unknown world"),
         ("world: [orchard\n", "not valid YAML"),
         ("- 1\n- 2\n", "mapping"),
+        ("world: indoor\nmotion: {swing: 90}\n", "swing"),
     ]:
         bad.write_text(text)
-        result = _map_cli("simulate", "--scenario", str(bad), "--out", str(tmp_path / "x"))
-        assert result.returncode == 2, (text, result.stderr)
-        assert result.stderr.startswith("error: ") and len(result.stderr.strip().splitlines()) == 1, result.stderr
-        assert message in result.stderr, (text, result.stderr)
-    assert not (tmp_path / "x").exists()
+        with pytest.raises(InputError, match=message) as caught:
+            load_scenario(bad)
+        assert "\n" not in str(caught.value)
+    with pytest.raises(InputError, match="cannot read"):
+        load_scenario(tmp_path / "missing.yaml")
+    result = _map_cli("simulate", "--scenario", str(bad), "--out", str(tmp_path / "x"))
+    assert result.returncode == 2 and result.stderr.startswith("error: bad scenario"), result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
     both = _map_cli("simulate", "orchard", "--randomize", "3", "--out", str(tmp_path / "x"))
     assert both.returncode == 2 and "give one of" in both.stderr
+    assert not (tmp_path / "x").exists()
+
+
+# -- what the scenarios add to the simulator -------------------------------------------------
+
+
+def _scenario(world: str, **options) -> Simulation:
+    from slam.simulator.scenario import Scenario
+
+    return Simulation(Scenario.from_options(world, **options))
+
+
+def test_three_point_turns_back_up_and_reach_the_next_aisle() -> None:
+    simulation = _scenario("orchard", seed=5, rows=2, row_length=12.0, cruises=1, turn_style="three-point",
+                           turn_radius=4.0, landmarks=False)
+    route, cusps = simulation.route, simulation.path.cusps
+    assert len(cusps) == 2  # one three-point turn between the two aisles: two gear changes
+    assert np.allclose(np.interp(cusps, route.grid_s, route.grid_speed), 0.0)  # at rest at each cusp
+    t = np.arange(0.0, route.duration, 0.01)
+    x, y, heading = route.planar_pose_at(t)
+    assert np.abs(np.diff(np.unwrap(heading))).max() < 0.02  # the vehicle never flips round
+    velocity = np.column_stack([np.diff(x), np.diff(y)]) / 0.01
+    along = velocity[:, 0] * np.cos(heading[:-1]) + velocity[:, 1] * np.sin(heading[:-1])
+    assert along.min() < -0.3 and along.max() > 0.9  # it backs up, and drives forward
+    in_rows = (y > 1.0) & (y < 11.0)
+    assert np.any(in_rows & (np.abs(x + 1.75) < 0.3)) and np.any(in_rows & (np.abs(x - 1.75) < 0.3))
+    # Far shallower than the headland a bulb turn of the same radius needs.
+    from slam.simulator.world import OrchardLayout
+
+    assert simulation.layout.resolved_headland < OrchardLayout(turn_style="bulb", turn_radius=4.0, landmarks=False).min_headland - 5
+
+
+def test_stops_backups_and_sway_are_in_the_ground_truth() -> None:
+    still = _scenario("orchard", seed=5, scans=400, rows=2, row_length=20.0, stops=2, stop_duration=3.0, reversals=1,
+                      reversal_length=2.0)
+    _, poses = still.ground_truth()
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    standing = np.flatnonzero(steps < 1e-6)
+    runs = np.split(standing, np.flatnonzero(np.diff(standing) > 1) + 1)
+    assert sum(len(r) >= 25 for r in runs) >= 2  # two 3 s stops (10 Hz scans)
+    forward = np.einsum("ni,ni->n", np.diff(poses[:, :3, 3], axis=0), poses[:-1, :3, 0])
+    assert forward.min() < -0.05 and 1.5 < -forward[forward < 0].sum() < 2.1  # one 2 m back-up
+    plain = _scenario("orchard", seed=5, scans=400, rows=2, row_length=20.0)
+    swaying = _scenario("orchard", seed=5, scans=400, rows=2, row_length=20.0, swing=6.0, bob=0.03)
+    a, b = plain.world_poses, swaying.world_poses  # the same route, the sensor swaying on it
+    sway = np.degrees(Rotation.from_matrix(np.transpose(a[:, :3, :3], (0, 2, 1)) @ b[:, :3, :3]).magnitude())
+    assert 4.0 < sway.max() < 8.5 and np.median(sway) > 1.5
+    lift = b[:, 2, 3] - a[:, 2, 3]
+    assert 0.02 < np.abs(lift).max() <= 0.03 + 1e-9
+
+
+def test_people_walk_through_the_scans_but_not_the_mesh() -> None:
+    import open3d as o3d
+
+    simulation = _scenario("indoor", seed=3, scans=200, ring_length=30.0, ring_width=14.0, people=8)
+    walkers = simulation.walkers
+    assert not np.allclose(walkers.positions(np.array([0.0])), walkers.positions(np.array([1.0])))
+    scene = simulation.world.raycasting_scene()
+    seen = 0
+    for k in range(0, 200, 20):
+        m = simulation.measure(k)
+        person = m.material == MATERIAL_IDS["clothing"]
+        if not person.any():
+            continue
+        seen += int(person.sum())
+        poses = simulation.column_poses(k)[m.column]
+        in_world = np.einsum("nij,nj->ni", poses[:, :3, :3], m.points) + poses[:, :3, 3]
+        distance = scene.compute_distance(o3d.core.Tensor(in_world.astype(np.float32))).numpy()
+        assert np.median(distance[person]) > 0.2 > np.median(distance[~person])  # off the mesh, in the corridor
+    assert seen > 50
+    assert "clothing" not in simulation.world.material_counts()
+
+
+def test_livox_rosette_is_narrow_and_never_repeats() -> None:
+    simulation = _scenario("indoor", seed=2, sensor="livox", scans=6)
+    preset = simulation.preset
+    first, second = preset.directions_at(0.0), preset.directions_at(0.1)
+    assert first.shape == (4000, 6, 3) and not np.allclose(first, second)
+    off_axis = np.degrees(np.arccos(np.clip(first[..., 0], -1, 1)))
+    assert off_axis.max() < 70.4 / 2 + 3.0  # a forward cone, lasers included
+
+    def cells(directions: np.ndarray) -> set:  # 0.25-degree cells of the field the beams pass through
+        angles = np.degrees(np.arctan2(directions[..., 1:], directions[..., :1])).reshape(-1, 2)
+        return set(map(tuple, np.round(angles / 0.25).astype(int)))
+
+    one = cells(first)
+    assert len(one | cells(second) | cells(preset.directions_at(0.2))) > 1.8 * len(one)  # frames fill the field
+    scan = simulation.scan(3)
+    assert scan.ring.max() == 5 and len(scan.points) > 10_000
+
+
+def test_sensor_setup_reaches_the_bag(tmp_path: Path) -> None:
+    from slam.io import open_source
+
+    run_simulate("indoor", tmp_path / "fast", scans=3, rate_hz=20, per_point_time=False, mount_pitch=15.0,
+                 range_noise=0.03, progress=False)
+    source = open_source(tmp_path / "fast" / "bag")
+    assert "time" not in source.info.fields and {"x", "ring", "intensity"} <= set(source.info.fields)
+    scans = list(source)
+    assert np.diff([s.stamp_ns for s in scans]).tolist() == [50_000_000, 50_000_000]
+    world = json.loads((tmp_path / "fast" / "world.json").read_text())
+    assert world["sensor"]["columns"] == 900 and world["sensor"]["range_noise"] == 0.03
+    first = np.array(world["first_scan_world_pose"])
+    assert first[2, 0] == pytest.approx(-np.sin(np.radians(15.0)), abs=1e-6)  # x looks 15 deg down (flat floor)
+
+
+def test_vineyard_and_orchard_gaps_slopes_halls_and_glass() -> None:
+    vines = build_world("vineyard", seed=3, layout={"rows": 2, "row_length": 12.0})
+    apples = build_world("orchard", seed=3, layout={"rows": 2, "row_length": 12.0})
+    top = {name: w.submesh([LEAF])[..., 2].max() - w.terrain.height(0.0, 6.0) for name, w in
+           (("vines", vines), ("apples", apples))}
+    assert top["vines"] < 2.6 < top["apples"]
+    gappy = build_world("orchard", seed=3, layout={"rows": 2, "row_length": 12.0, "missing_trees": 0.4})
+    assert 0.4 < len(gappy.submesh([TRUNK])) / len(apples.submesh([TRUNK])) < 0.8
+    hill = build_world("orchard", seed=3, layout={"rows": 2, "row_length": 12.0, "slope": 10.0})
+    rise = hill.terrain.height(-20.0, 6.0) - hill.terrain.height(20.0, 6.0)  # downhill toward +x
+    assert rise == pytest.approx(40.0 * np.tan(np.radians(10.0)), abs=1.5)
+    plain = build_world("indoor", seed=3)
+    glazed = build_world("indoor", seed=3, layout={"glass_share": 1.0, "hall_length": 20.0})
+    glass = MATERIAL_IDS["glass"]
+    assert len(glazed.submesh([glass])) > len(plain.submesh([glass]))
+    assert len(glazed.submesh([MATERIAL_IDS["painted_wall"]])) < len(plain.submesh([MATERIAL_IDS["painted_wall"]]))

@@ -20,6 +20,7 @@ from slam.simulator.scenario import Scenario
 from slam.simulator.people import Walkers
 from slam.simulator.sensor import Lidar, SensorPreset, SweepMeasurement, configure_sensor, get_sensor
 from slam.simulator.trajectory import (
+    CUSP_DWELL_S,
     Path,
     Route,
     Sway,
@@ -93,7 +94,10 @@ class Simulation:
         rng = np.random.default_rng([int(self.config.seed) & 0xFFFFFFFF, STREAM_MOTION])
         covered = route.length
         if self.config.scans:
-            covered = float(route.arc_length_at(np.array([self.config.scans * self.preset.period]))[0])
+            # The scans' share of the route, less the time the stops and back-ups will take.
+            lost = motion.stops * motion.stop_duration + motion.reversals * (2 * CUSP_DWELL_S + 4.0)
+            duration = self.config.scans * self.preset.period
+            covered = float(route.arc_length_at(np.array([max(duration - lost, duration / 2)]))[0])
         path = route.path
         backups: list[float] = []
         for _ in range(motion.reversals):

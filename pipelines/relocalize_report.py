@@ -1,20 +1,23 @@
 """The page `map relocalize` writes beside its outputs: the query path over the map.
 
-Built with the plotting and HTML pieces of ``pipelines.report`` (the `map report` page), so
-both pages look alike. Images first, the page last, each through a temporary name.
+Built with the pieces the `map report` page is made of (``pipelines.reporting``), so both
+pages look alike; the page is ``templates/relocalization_report.html.j2``. Images first, the
+page last, each through a temporary name.
 """
 
 from __future__ import annotations
 
-import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-REPORT_NAME = "report.html"
-IMAGE_PREFIX = "report_"
+from pipelines.reporting import (
+    IMAGE_PREFIX, figure, figure_style, map_figure, number, publish, read_map, render_page, save_png,
+)
+
 MAP_VOXEL_M = 0.4
 
 
@@ -24,12 +27,11 @@ def map_points(database, database_path: Path | None = None, voxel: float = MAP_V
     every keyframe left out (far, sparse returns would only speckle the picture)."""
     from scipy.spatial import cKDTree
 
-    from pipelines.report import _read_map
     from slam.geometry import transform_points, voxel_downsample
 
     points = None
     if database_path is not None and len(database.session_info) == 1:
-        points = _read_map(Path(database_path).parent / "map.ply")
+        points = read_map(Path(database_path).parent / "map.ply")
     if points is None:
         parts = [transform_points(database.poses[row], database.place(row)) for row in range(len(database))]
         if not parts:
@@ -40,15 +42,13 @@ def map_points(database, database_path: Path | None = None, voxel: float = MAP_V
 
 
 def _figures(database, results, errors, folder: Path, database_path: Path | None = None) -> dict[str, str]:
-    from pipelines.report import _figure, _map_figure, save_png
-
     images = {}
     keyframes = database.poses[:, :3, 3]
     localized = np.array([r.pose is not None for r in results])
     positions = np.array([r.pose[:3, 3] if r.pose is not None else [np.nan] * 3 for r in results])
     points = map_points(database, database_path)
     if len(points):
-        fig = _map_figure(points, np.concatenate([keyframes, positions[localized]]) if localized.any() else keyframes)
+        fig = map_figure(points, np.concatenate([keyframes, positions[localized]]) if localized.any() else keyframes)
         ax = fig.axes[0]
         ax.lines[0].set_data(keyframes[:, 0], keyframes[:, 1])
         ax.lines[0].set_label("map keyframes")
@@ -67,7 +67,7 @@ def _figures(database, results, errors, folder: Path, database_path: Path | None
 
     scans = np.array([r.index for r in results])
     rows = 3 if errors is not None else 2
-    fig = _figure(9, 1.6 + 1.6 * rows)
+    fig = figure(9, 1.6 + 1.6 * rows)
     axes = fig.subplots(rows, 1, sharex=True)
     axes[0].fill_between(scans, 0, localized.astype(float), step="mid", color="#1a9e3a", alpha=0.6, label="localized")
     checks = [r.index for r in results if r.match is not None and r.match.accepted]
@@ -93,76 +93,52 @@ def _figures(database, results, errors, folder: Path, database_path: Path | None
 
 def render_html(summary: dict, results, images: dict[str, str], seconds: float) -> str:
     import slam
-    from pipelines.report import STYLE, _card, _e, _image, _n, _table
 
     ms = summary["ms_per_scan"]
     share = summary["share_localized"]
     cards = [
-        _card(f"{100 * share:.1f} %", "scans localized", "good" if share >= 0.95 else "warn"),
-        _card("–" if summary["first_fix_scan"] is None else f"scan {summary['first_fix_scan']}", "first fix"),
-        _card(f"{ms['mean']:.1f} ms", "mean time per scan", "good" if ms["mean"] < 100 else "warn"),
-        _card(f"{ms['p95']:.1f} ms", "95th percentile"),
-        _card(str(summary["locks"]), "locks"),
-        _card(str(summary["losses"]), "locks dropped"),
-        _card(f"{summary['checks']} / {summary['failed_checks']}", "checks / failed"),
+        (f"{100 * share:.1f} %", "scans localized", "good" if share >= 0.95 else "warn"),
+        ("–" if summary["first_fix_scan"] is None else f"scan {summary['first_fix_scan']}", "first fix", ""),
+        (f"{ms['mean']:.1f} ms", "mean time per scan", "good" if ms["mean"] < 100 else "warn"),
+        (f"{ms['p95']:.1f} ms", "95th percentile", ""),
+        (str(summary["locks"]), "locks", ""),
+        (str(summary["losses"]), "locks dropped", ""),
+        (f"{summary['checks']} / {summary['failed_checks']}", "checks / failed", ""),
     ]
     truth = summary.get("ground_truth")
     if truth:
         right = truth["share_within_0.5m_2deg"]
         cards += [
-            _card(f"{100 * right:.1f} %", "within 0.5 m / 2°", "good" if right >= 0.95 else "bad"),
-            _card(str(truth["wrong_over_2m"]), "localized > 2 m wrong", "good" if truth["wrong_over_2m"] == 0 else "bad"),
-            _card(_n(truth["error_median_m"], 3, " m"), "median error"),
+            (f"{100 * right:.1f} %", "within 0.5 m / 2°", "good" if right >= 0.95 else "bad"),
+            (str(truth["wrong_over_2m"]), "localized > 2 m wrong", "good" if truth["wrong_over_2m"] == 0 else "bad"),
+            (number(truth["error_median_m"], 3, " m"), "median error", ""),
         ]
-    rows = []
+    events = []
     for r in results:
         if not r.event:
             continue
         m = r.match
-        rows.append([
+        events.append([
             str(r.index), r.status, "" if m is None else str(m.row),
             "" if m is None else f"{m.fitness:.2f}", "" if m is None else f"{m.structure_fitness:.2f}",
             r.event, f"{1e3 * r.seconds:.1f}",
         ])
-    table = _table(["scan", "status", "keyframe", "fitness", "structure", "event", "ms"], rows, text_columns=(1, 5))
-    parts = [
-        "<!doctype html><html><head><meta charset='utf-8'><title>loopmap relocalization</title>",
-        f"<style>{STYLE}</style></head><body>",
-        "<h1>Relocalization</h1>",
-        f"<p class='sub'>{_e(summary['query'])} against {_e(summary['database'])} "
-        f"(recognizer {_e(summary['recognizer'])}); loopmap {_e(slam.__version__)}, page made in {seconds:.1f} s</p>",
-        f"<div class='cards'>{''.join(cards)}</div>",
-        _image(images, "map", "query path over the map"),
-        _image(images, "timeline", "status, time and error along the query"),
-        "<h2>Searches and checks</h2>",
-        "<p>Every scan where a global search or an ICP check ran (the others are tracked by odometry).</p>",
-        f"<div class='scroll'>{table}</div>",
-    ]
-    if truth:
-        parts.append(f"<p class='sub'>Ground truth: {_e(truth['alignment'])}.</p>")
-    parts.append("</body></html>")
-    return "\n".join(parts)
+    return render_page(
+        "relocalization_report.html.j2", summary=summary, truth=truth, cards=cards, events=events,
+        images=images, version=slam.__version__, seconds=seconds,
+    )
 
 
 def write_relocalization_report(
     out_dir: str | Path, database, results, summary: dict, errors, database_path: Path | None = None
 ) -> Path:
     """Write ``out_dir/report.html`` and its PNGs; returns the page's path."""
-    from pipelines.report import figure_style
-
     start = time.perf_counter()
     out_dir = Path(out_dir)
     scratch = Path(tempfile.mkdtemp(prefix=".report-", dir=out_dir))
     try:
         with figure_style():
             images = _figures(database, results, errors, scratch, database_path)
-        page = render_html(summary, results, images, time.perf_counter() - start)
-        (scratch / REPORT_NAME).write_text(page, encoding="utf-8")
-        for name in images.values():
-            os.replace(scratch / name, out_dir / name)
-        os.replace(scratch / REPORT_NAME, out_dir / REPORT_NAME)
+        return publish(scratch, out_dir, render_html(summary, results, images, time.perf_counter() - start), images)
     finally:
-        for leftover in scratch.iterdir():
-            leftover.unlink()
-        scratch.rmdir()
-    return out_dir / REPORT_NAME
+        shutil.rmtree(scratch, ignore_errors=True)

@@ -5,14 +5,16 @@ page (``report.html``) and the PNGs it shows (``report_*.png``) beside it, compu
 output folder alone: summary.json, the three trajectories, loops.csv, loops_detail.json, the
 map, and degeneracy.csv when the build wrote one. With ground truth it adds ATE/RPE and a
 true/false label for every loop. No script, stylesheet or font is loaded from outside.
+
+Three steps: ``load_build_output`` reads the folder, ``compute_facts`` derives what the page
+shows, ``write_report`` draws the figures (``pipelines.reporting``) and renders the page
+(``templates/build_report.html.j2``).
 """
 
 from __future__ import annotations
 
 import csv
-import html
 import json
-import os
 import re
 import shutil
 import tempfile
@@ -24,23 +26,25 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from pipelines.reporting import (
+    IMAGE_PREFIX, figure, figure_style, map_figure, number, publish, read_map, render_page, save_png,
+)
+from pipelines.build_outputs import DEGENERACY_COLUMNS
 from slam.errors import InputError
+from slam.evaluation import FALSE_LOOP_M
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-REPORT_NAME = "report.html"
-IMAGE_PREFIX = "report_"
 REQUIRED_FILES = ("summary.json", "odometry.tum", "trajectory.tum", "keyframes.tum", "loops.csv")
 # A loop whose measurement the optimized graph still misses by this much was not absorbed:
 # either the graph overruled it (GNC weight ~0) or it fights the odometry.
 SUSPECT_TRANSLATION_M = 0.3
 SUSPECT_ROTATION_DEG = 2.0
 SUSPECT_WEIGHT = 0.5
-# Ground-truth labels of a loop by the true distance of its two keyframes.
+# Ground-truth labels of a loop by the true distance of its two keyframes: true up to
+# TRUE_LOOP_M, false from slam.evaluation.FALSE_LOOP_M, ambiguous between.
 TRUE_LOOP_M = 2.0
-FALSE_LOOP_M = 3.0
-MAP_IMAGE_PIXELS = 900
 # The report's figures, by key (file report_<key>.png), in the order the page shows them.
 FIGURES = ("top_view", "map", "drift", "loop_residuals", "errors", "degeneracy")
 
@@ -141,11 +145,8 @@ def load_build_output(
         folder=folder, summary=summary, odometry=read_tum(folder / "odometry.tum"),
         optimized=read_tum(folder / "trajectory.tum"), keyframes=read_tum(folder / "keyframes.tum"),
         loops=loops, loop_details=details, degeneracy=read_degeneracy(folder / "degeneracy.csv"),
-        map_points=map_points if map_points is not None else _read_map(folder / "map.ply"),
+        map_points=map_points if map_points is not None else read_map(folder / "map.ply"),
     )
-
-
-DEGENERACY_COLUMNS = ("scan_index", "stamp", "eig_min", "eig_max", "weak_x", "weak_y", "weak_z", "degenerate")
 
 
 def read_degeneracy(path: Path) -> dict[str, np.ndarray] | None:
@@ -168,17 +169,6 @@ def read_degeneracy(path: Path) -> dict[str, np.ndarray] | None:
     columns["stamp_ns"] = np.round(stamps if np.nanmedian(stamps) > 1e14 else stamps * 1e9).astype(np.int64)
     columns["degenerate"] = columns["degenerate"] > 0.5
     return columns
-
-
-def _read_map(path: Path) -> np.ndarray | None:
-    if not path.is_file():
-        return None
-    import open3d as o3d
-
-    cloud = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in cloud.point:
-        return None
-    return cloud.point.positions.numpy().astype(np.float64)
 
 
 def _float(text: str) -> float:
@@ -303,36 +293,7 @@ def _degeneracy_facts(build: BuildOutput, travel: np.ndarray) -> dict:
 
 # -- figures ---------------------------------------------------------------------------
 
-def _figure(width: float, height: float, *, left: float = 0.9, right: float = 0.3, bottom: float = 0.6,
-            top: float = 0.45, hspace: float = 0.12, wspace: float = 0.3) -> Figure:
-    """A matplotlib figure without pyplot (Agg rendering, no global backend or figure
-    registry), ``width`` x ``height`` inches with these margins in inches."""
-    # Margins set by hand: constrained layout measured every tick label of every figure twice,
-    # a third of the report's time.
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height))
-    fig.subplots_adjust(left=left / width, right=1 - right / width, bottom=bottom / height,
-                        top=1 - top / height, hspace=hspace, wspace=wspace)
-    return fig
-
-
-def save_png(fig: Figure, path: Path, dpi: int) -> None:
-    """Write ``fig`` as a PNG, deflated lightly: Pillow's default level spent 0.1 s of a
-    report's 0.6 s on it, for files 10 % smaller."""
-    fig.savefig(path, dpi=dpi, pil_kwargs={"compress_level": 1})
-
-
-def figure_style():
-    """The rcParams every report figure is drawn under (a context manager). Titles at a fixed
-    height: placing them automatically measured every tick label of the axes to find any
-    above them (there are none in ours), a fifth of a report's time."""
-    import matplotlib
-
-    return matplotlib.rc_context({"axes.titley": 1.0})
-
-
-def _figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[str, ...] = FIGURES) -> dict[str, str]:
+def _figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[str, ...]) -> dict[str, str]:
     """Write the PNGs of ``keys`` (those the build's outputs have data for) into ``folder``;
     returns {key: file name}."""
     from matplotlib.collections import LineCollection, PolyCollection
@@ -352,7 +313,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[s
     # Top view: trajectories, loop edges, degenerate stretches.
     if "top_view" in keys:
         span = np.ptp(np.vstack([optimized[:, :2], odometry[:, :2]]), axis=0) + 2.0
-        fig = _figure(9, float(np.clip(8.0 * span[1] / span[0] + 1.8, 4.0, 10.0)), bottom=1.2)
+        fig = figure(9, float(np.clip(8.0 * span[1] / span[0] + 1.8, 4.0, 10.0)), bottom=1.2)
         ax = fig.subplots()
         ax.plot(odometry[:, 0], odometry[:, 1], color=COLOURS["odometry"], lw=1.2, label="odometry")
         ax.plot(optimized[:, 0], optimized[:, 1], color=COLOURS["optimized"], lw=1.2, label="optimized")
@@ -387,16 +348,16 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[s
         save(fig, "top_view")
 
     if "map" in keys and build.map_points is not None and len(build.map_points):
-        save(_map_figure(build.map_points, optimized), "map")
+        save(map_figure(build.map_points, optimized), "map")
 
     # Correction per keyframe along the path, loops marked where they were closed.
     if "drift" in keys:
-        fig = _figure(9, 5.5)
+        fig = figure(9, 5.5)
         ax_m, ax_deg = fig.subplots(2, 1, sharex=True)
         ax_m.plot(facts.keyframe_travel, facts.correction_m, color=COLOURS["optimized"], lw=1.3)
         ax_deg.plot(facts.keyframe_travel, facts.correction_deg, color=COLOURS["odometry"], lw=1.3)
         accepted = [row for row in facts.loops if row.accepted]
-        if accepted:  # one collection per axes: an axvline per loop (43 on the orchard bag, twice) drew slowly
+        if accepted:  # one LineCollection per axes: a figure's artists stay few however many loops
             marks = [[(facts.keyframe_travel[row.query_id], 0.0), (facts.keyframe_travel[row.query_id], 1.0)]
                      for row in accepted]
             colours = [COLOURS["suspect" if row.suspect else "accepted"] for row in accepted]
@@ -414,7 +375,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[s
     if "loop_residuals" in keys:
         with_residual = [row for row in facts.loops if row.accepted and np.isfinite(row.before_m)]
         if with_residual:
-            fig = _figure(9, 3.6, top=0.5)
+            fig = figure(9, 3.6, top=0.5)
             ax_m, ax_deg = fig.subplots(1, 2)
             labels = np.arange(len(with_residual))
             for ax, before, after, unit, threshold in (
@@ -441,7 +402,7 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[s
             save(fig, "loop_residuals")
 
     if "errors" in keys and facts.truth is not None:
-        fig = _figure(9, 3.8)
+        fig = figure(9, 3.8)
         ax = fig.subplots()
         for name in ("odometry", "optimized"):
             evaluation = facts.truth[name]
@@ -456,12 +417,11 @@ def _figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[s
 
     if "degeneracy" in keys and facts.degeneracy is not None:
         deg = facts.degeneracy
-        fig = _figure(9, 4.8)
+        fig = figure(9, 4.8)
         ax_eig, ax_ratio = fig.subplots(2, 1, sharex=True)
         ax_eig.semilogy(deg["travel"], np.maximum(deg["eig_min"], 1e-12), color=COLOURS["optimized"], lw=1.0)
         ax_ratio.plot(deg["travel"], deg["ratio"], color=COLOURS["odometry"], lw=1.0)
-        # One collection of bands per axes: one axvspan patch per stretch (58 on the orchard
-        # bag, twice) was a third of this figure's drawing.
+        # One PolyCollection of bands per axes, not a patch per degenerate stretch.
         bands = [[(start, 0.0), (end, 0.0), (end, 1.0), (start, 1.0)]
                  for start, end in _stretches(deg["travel"], deg["degenerate"])]
         for ax in (ax_eig, ax_ratio):
@@ -490,97 +450,11 @@ def _stretches(travel: np.ndarray, flags: np.ndarray) -> list[tuple[float, float
     return spans
 
 
-def _map_figure(points: np.ndarray, trajectory: np.ndarray) -> Figure:
-    """Bird's-eye raster of the map: the highest point per cell, coloured by height."""
-    # The few far returns would shrink the mapped area to a dot: keep the bulk of the map
-    # and all of the trajectory.
-    low = np.minimum(np.percentile(points[:, :2], 0.5, axis=0), trajectory[:, :2].min(axis=0) - 5.0)
-    high = np.maximum(np.percentile(points[:, :2], 99.5, axis=0), trajectory[:, :2].max(axis=0) + 5.0)
-    points = points[np.all((points[:, :2] >= low) & (points[:, :2] <= high), axis=1)]
-    xy = points[:, :2]
-    cell = max(float((high - low).max()) / MAP_IMAGE_PIXELS, 1e-3)
-    shape = np.floor((high - low) / cell).astype(int) + 1
-    ij = np.floor((xy - low) / cell).astype(int)
-    flat = ij[:, 1] * shape[0] + ij[:, 0]
-    # The highest point per cell in one unbuffered pass: sorting the points by height for it
-    # took 0.1 s of the report on a 400 k-point map, this 6 ms.
-    image = np.full(shape[1] * shape[0], -np.inf)
-    np.maximum.at(image, flat, points[:, 2])
-    image[np.isneginf(image)] = np.nan
-    image = image.reshape(shape[1], shape[0])
-    vmin, vmax = np.nanpercentile(image, [2, 98])
-    aspect = shape[1] / shape[0]
-    fig = _figure(9, float(np.clip(9 * aspect, 3.5, 11)), right=0.2)
-    ax = fig.subplots()
-    # Nearest-neighbour resampling of the heights before colouring them is the same image as
-    # of their colours, which matplotlib picks when it shrinks one: 0.21 -> 0.08 s (hku_mb).
-    shown = ax.imshow(image, origin="lower", cmap="viridis", vmin=vmin, vmax=vmax, interpolation="nearest",
-                      interpolation_stage="data",
-                      extent=(low[0], low[0] + shape[0] * cell, low[1], low[1] + shape[1] * cell))
-    ax.plot(trajectory[:, 0], trajectory[:, 1], color="red", lw=0.7, alpha=0.8, label="optimized trajectory")
-    fig.colorbar(shown, ax=ax, label="highest point (m)", shrink=0.8)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"corrected map from above ({len(points):,} points, {cell:.2f} m cells)")
-    ax.legend(loc="upper right", fontsize=8)
-    return fig
-
-
 # -- the page --------------------------------------------------------------------------
 
-STYLE = """
-body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 0 auto; max-width: 1100px;
-       padding: 1em 2em 3em; color: #222; line-height: 1.4; }
-h1 { font-size: 1.5em; margin-bottom: 0.2em; } h2 { font-size: 1.2em; margin-top: 2em; border-bottom: 1px solid #ccc; }
-.sub { color: #666; margin-top: 0; }
-.cards { display: flex; flex-wrap: wrap; gap: 0.6em; margin: 1em 0; }
-.card { border: 1px solid #ddd; border-radius: 6px; padding: 0.5em 0.9em; min-width: 9em; background: #fafafa; }
-.card b { display: block; font-size: 1.3em; } .card span { color: #666; font-size: 0.85em; }
-.warn { border-color: #d0a000; background: #fff8e0; } .bad { border-color: #c03030; background: #fdeaea; }
-.good { border-color: #2a9a40; background: #eaf7ec; }
-table { border-collapse: collapse; font-size: 0.85em; margin: 0.6em 0; }
-th, td { border: 1px solid #ddd; padding: 0.2em 0.5em; text-align: right; }
-th { background: #f0f0f0; } td.text, th.text { text-align: left; }
-tr.suspect td { background: #f3e6fb; } tr.accepted td.decision { color: #1a7a2e; font-weight: 600; }
-tr.false td.label { color: #c03030; font-weight: 600; }
-img { max-width: 100%; height: auto; border: 1px solid #eee; margin: 0.4em 0; }
-.note { color: #8a6d00; } code { background: #f4f4f4; padding: 0 0.2em; }
-.scroll { max-height: 32em; overflow-y: auto; border: 1px solid #eee; }
-"""
-
-
-def _e(value: object) -> str:
-    return html.escape(str(value), quote=True)
-
-
-def _n(value: float | None, digits: int = 3, unit: str = "") -> str:
-    if value is None or not np.isfinite(value):
-        return "–"
-    return f"{value:.{digits}f}{unit}"
-
-
-def _card(value: str, label: str, tone: str = "") -> str:
-    return f'<div class="card {tone}"><b>{_e(value)}</b><span>{_e(label)}</span></div>'
-
-
-def _table(header: list[str], rows: list[list[str]], text_columns: tuple[int, ...] = (), row_classes=None) -> str:
-    head = "".join(f'<th class="{"text" if i in text_columns else ""}">{_e(h)}</th>' for i, h in enumerate(header))
-    body = []
-    for r, row in enumerate(rows):
-        cls = f' class="{row_classes[r]}"' if row_classes and row_classes[r] else ""
-        cells = "".join(f'<td class="{"text" if i in text_columns else ""}">{_e(c)}</td>' for i, c in enumerate(row))
-        body.append(f"<tr{cls}>{cells}</tr>")
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>"
-
-
-def _image(images: dict[str, str], key: str, alt: str) -> str:
-    if key not in images:
-        return ""
-    return f'<p><img src="{_e(images[key])}" alt="{_e(alt)}"></p>'
-
-
-def render_html(build: BuildOutput, facts: ReportFacts, images: dict[str, str], truth_source: str | None,
-                seconds: float) -> str:
+def page_context(build: BuildOutput, facts: ReportFacts, images: dict[str, str], truth_source: str | None,
+                 seconds: float) -> dict:
+    """The values ``templates/build_report.html.j2`` lays out (plain strings and numbers)."""
     import slam
 
     summary = build.summary
@@ -590,116 +464,29 @@ def render_html(build: BuildOutput, facts: ReportFacts, images: dict[str, str], 
     drift_percent = 100.0 * final_m / travel if travel > 0 else float("nan")
     accepted = [row for row in facts.loops if row.accepted]
     suspects = [row for row in accepted if row.suspect]
-    parts = [
-        "<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>loopmap report – {_e(Path(str(summary.get('input', build.folder))).name)}</title>",
-        f"<style>{STYLE}</style></head><body>",
-        "<h1>loopmap drift-correction report</h1>",
-        f'<p class="sub">{_e(summary.get("input", ""))} · {_e(summary.get("scans", len(facts.travel)))} scans · '
-        f"{travel:.1f} m travelled</p>",
-    ]
     cards = [
-        _card(f"{final_m:.2f} m / {final_deg:.1f}°", "final correction (odometry end moved by)"),
-        _card(_n(drift_percent, 2, " %"), "drift before correction, % of distance",
-              "warn" if np.isfinite(drift_percent) and drift_percent > 2 else ""),
-        _card(f"{float(facts.correction_m.max()) if len(facts.correction_m) else 0:.2f} m", "largest correction"),
-        _card(f"{len(accepted)} / {len(facts.loops)}", "loops accepted / candidates"),
-        _card(str(len(suspects)), "suspect loops", "bad" if suspects else "good"),
+        (f"{final_m:.2f} m / {final_deg:.1f}°", "final correction (odometry end moved by)", ""),
+        (number(drift_percent, 2, " %"), "drift before correction, % of distance",
+         "warn" if np.isfinite(drift_percent) and drift_percent > 2 else ""),
+        (f"{float(facts.correction_m.max()) if len(facts.correction_m) else 0:.2f} m", "largest correction", ""),
+        (f"{len(accepted)} / {len(facts.loops)}", "loops accepted / candidates", ""),
+        (str(len(suspects)), "suspect loops", "bad" if suspects else "good"),
     ]
-    truth = facts.truth
+    truth, truth_table = facts.truth, None
     if truth is not None:
         odo, opt = truth["odometry"].ate, truth["optimized"].ate
-        cards.append(_card(f"{odo.rmse:.3f} → {opt.rmse:.3f} m", "ATE RMSE odometry → optimized",
-                           "good" if opt.rmse <= odo.rmse else "bad"))
+        cards.append((f"{odo.rmse:.3f} → {opt.rmse:.3f} m", "ATE RMSE odometry → optimized",
+                      "good" if opt.rmse <= odo.rmse else "bad"))
         false_loops = sum(1 for row in accepted if row.truth_label == "false")
-        cards.append(_card(str(false_loops), "false accepted loops (ground truth)", "bad" if false_loops else "good"))
+        cards.append((str(false_loops), "false accepted loops (ground truth)", "bad" if false_loops else "good"))
+        truth_table = _truth_table(truth)
+    degeneracy = None
     if facts.degeneracy is not None:
         share = facts.degeneracy["share"]
-        cards.append(_card(f"{100 * share:.1f} %", "degenerate scans", "warn" if share > 0.05 else ""))
-    parts.append(f'<div class="cards">{"".join(cards)}</div>')
-    for note in facts.notes:
-        parts.append(f'<p class="note">{_e(note)}</p>')
-
-    parts.append("<h2>Trajectories and loops</h2>")
-    parts.append(_image(images, "top_view", "top view of the odometry and optimized trajectories with loop edges"))
-    parts.append(_image(images, "map", "bird's-eye view of the corrected map"))
-
-    parts.append("<h2>Drift</h2>")
-    parts.append(
-        f"<p>The correction applied to each keyframe is its optimized pose against its odometry pose. "
-        f"At the end of the path the odometry was off by <b>{final_m:.3f} m</b> and <b>{final_deg:.2f}°</b> "
-        f"after {travel:.1f} m: {_n(drift_percent, 2)} % of the distance"
-        + (f", {final_deg / travel:.4f}°/m" if travel > 0 else "") + ".</p>"
-    )
-    parts.append(_image(images, "drift", "correction per keyframe against distance travelled"))
-    parts.append(_image(images, "loop_residuals", "residual of each accepted loop before and after optimization"))
-
-    if truth is not None:
-        parts.append("<h2>Against ground truth</h2>")
-        parts.append(f"<p>Ground truth: <code>{_e(truth_source or 'given')}</code>. "
-                     "ATE after SE(3) Umeyama alignment of each trajectory; RPE as in the KITTI benchmark "
-                     "(segments of 10 m and 100 m of ground-truth path, error divided by the segment length).</p>")
-        header = ["trajectory", "matched", "ATE RMSE (m)", "ATE mean (m)", "ATE max (m)"]
-        lengths = [segment.length_m for segment in truth["optimized"].rpe]
-        for length in lengths:
-            header += [f"RPE {length:g} m (%)", f"RPE {length:g} m (deg/m)"]
-        rows = []
-        for name in ("odometry", "optimized"):
-            evaluation = truth[name]
-            row = [name, str(evaluation.ate.matched), _n(evaluation.ate.rmse, 4), _n(evaluation.ate.mean, 4),
-                   _n(evaluation.ate.max, 4)]
-            for segment in evaluation.rpe:
-                row += [_n(segment.translation_percent, 3), _n(segment.rotation_deg_per_m, 5)]
-            rows.append(row)
-        parts.append(_table(header, rows, text_columns=(0,)))
-        short = [s for s in truth["optimized"].rpe if s.pairs == 0]
-        if short:
-            parts.append(f'<p class="note">The path ({truth["optimized"].gt_length_m:.1f} m) is shorter than '
-                         f'{", ".join(f"{s.length_m:g} m" for s in short)}: no RPE over that length.</p>')
-        parts.append(_image(images, "errors", "position error against ground truth along the path"))
-
-    if facts.degeneracy is not None:
-        deg = facts.degeneracy
-        parts.append("<h2>Degeneracy</h2>")
-        parts.append(f"<p>{int(deg['degenerate'].sum())} of {deg['scans']} scans "
-                     f"(<b>{100 * deg['share']:.1f} %</b>) were flagged degenerate: the odometry registration "
-                     "constrains one direction weakly there (highlighted on the top view).</p>")
-        parts.append(_image(images, "degeneracy", "odometry eigenvalues along the path"))
-
-    parts.append("<h2>Loop candidates</h2>")
-    parts.append(
-        f"<p>{len(facts.loops)} candidates, {len(accepted)} accepted. A loop is <b>suspect</b> when, after "
-        f"optimization, the trajectory still misses its measurement by more than {SUSPECT_TRANSLATION_M} m or "
-        f"{SUSPECT_ROTATION_DEG}°, or the graph gave it a weight below {SUSPECT_WEIGHT}."
-        + (f" Ground-truth label: the true distance of the two keyframes, ≤ {TRUE_LOOP_M:g} m true, "
-           f"≥ {FALSE_LOOP_M:g} m false." if truth is not None else "") + "</p>"
-    )
-    parts.append(_table(["reason (numbers blanked)", "candidates"],
-                        [[reason, str(count)] for reason, count in facts.reason_counts], text_columns=(0,)))
-    header = ["query", "match", "descriptor distance", "fitness", "RMSE (m)", "decision", "reason",
-              "residual before (m / °)", "residual after (m / °)", "graph weight"]
-    if truth is not None:
-        header += ["true distance (m)", "label"]
-    rows, classes = [], []
-    for row in facts.loops:
-        cells = [
-            str(row.query_id), str(row.match_id), _n(row.distance, 4), _n(row.fitness, 3), _n(row.rmse, 3),
-            ("accepted" + (" – suspect" if row.suspect else "")) if row.accepted else "rejected", row.reason,
-            "–" if not np.isfinite(row.before_m) else f"{row.before_m:.3f} / {row.before_deg:.2f}",
-            "–" if not np.isfinite(row.after_m) else f"{row.after_m:.3f} / {row.after_deg:.2f}",
-            "–" if row.weight is None else f"{row.weight:.2f}",
-        ]
-        if truth is not None:
-            cells += [_n(row.truth_m, 2), row.truth_label]
-        rows.append(cells)
-        classes.append(" ".join(filter(None, [
-            "accepted" if row.accepted else "", "suspect" if row.suspect else "",
-            "false" if row.truth_label == "false" else "",
-        ])))
-    parts.append(f'<div class="scroll">{_table(header, rows, text_columns=(5, 6, 11), row_classes=classes)}</div>')
-
-    parts.append("<h2>Run</h2>")
-    facts_rows = [
+        cards.append((f"{100 * share:.1f} %", "degenerate scans", "warn" if share > 0.05 else ""))
+        degeneracy = {"flagged": int(facts.degeneracy["degenerate"].sum()), "scans": facts.degeneracy["scans"],
+                      "share": share}
+    run_rows = [
         ["input", str(summary.get("input", ""))], ["input kind", str(summary.get("input_kind", ""))],
         ["topic", str(summary.get("topic") or "–")], ["point fields found", ", ".join(summary.get("fields", [])) or "–"],
         ["scans (skipped)", f"{summary.get('scans', '–')} ({summary.get('skipped_scans', 0)})"],
@@ -708,17 +495,65 @@ def render_html(build: BuildOutput, facts: ReportFacts, images: dict[str, str], 
         ["wall time", f"{summary.get('wall_seconds', float('nan'))} s ({summary.get('scans_per_second', '–')} scans/s)"],
         ["config digest", str(summary.get("config_digest", "–"))],
         ["loopmap version (build / report)", f"{summary.get('version', 'unknown')} / {slam.__version__}"],
-    ]
-    for warning in summary.get("warnings", []):
-        facts_rows.append(["warning", str(warning)])
-    parts.append(_table(["", ""], facts_rows, text_columns=(0, 1)))
-    stages = summary.get("stage_seconds", {})
-    if stages:
-        parts.append(_table(["stage", "seconds"], [[k, f"{v:.2f}"] for k, v in stages.items()], text_columns=(0,)))
-    parts.append(f'<p class="sub">report written {_e(time.strftime("%Y-%m-%d %H:%M:%S"))} in {seconds:.1f} s '
-                 f"by <code>map report</code>; the configuration is in <code>config.yaml</code>.</p>")
-    parts.append("</body></html>")
-    return "\n".join(part for part in parts if part)
+    ] + [["warning", str(warning)] for warning in summary.get("warnings", [])]
+    return {
+        "title": Path(str(summary.get("input", build.folder))).name, "summary": summary,
+        "scans": summary.get("scans", len(facts.travel)), "travel": travel, "final_m": final_m,
+        "final_deg": final_deg, "drift_percent": drift_percent, "cards": cards, "notes": facts.notes,
+        "images": images, "truth_source": truth_source, "truth_table": truth_table, "degeneracy": degeneracy,
+        "loops": _loop_table(facts, with_truth=truth is not None), "run_rows": run_rows,
+        "stages": [[k, f"{v:.2f}"] for k, v in summary.get("stage_seconds", {}).items()],
+        "written": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": seconds,
+    }
+
+
+def _truth_table(truth: dict) -> dict:
+    header = ["trajectory", "matched", "ATE RMSE (m)", "ATE mean (m)", "ATE max (m)"]
+    for segment in truth["optimized"].rpe:
+        header += [f"RPE {segment.length_m:g} m (%)", f"RPE {segment.length_m:g} m (deg/m)"]
+    rows = []
+    for name in ("odometry", "optimized"):
+        ate = truth[name].ate
+        row = [name, str(ate.matched), number(ate.rmse, 4), number(ate.mean, 4), number(ate.max, 4)]
+        for segment in truth[name].rpe:
+            row += [number(segment.translation_percent, 3), number(segment.rotation_deg_per_m, 5)]
+        rows.append(row)
+    short = [f"{s.length_m:g} m" for s in truth["optimized"].rpe if s.pairs == 0]
+    return {"header": header, "rows": rows, "short": short, "path_m": truth["optimized"].gt_length_m}
+
+
+def _loop_table(facts: ReportFacts, with_truth: bool) -> dict:
+    header = ["query", "match", "descriptor distance", "fitness", "RMSE (m)", "decision", "reason",
+              "residual before (m / °)", "residual after (m / °)", "graph weight"]
+    if with_truth:
+        header += ["true distance (m)", "label"]
+    rows, classes = [], []
+    for row in facts.loops:
+        cells = [
+            str(row.query_id), str(row.match_id), number(row.distance, 4), number(row.fitness, 3), number(row.rmse, 3),
+            ("accepted" + (" – suspect" if row.suspect else "")) if row.accepted else "rejected", row.reason,
+            "–" if not np.isfinite(row.before_m) else f"{row.before_m:.3f} / {row.before_deg:.2f}",
+            "–" if not np.isfinite(row.after_m) else f"{row.after_m:.3f} / {row.after_deg:.2f}",
+            "–" if row.weight is None else f"{row.weight:.2f}",
+        ]
+        if with_truth:
+            cells += [number(row.truth_m, 2), row.truth_label]
+        rows.append(cells)
+        classes.append(" ".join(filter(None, [
+            "accepted" if row.accepted else "", "suspect" if row.suspect else "",
+            "false" if row.truth_label == "false" else "",
+        ])))
+    return {
+        "candidates": len(facts.loops), "accepted": sum(1 for row in facts.loops if row.accepted),
+        "suspect_m": SUSPECT_TRANSLATION_M, "suspect_deg": SUSPECT_ROTATION_DEG, "suspect_weight": SUSPECT_WEIGHT,
+        "true_m": TRUE_LOOP_M, "false_m": FALSE_LOOP_M, "reasons": [[reason, str(count)] for reason, count in facts.reason_counts],
+        "header": header, "rows": rows, "classes": classes,
+    }
+
+
+def render_html(build: BuildOutput, facts: ReportFacts, images: dict[str, str], truth_source: str | None,
+                seconds: float) -> str:
+    return render_page("build_report.html.j2", **page_context(build, facts, images, truth_source, seconds))
 
 
 # -- writing ---------------------------------------------------------------------------
@@ -728,112 +563,51 @@ def write_report(
     ground_truth: tuple[np.ndarray, np.ndarray] | str | Path | None = None,
     ground_truth_path: str | Path | None = None,
     map_points: np.ndarray | None = None,
+    summary: dict | None = None,
 ) -> Path:
     """Write ``out_dir/report.html`` and its ``report_*.png``; returns the page's path.
 
     ``ground_truth`` is a trajectory or a TUM/KITTI file; left out, the ground truth the build
-    was given (its path in summary.json) is used when that file still exists. The images are
-    written first and the page last, each through a temporary name, so a failure never
-    leaves a page pointing at missing images.
+    was given (its path in summary.json) is used when that file still exists. ``map_points``
+    and ``summary``: what a build still holds (spares re-reading map.ply / summary.json). The
+    images are written first and the page last, each through a temporary name, so a failure
+    never leaves a page pointing at missing images, and a failed report leaves nothing.
     """
-    with ReportWriter(out_dir, ground_truth, ground_truth_path, map_points) as writer:
-        writer.draw(FIGURES)
-        return writer.finish()
+    from slam.trajectory import read_trajectory
 
-
-class ReportWriter:
-    """``write_report`` in steps, for a build that has more to write meanwhile: the figures
-    can be drawn by another process (``draw_elsewhere``), and the summary and the map can be
-    handed in late (``complete``), before ``finish`` writes the page.
-
-    Used as a context manager: leaving it without ``finish`` leaves nothing behind."""
-
-    def __init__(
-        self,
-        out_dir: str | Path,
-        ground_truth: tuple[np.ndarray, np.ndarray] | str | Path | None = None,
-        ground_truth_path: str | Path | None = None,
-        map_points: np.ndarray | None = None,
-        summary: dict | None = None,
-    ) -> None:
-        from slam.trajectory import read_trajectory
-
-        self._start = time.perf_counter()
-        self.out_dir = Path(out_dir)
-        self.build = load_build_output(self.out_dir, map_points, summary)
-        self.truth_source = None
-        if ground_truth is None:
-            recorded = (self.build.summary.get("ground_truth") or {}).get("path")
-            if recorded and Path(recorded).is_file():
-                ground_truth = Path(recorded)
-        if isinstance(ground_truth, (str, Path)):
-            self.truth_source = str(ground_truth)
-            ground_truth = read_trajectory(ground_truth)
-        elif ground_truth is not None:
-            self.truth_source = str(ground_truth_path) if ground_truth_path is not None else "given to map build"
-        self.facts = compute_facts(self.build, ground_truth)
-        try:
-            self._scratch = Path(tempfile.mkdtemp(prefix=".report-", dir=self.out_dir))
-        except OSError as exc:
-            raise InputError(f"cannot write the report into {self.out_dir}: {exc}") from None
-        self.images: dict[str, str] = {}
-        self._elsewhere: tuple[tuple[str, ...], object] | None = None  # (keys, pending call)
-
-    def __enter__(self) -> "ReportWriter":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        # ignore_errors: a process drawing elsewhere may still be writing into it.
-        shutil.rmtree(self._scratch, ignore_errors=True)
-
-    def complete(self, summary: dict, map_points: np.ndarray | None) -> None:
-        """Hand in what the caller had not yet when the writer started: the summary (for
-        the page) and the map (for the map figure)."""
-        self.build.summary = summary
-        self.build.map_points = map_points
-
-    def draw(self, keys: tuple[str, ...]) -> None:
-        """Draw the figures of ``keys`` here and now."""
-        self.images.update(draw_figures(self.build, self.facts, self._scratch, keys))
-
-    def draw_elsewhere(self, keys: tuple[str, ...], call) -> None:
-        """Have ``call(draw_figures, ...)`` draw the figures of ``keys`` (another process's
-        ``call``, as ``slam.odometry_process.OdometryProcess.call``, returning something
-        with a ``result()``); ``finish`` collects them, or draws them here if that failed."""
-        try:
-            self._elsewhere = keys, call(draw_figures, self.build, self.facts, self._scratch, keys)
-        except Exception:  # noqa: BLE001 -- a process gone: drawn here at the end instead
-            self._elsewhere = keys, None
-
-    def finish(self) -> Path:
-        """Collect the figures drawn elsewhere, write the page, move it all into ``out_dir``."""
-        if self._elsewhere is not None:
-            keys, pending = self._elsewhere
-            self._elsewhere = None
-            drawn = None
-            if pending is not None:
-                try:
-                    drawn = pending.result()
-                except Exception:  # noqa: BLE001 -- drawn here instead, which raises if the figures are at fault
-                    drawn = None
-            if drawn is None:
-                self.draw(keys)
-            else:
-                self.images.update(drawn)
-        ordered = {key: self.images[key] for key in FIGURES if key in self.images}
-        page = render_html(self.build, self.facts, ordered, self.truth_source, time.perf_counter() - self._start)
-        (self._scratch / REPORT_NAME).write_text(page, encoding="utf-8")
-        for name in ordered.values():
-            os.replace(self._scratch / name, self.out_dir / name)
-        for stale in self.out_dir.glob(f"{IMAGE_PREFIX}*.png"):
+    start = time.perf_counter()
+    out_dir = Path(out_dir)
+    build = load_build_output(out_dir, map_points, summary)
+    truth_source = None
+    if ground_truth is None:
+        recorded = (build.summary.get("ground_truth") or {}).get("path")
+        if recorded and Path(recorded).is_file():
+            ground_truth = Path(recorded)
+    if isinstance(ground_truth, (str, Path)):
+        truth_source = str(ground_truth)
+        ground_truth = read_trajectory(ground_truth)
+    elif ground_truth is not None:
+        truth_source = str(ground_truth_path) if ground_truth_path is not None else "given to map build"
+    facts = compute_facts(build, ground_truth)
+    try:
+        scratch = Path(tempfile.mkdtemp(prefix=".report-", dir=out_dir))
+    except OSError as exc:
+        raise InputError(f"cannot write the report into {out_dir}: {exc}") from None
+    try:
+        images = draw_figures(build, facts, scratch, FIGURES)
+        ordered = {key: images[key] for key in FIGURES if key in images}
+        page = render_html(build, facts, ordered, truth_source, time.perf_counter() - start)
+        path = publish(scratch, out_dir, page, ordered)
+        for stale in out_dir.glob(f"{IMAGE_PREFIX}*.png"):
             if stale.name not in ordered.values():
                 stale.unlink()
-        os.replace(self._scratch / REPORT_NAME, self.out_dir / REPORT_NAME)
-        return self.out_dir / REPORT_NAME
+        return path
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 def draw_figures(build: BuildOutput, facts: ReportFacts, folder: Path, keys: tuple[str, ...]) -> dict[str, str]:
-    """The figures of ``keys`` drawn into ``folder``, {key: file name}: what
-    ``ReportWriter.draw_elsewhere`` has another process run."""
+    """The figures of ``keys`` (those the build's outputs have data for) drawn into
+    ``folder``: {key: file name}."""
     with figure_style():
         return _figures(build, facts, folder, keys)

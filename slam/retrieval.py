@@ -20,8 +20,8 @@ POINTS_PER_CELL = 39
 
 @contextmanager
 def _one_thread():
-    """Run faiss on one thread: for one key at a time, OpenMP's thread start-up costs ~100x
-    the search itself (and far more on a busy machine). Restores the caller's setting."""
+    """Run faiss on one thread: one key at a time is far less work than starting OpenMP's
+    threads for it. Restores the caller's setting."""
     import faiss
 
     previous = faiss.omp_get_max_threads()

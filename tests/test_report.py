@@ -212,6 +212,28 @@ def test_degeneracy_is_plotted_when_the_build_wrote_it(orchard_build, tmp_path: 
     assert "report_errors.png" in page.images
 
 
+def test_the_page_shows_markup_in_its_inputs_as_text(orchard_build, tmp_path: Path) -> None:
+    """A bag path and a loop reason holding HTML are escaped by the templates, not run."""
+    _, out = orchard_build
+    copy = tmp_path / "hostile"
+    shutil.copytree(out, copy)
+    hostile = "<script>alert(1)</script> & <img src=x>"  # no quotes: escaped alike by html and jinja2
+    summary = json.loads((copy / "summary.json").read_text())
+    summary["input"] = f"/data/{hostile}/bag"
+    summary["warnings"] = [hostile]
+    (copy / "summary.json").write_text(json.dumps(summary))
+    rows = _loop_rows(copy)
+    rows[0]["reason"] = hostile
+    with open(copy / "loops.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    write_report(copy)
+    page, text = _check_page(copy)  # no <script>, no foreign <img>
+    assert "<script>" not in text and html.escape(hostile) in text
+    assert text.count(html.escape(hostile)) >= 3  # the sub-title, the loop table, the warnings
+
+
 # -- the real balm bag --------------------------------------------------------------------
 
 def test_balm_build_report_renders_without_ground_truth(balm_build: Path) -> None:

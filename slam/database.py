@@ -22,6 +22,7 @@ import re
 import tempfile
 import time
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -451,9 +452,78 @@ def open_database(path: str | Path, check_version: bool = True) -> MapDatabase:
                 name: np.lib.format.read_array(io.BytesIO(archive.read(name)), allow_pickle=False)
                 for name in manifest["members"]
             }
+        try:
+            check_consistency(manifest, arrays)
+        except InputError as exc:
+            raise InputError(f"{path} is inconsistent: {exc}") from None
         return _from_arrays(manifest, arrays, digest)
-    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, json.JSONDecodeError) as exc:
+    # The content hash has passed: these come only from a file rewritten with a new hash, whose
+    # manifest and arrays do not fit (check_consistency catches most of them by name).
+    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, TypeError, AttributeError,
+            IndexError, EOFError, zlib.error) as exc:
         raise InputError(f"{path} is not a readable map database: {exc}".replace("\n", " ")) from None
+
+
+_KEYFRAME_SHAPES = {  # member -> (shape after the K rows, dtype kind)
+    "keyframes/stamps_ns.npy": ((), "i"), "keyframes/poses.npy": ((4, 4), "f"),
+    "keyframes/odometry_poses.npy": ((4, 4), "f"), "keyframes/travel.npy": ((), "f"),
+    "keyframes/sessions.npy": ((), "i"), "keyframes/scan_indices.npy": ((), "i"),
+}
+_LOOP_SHAPES = {
+    "loops/pairs.npy": ((2,), "i"), "loops/transforms.npy": ((4, 4), "f"),
+    "loops/information.npy": ((6, 6), "f"), "loops/rmse.npy": ((), "f"),
+}
+
+
+def check_consistency(manifest: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """``InputError`` unless the arrays have the shapes, types and ranges the manifest implies.
+
+    The content hash proves a file is as written; this proves what is written fits together,
+    so that a file rewritten from parts of others (with a new hash) fails here, on one line,
+    and not inside relocalization or merging.
+    """
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("recognizers"), list):
+        raise InputError("the database's manifest is malformed")
+    keyframes = manifest.get("keyframes")
+    if not isinstance(keyframes, int) or keyframes < 0:
+        raise InputError(f"the database's manifest gives {keyframes!r} keyframes")
+
+    def expect(name: str, rows: int, tail: tuple, kind: str) -> np.ndarray:
+        if name not in arrays:
+            raise InputError(f"the database lacks {name}")
+        array = arrays[name]
+        if array.shape != (rows, *tail) or array.dtype.kind not in kind:
+            raise InputError(
+                f"the database's {name} is {array.dtype}{list(array.shape)}, expected {[rows, *tail]} ({kind})"
+            )
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            raise InputError(f"the database's {name} holds non-finite values")
+        return array
+
+    for name, (tail, kind) in _KEYFRAME_SHAPES.items():
+        expect(name, keyframes, tail, kind)
+    offsets = expect("places/offsets.npy", keyframes + 1, (), "i")
+    points = arrays.get("places/points.npy")
+    if points is None or points.ndim != 2 or points.shape[1:] != (3,):
+        raise InputError("the database's places/points.npy is not an (N,3) array")
+    if offsets[0] != 0 or offsets[-1] != len(points) or (np.diff(offsets) < 0).any():
+        raise InputError("the database's place offsets do not index its place points")
+    if "places/intensity.npy" in arrays:
+        expect("places/intensity.npy", len(points), (), "f")
+    loops = len(arrays.get("loops/pairs.npy", ()))
+    for name, (tail, kind) in _LOOP_SHAPES.items():
+        expect(name, loops, tail, kind)
+    pairs = arrays["loops/pairs.npy"]
+    if loops and (pairs.min() < 0 or pairs.max() >= keyframes):
+        raise InputError("the database's loops name keyframes it does not hold")
+    for entry in manifest["recognizers"]:
+        if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
+            raise InputError("the database's manifest lists a malformed recognizer")
+        descriptors = arrays.get(f"recognizers/{entry['name']}/descriptors.npy")
+        if descriptors is None or descriptors.ndim < 1 or len(descriptors) != keyframes:
+            raise InputError(f"the database's descriptors of {entry['name']} are not one per keyframe")
+        if descriptors.dtype.kind == "f" and not np.isfinite(descriptors).all():
+            raise InputError(f"the database's descriptors of {entry['name']} hold non-finite values")
 
 
 def _from_arrays(manifest: dict[str, Any], arrays: dict[str, np.ndarray], digest: str) -> MapDatabase:

@@ -230,3 +230,19 @@ def test_bad_export_input_is_one_line_and_exit_2(orchard_map, tmp_path: Path) ->
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
     assert sorted(p.name for p in folder.iterdir()) == ["config.yaml", "map.ply"]
+
+
+def test_export_of_a_map_build(orchard_build, tmp_path: Path) -> None:
+    """`map export` on what `map build` wrote: its config.yaml loads back, every point of
+    map.ply is exported, ground and other classes both present."""
+    import laspy
+
+    _, out = orchard_build
+    result = _run_map("export", str(out), "--format", "laz", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    points, _ = _map_cloud(out)
+    las = laspy.read(tmp_path / "map.laz")
+    assert len(las.points) == len(points)
+    np.testing.assert_allclose(las.header.mins, points.min(axis=0), atol=0.001)
+    classes = np.bincount(np.asarray(las.classification), minlength=3)
+    assert classes[1] > 0.1 * len(points) and classes[2] > 0.3 * len(points)

@@ -140,6 +140,17 @@ class VerificationConfig(_Section):
     effective_points: int = Field(
         50, ge=1, description="independent correspondences assumed when scaling ICP information"
     )
+    ambiguity_distances: list[float] | None = Field(
+        None, description="a fit that passed every gate is aligned again from these offsets (m) along both "
+        "horizontal principal directions of its information, both ways; a restart that ends at another pose "
+        "fitting about as well makes the loop ambiguous and rejected. Default: max_correspondence / 2 and "
+        "max_correspondence; [] turns the check off"
+    )
+    ambiguity_chi2: float = Field(
+        16.81, gt=0, description="two fits are the same measurement when their poses differ by at most this "
+        "squared Mahalanobis distance in the loop's information (16.81: 99 % of chi-square, 6 dof), or by less "
+        "than the inlier distance"
+    )
 
 
 class LoopConfig(_Section):
@@ -315,6 +326,8 @@ class LoopmapConfig(_Section):
             ver.inlier_distance = ver.voxel_size
         if ver.max_rmse is None:
             ver.max_rmse = 0.6 * ver.inlier_distance
+        if ver.ambiguity_distances is None:
+            ver.ambiguity_distances = [ver.max_correspondence / 2, ver.max_correspondence]
         if self.mapping.voxel_size is None:
             self.mapping.voxel_size = float(min(max(odo.voxel_size / 2.0, 0.1), 0.25))
         if self.mapping.max_range is None:

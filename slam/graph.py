@@ -10,7 +10,7 @@ from typing import Sequence
 import numpy as np
 
 from slam.config import GraphConfig, VerificationConfig
-from slam.loops import LoopEdge
+from slam.types import LoopEdge
 
 
 @dataclass
@@ -23,17 +23,13 @@ class GraphResult:
 
 
 def loop_covariance(edge: LoopEdge, config: VerificationConfig) -> np.ndarray:
-    """Covariance of a loop measurement from its ICP information.
+    """Covariance of a loop measurement: the inverse of its ICP information as
+    ``slam.registration.measurement_information`` scales it (corridors and rows keep their
+    weakly constrained directions: large variances along them)."""
+    from slam.registration import Alignment, measurement_information
 
-    Open3D's information is summed over correspondences, which are far from independent
-    (neighbouring points see the same surface): normalise it per correspondence, scale by the
-    residual and assume ``effective_points`` independent ones. The geometry (corridors, rows)
-    still shapes it: weakly constrained directions get large variances.
-    """
-    sigma = max(edge.rmse, 0.05) if np.isfinite(edge.rmse) else 0.1
-    information = edge.information * config.effective_points / sigma**2
-    information = 0.5 * (information + information.T) + np.eye(6) * 1e-6
-    return np.linalg.inv(information)
+    alignment = Alignment(edge.transform, edge.fitness, edge.rmse, 0, edge.information)
+    return np.linalg.inv(measurement_information(alignment, config))
 
 
 def odometry_covariance(

@@ -10,7 +10,7 @@ import numpy as np
 
 from slam.config import LoopConfig
 from slam.geometry import rotation_angle, yaw_rotation
-from slam.registration import align_clouds, prepare_cloud
+from slam.registration import align_clouds, competing_fit, prepare_cloud
 from slam.retrieval import KeyIndex
 from slam.sequences import compare_sequences
 from slam.types import Keyframe, LoopEdge, Recognizer
@@ -187,6 +187,8 @@ class LoopDetector:
             edge.reason = f"odometry disagrees by {offset:.2f} m > {allowed:.2f} m"
         elif turn > ver.max_rotation_disagreement_deg:
             edge.reason = f"odometry disagrees by {turn:.0f} deg"
+        elif (competitor := competing_fit(source, target, alignment, ver)) is not None:
+            edge.reason = competitor
         else:
             edge.accepted = True
             edge.reason = "accepted"

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from slam.config import VerificationConfig
-from slam.geometry import crop_range, skew_matrix
+from slam.geometry import crop_range
 
 
 @dataclass
@@ -15,9 +15,13 @@ class Alignment:
     """Result of aligning a source cloud onto a target cloud.
 
     ``transform`` maps source points into the target frame; ``information`` is the 6x6
-    Open3D information matrix (rotation first, then translation: GTSAM's Pose3 order)
-    normalised per correspondence; ``fitness`` is the share of source points with a target
-    point within the inlier distance and ``rmse`` their RMS distance.
+    point-to-plane Hessian of the alignment at ``transform`` (``plane_information``), in GTSAM's
+    Pose3 tangent (rotation first, then translation, perturbing ``transform`` on the right,
+    i.e. in the source frame) and normalised per correspondence. Its translation block has
+    trace 1: a direction no surface normal points along (a corridor's axis, a row of identical
+    trees seen from the aisle) gets an eigenvalue near 0, however good the fit. ``fitness`` is
+    the share of source points with a target point within the inlier distance and ``rmse``
+    their RMS distance.
     """
 
     transform: np.ndarray
@@ -60,8 +64,9 @@ def _ready_for_alignment(src, tgt, config: VerificationConfig) -> None:
         for cloud in (src, tgt):
             if not cloud.has_covariances():
                 cloud.estimate_covariances(_search(config))
-    else:
-        ensure_normals(tgt, config)
+    # The target's normals give the alignment's information (``plane_information``) whatever
+    # the method.
+    ensure_normals(tgt, config)
 
 
 def align_places(
@@ -118,10 +123,11 @@ def align_clouds(
         result = reg.evaluate_registration(src, tgt, float(config.inlier_distance), transform)
     # The last stage ran at the inlier distance and Open3D scores its result at its final
     # transform: its fitness, RMSE and correspondences are those of evaluating it again (to
-    # the last bit, tested), which with the information matrix cost two more KD-trees of the
-    # target per candidate.
+    # the last bit, tested).
     pairs = np.asarray(result.correspondence_set)
-    information = point_information(np.asarray(tgt.points)[pairs[:, 1]]) / max(len(pairs), 1)
+    information = plane_information(
+        np.asarray(src.points)[pairs[:, 0]], np.asarray(tgt.normals)[pairs[:, 1]], transform
+    ) / max(len(pairs), 1)
     return Alignment(
         transform=transform,
         fitness=float(result.fitness),
@@ -131,14 +137,115 @@ def align_clouds(
     )
 
 
-def point_information(targets: np.ndarray) -> np.ndarray:
-    """(6,6) sum of GᵀG over the matched target points t, G = [-[t]x | I] (rotation then
-    translation): Open3D's ``get_information_matrix_from_point_clouds``, in closed form from
-    the points' count, sum and second moments."""
-    sums = targets.sum(axis=0)
-    information = np.zeros((6, 6))
-    information[:3, :3] = np.eye(3) * float(np.einsum("ij,ij->", targets, targets)) - targets.T @ targets
-    information[:3, 3:] = skew_matrix(sums)
-    information[3:, :3] = information[:3, 3:].T
-    information[3:, 3:] = np.eye(3) * len(targets)
-    return information
+def plane_information(sources: np.ndarray, target_normals: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    """(6,6) sum of JᵀJ over matched pairs, J the derivative of the point-to-plane residual
+    ``n · (T s - t)`` with respect to a right perturbation ``T Exp(ω, v)`` of ``transform``:
+    J = [s × n', n'] with n' = Rᵀn the target normal in the source frame (rotation then
+    translation, GTSAM's Pose3 tangent, as a BetweenFactor's noise model is expressed).
+
+    Unlike point-to-point information (identity per pair in translation), it is as weak as the
+    geometry along directions that no surface faces: sliding along a wall or a hedge changes
+    no residual."""
+    if len(sources) == 0:
+        return np.zeros((6, 6))
+    normals = np.asarray(target_normals, dtype=np.float64) @ np.asarray(transform)[:3, :3]
+    jacobian = np.hstack([np.cross(np.asarray(sources, dtype=np.float64), normals), normals])
+    return jacobian.T @ jacobian
+
+
+def measurement_information(alignment: Alignment, config: VerificationConfig) -> np.ndarray:
+    """(6,6) the information of an alignment as a measurement of its relative pose (GTSAM
+    Pose3 tangent, right perturbation): the per-pair Hessian scaled by the residual and by
+    ``effective_points`` independent pairs. Correspondences are far from independent
+    (neighbouring points see the same surface), so their count is not used; the geometry
+    still shapes it: weakly constrained directions get small eigenvalues."""
+    sigma = max(alignment.rmse, 0.05) if np.isfinite(alignment.rmse) else 0.1
+    information = alignment.information * config.effective_points / sigma**2
+    return 0.5 * (information + information.T) + np.eye(6) * 1e-6
+
+
+def restart_offsets(alignment: Alignment, distances: tuple[float, ...]) -> list[np.ndarray]:
+    """(4,4) right perturbations of ``alignment.transform`` from which to align again: every
+    ``distances`` step along both horizontal principal directions of the translation
+    information, both ways. Along the weak direction (a row, a corridor) a repeated structure
+    offers its aliases; along the strong one the neighbouring row."""
+    block = alignment.information[3:5, 3:5]
+    _, vectors = np.linalg.eigh(0.5 * (block + block.T))
+    offsets = []
+    for direction in vectors.T:
+        for distance in distances:
+            for sign in (1.0, -1.0):
+                offset = np.eye(4)
+                offset[:2, 3] = sign * distance * direction
+                offsets.append(offset)
+    return offsets
+
+
+def competing_fit(src, tgt, alignment: Alignment, config: VerificationConfig) -> str | None:
+    """Why ``alignment`` is ambiguous, or None: ICP run again from ``restart_offsets`` of it
+    must come back to the same measurement (within the inlier distance of every source point,
+    or within ``ambiguity_chi2`` in the measurement's own information, which lets a restart
+    wander along a direction the geometry does not constrain), or end at a fit clearly worse
+    than it. A restart that lands on a distinct pose fitting as well means the places match
+    in more than one way (a row of like trees, a corridor's repeated doors): the measurement
+    is then whichever alias ICP found first, and no gate on its fitness can tell which.
+
+    The two fits are compared on the points that witness their difference, those whose
+    surface normal faces the way the pose change moves them (a trunk's side for a shift
+    along the row; not the ground): ``witness_fitness``. As well means within two standard
+    errors of a share measured on ``effective_points`` independent points, at its largest."""
+    distances = tuple(config.ambiguity_distances or ())
+    if not distances:
+        return None
+    from scipy.spatial import cKDTree
+
+    ensure_normals(src, config)
+    information = measurement_information(alignment, config)
+    points, normals = np.asarray(src.points), np.asarray(src.normals)
+    targets = cKDTree(np.asarray(tgt.points))
+    margin = 2.0 * 0.5 / float(np.sqrt(config.effective_points))
+    for offset in restart_offsets(alignment, distances):
+        restart = align_clouds(src, tgt, alignment.transform @ offset, config)
+        moved = points @ (restart.transform[:3, :3] - alignment.transform[:3, :3]).T + (
+            restart.transform[:3, 3] - alignment.transform[:3, 3]
+        )
+        if float(np.sqrt(np.mean(np.sum(moved**2, axis=1)))) < config.inlier_distance:
+            continue  # back to the same fit
+        delta = tangent_offset(alignment.transform, restart.transform)
+        if float(delta @ information @ delta) <= config.ambiguity_chi2:
+            continue  # elsewhere only along what the geometry leaves free
+        ours, theirs = witness_fitness(points, normals, targets, alignment.transform, restart.transform, config)
+        if theirs >= ours - margin:
+            shift = float(np.linalg.norm(delta[3:]))
+            return f"ambiguous: a fit {shift:.2f} m away scores {theirs:.2f} against {ours:.2f}"
+    return None
+
+
+def witness_fitness(
+    points: np.ndarray, normals: np.ndarray, targets, first: np.ndarray, second: np.ndarray,
+    config: VerificationConfig,
+) -> tuple[float, float]:
+    """The inlier shares of poses ``first`` and ``second`` (source -> target) over the source
+    points that can tell them apart: those moved by more than the inlier distance whose normal
+    (source frame) faces the move (|cos| >= 0.5). ``targets``: a KD-tree of the target points."""
+    moved = points @ (second[:3, :3] - first[:3, :3]).T + (second[:3, 3] - first[:3, 3])
+    length = np.linalg.norm(moved, axis=1)
+    facing = np.abs(np.sum((normals @ first[:3, :3].T) * moved, axis=1)) >= 0.5 * length
+    witnesses = points[facing & (length > config.inlier_distance)]
+    if len(witnesses) == 0:
+        return 0.0, 0.0
+    shares = []
+    for pose in (first, second):
+        distance, _ = targets.query(witnesses @ pose[:3, :3].T + pose[:3, 3], distance_upper_bound=config.inlier_distance)
+        shares.append(float(np.mean(np.isfinite(distance))))
+    return shares[0], shares[1]
+
+
+def tangent_offset(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(6,) the right-perturbation ``(ω, v)`` that takes pose ``a`` to pose ``b``
+    (``b = a Exp(ω, v)``, first order in the translation): the difference two estimates of
+    one relative pose make in an ``Alignment.information`` metric."""
+    from slam.geometry import rotation_vector
+
+    delta = np.linalg.inv(a) @ b
+    return np.concatenate([rotation_vector(delta[:3, :3]), delta[:3, 3]])

@@ -284,8 +284,7 @@ def test_place_alignment_recovers_the_real_registration_pair(real_data: Path) ->
     assert np.linalg.norm(result.transform[:3, 3] - truth[:3, 3]) < 0.15
     assert result.fitness > 0.5
     assert np.allclose(result.information, result.information.T)
-    # The scores come from ICP's last stage, the information matrix from a closed form: both
-    # as Open3D evaluates the final transform itself.
+    # The scores come from ICP's last stage: as Open3D evaluates the final transform itself.
     from slam.registration import prepare_cloud
 
     reg = o3d.pipelines.registration
@@ -295,8 +294,9 @@ def test_place_alignment_recovers_the_real_registration_pair(real_data: Path) ->
     assert result.fitness == evaluation.fitness
     assert result.correspondences == len(evaluation.correspondence_set)
     assert result.rmse == pytest.approx(evaluation.inlier_rmse, rel=1e-12)
-    information = np.asarray(reg.get_information_matrix_from_point_clouds(src, tgt, distance, result.transform))
-    assert np.allclose(result.information, information / result.correspondences, rtol=1e-10, atol=0)
+    # The information is the point-to-plane Hessian per pair: its translation block is the
+    # mean outer product of unit normals, of trace 1.
+    assert np.trace(result.information[3:, 3:]) == pytest.approx(1.0, rel=1e-9)
 
 
 def test_ate_of_a_known_perturbation() -> None:

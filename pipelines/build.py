@@ -99,6 +99,7 @@ class BuildPipeline:
         self._track()
         self._optimize()
         self._correct_trajectory()
+        self._diagnose()
         with staged_output_dir(self.out_dir, self.force) as staging:
             self._write_trajectories_and_loops(staging)
             self._assemble_map()
@@ -186,6 +187,28 @@ class BuildPipeline:
                 self.keyframe_odometry, self.graph.poses,
             )
 
+    def _diagnose(self) -> None:
+        """Where this build may be wrong (``slam.health``): spans of doubtful odometry and
+        accepted loops the optimized graph still contradicts, told on stderr now and kept for
+        summary.json, health.csv and the report."""
+        import sys
+
+        from slam.health import diagnose_build
+        from slam.registration import Alignment, measurement_information
+
+        verification = self.config.loops.verification
+        informations = [
+            measurement_information(Alignment(e.transform, e.fitness, e.rmse, 0, e.information), verification)
+            for e in self.loops if e.accepted
+        ]
+        degenerate = [c is not None and c.degenerate for c in self.scan_constraints]
+        self.health = diagnose_build(
+            self.scan_indices, self.scan_stamps, self.odometry_poses, degenerate, self.graph.poses,
+            self.loops, informations, self.graph.loop_weights,
+        )
+        for line in self.health.warnings():
+            print(f"warning: {line}", file=sys.stderr)
+
     def _assemble_map(self) -> None:
         from slam.mapping import assemble_map
 
@@ -200,7 +223,7 @@ class BuildPipeline:
     def _write_trajectories_and_loops(self, staging: Path) -> None:
         """The outputs known once the graph is optimized: all the report reads but the map
         and the summary."""
-        from pipelines.build_outputs import write_degeneracy, write_loop_details, write_loops
+        from pipelines.build_outputs import write_degeneracy, write_health, write_loop_details, write_loops
         from slam.graph import write_g2o
         from slam.trajectory import write_tum
 
@@ -215,6 +238,7 @@ class BuildPipeline:
             self.config.graph, self.config.loops.verification, self.odometry_shapes,
         )
         write_degeneracy(staging / "degeneracy.csv", self.scan_indices, self.scan_stamps, self.scan_constraints)
+        write_health(staging / "health.csv", self.scan_indices, self.scan_stamps, self.health.odometry)
         write_loop_details(staging / "loops_detail.json", self.loops, self.graph.loop_weights)
         (staging / "config.yaml").write_text(self.config.to_yaml())
 
@@ -290,6 +314,7 @@ class BuildPipeline:
                 "iterations": self.graph.iterations,
             },
             "degeneracy": degeneracy_summary(self.scan_constraints, self.config.odometry.degenerate_ratio),
+            "health": self.health.summary(),
             "map_points": int(len(self.map_points)),
             "stage_seconds": {k: round(v, 3) for k, v in self.timer.seconds.items()},
             "wall_seconds": round(self.wall_time, 3),

@@ -25,6 +25,9 @@ LOOP_COLUMNS = (
     "fitness", "rmse", "accepted", "reason",
 )
 LOOPS_DETAIL_FORMAT = "loopmap-loops-detail-1"
+HEALTH_COLUMNS = (
+    "scan_index", "stamp", "speed", "acceleration", "angular_acceleration", "velocity_jump", "degenerate",
+)
 
 
 def write_loops(path: Path, loops: Sequence[LoopEdge]) -> None:
@@ -96,3 +99,16 @@ def write_loop_details(path: Path, loops: Sequence[LoopEdge], loop_weights: Sequ
         weight = next(weights, 1.0) if edge.accepted else None
         rows.append({"query_id": edge.query_id, "match_id": edge.match_id, "measured": measured, "graph_weight": weight})
     path.write_text(json.dumps({"format": LOOPS_DETAIL_FORMAT, "loops": rows}) + "\n")
+
+
+def write_health(path: Path, scan_indices: Sequence[int], stamps_ns: Sequence[int], health) -> None:
+    """``health.csv``: per scan, the odometry's speed (m/s), its jump in velocity (m/s^2,
+    rad/s^2) and the flags ``slam.health.assess_odometry`` raised."""
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(HEALTH_COLUMNS)
+        for k, (index, stamp) in enumerate(zip(scan_indices, stamps_ns)):
+            writer.writerow([
+                index, f"{stamp * 1e-9:.9f}", f"{health.speed[k]:.4f}", f"{health.acceleration[k]:.4f}",
+                f"{health.angular_acceleration[k]:.4f}", int(health.velocity_jump[k]), int(health.degenerate[k]),
+            ])

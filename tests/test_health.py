@@ -1,0 +1,66 @@
+"""A build says where its odometry is doubtful and which loops its graph still contradicts."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam.health import CHI2_6DOF_99, assess_odometry, loop_residuals
+from slam.types import LoopEdge
+
+
+def _drive(n: int, speed: float = 1.5, rate: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    stamps = (np.arange(n) * 1e9 / rate).astype(np.int64)
+    poses = np.repeat(np.eye(4)[None], n, axis=0)
+    t = np.arange(n) / rate
+    poses[:, 0, 3] = speed * t
+    poses[:, 1, 3] = 0.3 * np.sin(0.2 * t)  # a gentle weave
+    return stamps, poses
+
+
+def test_smooth_motion_is_healthy() -> None:
+    stamps, poses = _drive(300)
+    health = assess_odometry(range(300), stamps, poses)
+    assert not health.velocity_jump.any()
+    assert health.spans == []
+    assert abs(health.speed[100] - 1.5) < 0.05
+
+
+def test_a_registration_jump_is_named_by_its_scans() -> None:
+    stamps, poses = _drive(300)
+    poses[150:, 0, 3] += 0.8  # one scan registered 0.8 m ahead: 8 m/s in 0.1 s
+    health = assess_odometry(range(1000, 1300), stamps, poses)
+    assert health.velocity_jump[150] and health.velocity_jump[151]
+    assert health.velocity_jump.sum() <= 3
+    assert len(health.spans) == 1
+    span = health.spans[0]
+    assert span.first_scan == 1150 and span.last_scan in (1151, 1152)
+    assert "velocity jump" in span.describe() and "1150" in span.describe()
+
+
+def test_a_long_degenerate_stretch_is_a_span_and_a_lone_degenerate_scan_is_not() -> None:
+    stamps, poses = _drive(300)
+    degenerate = np.zeros(300, dtype=bool)
+    degenerate[40] = True
+    degenerate[200:260] = True
+    health = assess_odometry(range(300), stamps, poses, degenerate)
+    assert [(s.first_scan, s.last_scan) for s in health.spans] == [(200, 259)]
+    assert health.spans[0].reasons == ["degenerate registration"]
+
+
+def test_loop_residuals_tell_a_loop_the_graph_contradicts() -> None:
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    poses[1, 0, 3], poses[2, 0, 3] = 1.0, 2.0
+    agreeing = LoopEdge(query_id=2, match_id=0, query_stamp_ns=2, match_stamp_ns=0, distance=0.1, yaw=0.0,
+                        accepted=True, transform=np.linalg.inv(poses[0]) @ poses[2])
+    off = np.linalg.inv(poses[0]) @ poses[2]
+    off[1, 3] += 0.5
+    contradicted = LoopEdge(query_id=2, match_id=0, query_stamp_ns=2, match_stamp_ns=0, distance=0.1, yaw=0.0,
+                            accepted=True, transform=off)
+    rejected = LoopEdge(query_id=1, match_id=0, query_stamp_ns=1, match_stamp_ns=0, distance=0.9, yaw=None)
+    information = np.eye(6) * 400.0  # 5 cm, 0.05 rad
+    residuals = loop_residuals(poses, [agreeing, rejected, contradicted], [information, information], [1.0, 1.0])
+    assert len(residuals) == 2
+    assert residuals[0].consistent and residuals[0].chi2 < 1e-9
+    assert not residuals[1].consistent and residuals[1].chi2 > CHI2_6DOF_99
+    overruled = loop_residuals(poses, [agreeing], [information], [0.01])[0]
+    assert not overruled.consistent

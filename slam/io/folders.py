@@ -27,6 +27,8 @@ from slam.io.pointcloud2 import (
     TIME_NAMES,
     normalise_point_time,
     time_reading_note,
+    unusable_times_note,
+    usable_point_times,
     valid_point_mask,
 )
 from slam.io.source import ScanSource
@@ -277,6 +279,8 @@ def _read_cloud_file(path: Path, index: int, stamp_ns: int) -> tuple[Scan, list[
         # are made relative to the file's earliest point (the "unrelated clock" case).
         time, how = normalise_point_time(raw_time, 0)
         time_reading = time_reading_note(time_name, how)
+        if not usable_point_times(time):
+            time, time_reading = None, unusable_times_note(time_name)
     fields = ["x", "y", "z"] + [n for n in (intensity_name, ring_name, time_name) if n]
     scan = Scan(
         index=index,

@@ -251,6 +251,26 @@ def decode_pointcloud2(msg: Any, index: int, stamp_ns: int) -> Scan:
     return scan
 
 
+UNUSABLE_TIMES = "non-finite or spanning more than a sweep"
+
+
+def usable_point_times(time: np.ndarray) -> bool:
+    """Whether normalised per-point times can deskew a sweep: all finite, within a sweep of
+    the stamp and spanning at most one (damaged data give NaN or values of 1e30)."""
+    if time.size == 0:
+        return True
+    lowest, highest = float(time.min()), float(time.max())
+    return (
+        np.isfinite(lowest) and np.isfinite(highest)
+        and highest - lowest <= MAX_SWEEP_DURATION_S
+        and max(abs(lowest), abs(highest)) <= 2 * MAX_SWEEP_DURATION_S
+    )
+
+
+def unusable_times_note(field: str) -> str:
+    return f"per-point time field {field!r} is {UNUSABLE_TIMES} in some scans: those scans are not deskewed"
+
+
 def time_reading_note(field: str, how: str) -> str | None:
     """A line for ``SourceInfo.warnings`` when per-point times were read unconventionally."""
     if how in CONVENTIONAL_TIME_READINGS:
@@ -287,6 +307,8 @@ def _decode(msg: Any, index: int, stamp_ns: int) -> tuple[Scan, str | None]:
     if layout.time:
         time, how = normalise_point_time(records[layout.time][keep], stamp_ns)
         time_note = time_reading_note(layout.time, how)
+        if not usable_point_times(time):
+            time, time_note = None, unusable_times_note(layout.time)
     scan = Scan(
         index=index,
         stamp_ns=int(stamp_ns),

@@ -154,6 +154,16 @@ def accepted_loops(out: Path) -> list[dict]:
     return loops
 
 
+def rejection_reasons(out: Path, top: int = 3) -> list[tuple[str, int]]:
+    """The commonest reasons loops.csv gives for rejected candidates, numbers blanked to N."""
+    import re
+    from collections import Counter
+
+    with open(out / "loops.csv", newline="") as f:
+        reasons = Counter(re.sub(r"-?\d+(\.\d+)?", "N", row["reason"]) for row in csv.DictReader(f) if row["accepted"] != "1")
+    return reasons.most_common(top)
+
+
 def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
     """Odometry against optimized, and every accepted loop against the truth."""
     from slam.evaluation import evaluate_trajectory, loop_errors
@@ -183,12 +193,16 @@ def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
         "degenerate_share": (summary.get("degeneracy") or {}).get("degenerate_share"),
         "graph_final_error": (summary.get("graph") or {}).get("final_error"),
         "candidates": summary.get("candidates"), "verified": summary.get("verified"),
+        "rejections": rejection_reasons(out),
         "stderr_tail": (Path(result["cwd"]) / "stderr.txt").read_text(errors="replace").strip().splitlines()[-5:],
     }
 
 
 def evaluate_bag(bag: peers.Bag, records: dict[str, dict]) -> dict:
     row: dict = {"bag": bag.name, "preset": bag.preset, "note": bag.note, "truth": str(bag.truth), "runs": {}}
+    scenario = bag.path.parent / "scenario.yaml"
+    if bag.simulate and scenario.is_file():
+        row["scenario"] = scenario.read_text()  # replays the bag (`map simulate --scenario`) if the randomizer changes
     for system, record in records.items():
         try:
             result = peers.evaluate_run(record, bag)
@@ -283,6 +297,24 @@ def bag_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def diagnostics_table(rows: list[dict]) -> str:
+    """Where the loops went, and how well the odometry was constrained, per bag."""
+    lines = ["| bag | keyframes | candidates | verified (ICP) | accepted | commonest rejections | degenerate scans | graph final error |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ours = r["runs"].get("loopmap", {})
+        if "loop_checks" not in ours:
+            continue
+        reasons = "; ".join(f"{reason} ×{count}" for reason, count in ours["rejections"]) or "–"
+        share = ours.get("degenerate_share")
+        lines.append(
+            f"| {r['bag']} | {ours.get('loopmap_summary', {}).get('keyframes', '–')} | {ours['candidates']} | {ours['verified']} | "
+            f"{len(ours['loop_checks'])} | {reasons} | {'–' if share is None else f'{100 * share:.0f} %'} | "
+            f"{_f(ours.get('graph_final_error'), 3)} |"
+        )
+    return "\n".join(lines)
+
+
 def target_table(checks: list[dict]) -> str:
     lines = ["| target | value | pass |", "|---|---|---|"]
     for c in checks:
@@ -307,7 +339,7 @@ def plot_ratios(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     shown = [r for r in rows if "ate_ratio" in r]
-    figure, axes = plt.subplots(figsize=(max(6.0, 0.45 * len(shown) + 2), 3.6))
+    figure, axes = plt.subplots(figsize=(max(7.0, 0.45 * len(shown) + 2), 3.8))
     ratios = np.array([r["ate_ratio"] for r in shown])
     tracked = np.array([bool(r["kiss_icp_tracks"]) for r in shown])
     x = np.arange(len(shown))
@@ -317,22 +349,21 @@ def plot_ratios(rows: list[dict], path: Path) -> None:
     axes.scatter(x[~tracked], ratios[~tracked], color="tab:gray", marker="x", zorder=3, label="KISS-ICP lost track")
     if len(ratios):
         axes.set_ylim(min(ratios.min(), 0.5) / 2, max(ratios.max(), 1.0) * 2)
-    axes.axhline(1.0, color="tab:red", lw=1, label="1.0: no worse than KISS-ICP (every bag)")
-    axes.axhline(0.5, color="tab:green", lw=1, ls="--", label="0.5: target median")
+    axes.axhline(1.0, color="tab:red", lw=1, label="1.0: worst allowed")
+    axes.axhline(0.5, color="tab:green", lw=1, ls="--", label="0.5: median target")
     axes.set_yscale("log")
     axes.set_xticks(range(len(shown)), [r["bag"] for r in shown], rotation=60, ha="right", fontsize=8)
-    axes.set_ylabel("ATE loopmap / KISS-ICP")
-    axes.set_title("loopmap's optimized ATE over KISS-ICP alone's, per bag", fontsize=9)
-    axes.legend(fontsize=7, loc="upper left")
-    figure.subplots_adjust(left=0.12, right=0.98, top=0.9, bottom=0.32)
+    axes.set_ylabel("optimized ATE, loopmap / KISS-ICP")
+    axes.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=4, frameon=False)
+    figure.subplots_adjust(left=0.12, right=0.98, top=0.88, bottom=0.25)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=110)
     plt.close(figure)
 
 
-def commit_of_tree() -> str:
+def commit_of_tree(checkout: Path) -> str:
     def git(*args: str) -> str:
-        return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+        return subprocess.run(["git", *args], cwd=checkout, capture_output=True, text=True).stdout.strip()
 
     dirty = git("status", "--porcelain", "--", "slam", "descriptors", "pipelines", "configs")
     return git("rev-parse", "--short", "HEAD") + (" (with uncommitted changes in the code)" if dirty else "")
@@ -350,6 +381,10 @@ def docs_section(rows: list[dict], checks: list[dict], header: dict, plot: Path 
         target_table(checks),
         "",
         bag_table(rows),
+        "",
+        "Loop candidates and odometry health per bag (loopmap):",
+        "",
+        diagnostics_table(rows),
         "",
         "Wrong loops (accepted, measured relative pose > 0.5 m or 2° off the truth's):",
         "",
@@ -416,6 +451,8 @@ def main() -> None:
     parser.add_argument("--no-kiss-slam", action="store_true", help="skip the KISS-SLAM leg")
     parser.add_argument("--venv", type=Path, default=peers.PEERS_VENV, help="KISS-SLAM's virtualenv (made if missing)")
     parser.add_argument("--resume", action="store_true", help="reuse finished runs found in WORK/runs")
+    parser.add_argument("--checkout", type=Path, default=ROOT,
+                        help="the loopmap source tree whose `map build` is measured (e.g. a git worktree of another commit)")
     parser.add_argument("--docs", default=str(DOCS), help="markdown file whose bench_corpus section is rewritten ('' for none)")
     parser.add_argument("--plot", default=str(PLOT), help="the ATE-ratio plot ('' for none)")
     args = parser.parse_args()
@@ -427,7 +464,7 @@ def main() -> None:
     slam_venv, slam_note = kiss_slam_venv(args)
     systems = ["loopmap", "kiss-icp"] + (["kiss-slam"] if slam_venv else [])
     header = {
-        "command": "benchmarks/bench_corpus.py " + " ".join(sys.argv[1:]), "commit": commit_of_tree(),
+        "command": "benchmarks/bench_corpus.py " + " ".join(sys.argv[1:]), "commit": commit_of_tree(args.checkout),
         "machine": peers.machine(), "load_at_start": peers.load_average(), "kiss_slam": slam_note,
         "project": peers.project_versions(), "track_share": TRACK_SHARE,
     }
@@ -443,8 +480,8 @@ def main() -> None:
                 continue
             print(f"[{bag.name}] {system} ({bag.preset if system == 'loopmap' else 'defaults'}) ...", flush=True)
             venv = slam_venv if system == "kiss-slam" else project_venv
-            # loopmap of this checkout, wherever the venv's editable install points.
-            extra_env = {"PYTHONPATH": str(ROOT)} if system == "loopmap" else None
+            # loopmap of the measured checkout, wherever the venv's editable install points.
+            extra_env = {"PYTHONPATH": str(args.checkout.resolve())} if system == "loopmap" else None
             records[system] = peers.run_system(
                 system, bag, run_dir, map_cli, venv, time_tool, peers.SHORT_SPLITTING_M, extra_env=extra_env,
             )
@@ -466,6 +503,7 @@ def main() -> None:
     (args.work / "corpus.json").write_text(json.dumps({**header, "targets": checks, "bags": rows}, indent=2, default=str))
     print(target_table(checks))
     print(bag_table(rows))
+    print(diagnostics_table(rows))
     print(wrong_loop_table(rows))
     plot = Path(args.plot) if args.plot else None
     if plot is not None:

@@ -54,21 +54,22 @@ class SessionInput:
 
 @dataclass
 class VerifyJob:
-    """Candidates of one session pair to verify: per query row of the ``query`` session, the
-    ranked (match row, descriptor distance, yaw) of the ``match`` session. Paths only: the
-    places are read where the job runs."""
+    """Keyframes ``rows`` (first, end) of session ``query`` to search for and verify in
+    session ``match``. Paths only: descriptors and places are read where the job runs."""
 
     match: int
     query: int
     match_database: str
     query_database: str
-    candidates: list[tuple[int, list[tuple[int, float, float | None]]]]
+    recognizer: str
+    rows: tuple[int, int]
 
 
 @dataclass
 class VerifyResult:
     match: int
     query: int
+    candidates: int
     verified: int
     loops: list  # slam.types.LoopEdge, accepted
     rejected: dict[str, int] = field(default_factory=dict)  # by the gate that rejected
@@ -125,15 +126,18 @@ def _unique_names(names: Sequence[str]) -> list[str]:
 
 # -- candidates, verification, consensus -----------------------------------------------------------
 
-def pair_candidates(match_db, query_db, recognizer: str, loops_config) -> list[tuple[int, list]]:
-    """Per query row, the match rows its stored descriptor retrieves, ranked (see step 2)."""
+def pair_candidates(
+    match_db, query_db, recognizer: str, loops_config, rows: Sequence[int] | None = None,
+) -> list[tuple[int, list]]:
+    """Per query row (of ``rows``, default all), the match rows its stored descriptor
+    retrieves, ranked (see step 2)."""
     from descriptors import from_state
 
     entry, query_entry = match_db.recognizers[recognizer], query_db.recognizers[recognizer]
     compare = entry.recognizer(from_state).compare
     index = entry.search_index()
     out = []
-    for row in range(len(query_db)):
+    for row in range(len(query_db)) if rows is None else rows:
         ranked = []
         for match, _ in index.search(query_entry.keys[row], loops_config.top_k):
             distance, yaw = compare(query_entry.descriptors[row], entry.descriptors[match])
@@ -156,8 +160,8 @@ def _gate(reason: str) -> str:
 
 
 def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
-    """``slam.loops.LoopDetector.verify`` of a job's candidates (step 3); per query row the
-    first accepted candidate is its loop, as within a session."""
+    """A job's candidates (step 2) and their ``slam.loops.LoopDetector.verify`` (step 3); per
+    query row the first accepted candidate is its loop, as within a session."""
     from slam.config import LoopConfig
     from slam.database import open_database
     from slam.geometry import yaw_rotation
@@ -178,9 +182,10 @@ def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
         return Keyframe(key, int(database.scan_indices[row]), stamp, pose, 0.0,
                         Place(keyframe_id=key, stamp_ns=stamp, points=database.place(row)))
 
-    result = VerifyResult(job.match, job.query, 0, [])
+    candidates = pair_candidates(match_db, query_db, job.recognizer, config, range(*job.rows))
+    result = VerifyResult(job.match, job.query, sum(len(ranked) for _, ranked in candidates), 0, [])
     rejected: Counter = Counter()
-    for query_row, ranked in job.candidates:
+    for query_row, ranked in candidates:
         for match_row, distance, yaw in ranked:
             match = keyframe(match_db, match_row, match_row, match_db.poses[match_row])
             prior = match.pose @ yaw_rotation(yaw if yaw is not None else 0.0)
@@ -257,12 +262,12 @@ def find_inter_session_loops(
             if not _comparable(databases[m], databases[q], recognizer):
                 pair.rejected = {"different recognizer parameters": 1}
                 continue
-            candidates = pair_candidates(databases[m], databases[q], recognizer, loops_config)
-            pair.candidates = sum(len(ranked) for _, ranked in candidates)
-            for start in range(0, len(candidates), chunk_queries):
-                jobs.append(VerifyJob(m, q, str(paths[m]), str(paths[q]), candidates[start:start + chunk_queries]))
+            for start in range(0, len(databases[q]), chunk_queries):
+                rows = (start, min(start + chunk_queries, len(databases[q])))
+                jobs.append(VerifyJob(m, q, str(paths[m]), str(paths[q]), recognizer, rows))
     for result in (verify or verify_locally)(jobs, loops_config.model_dump(mode="json")):
         pair = pairs[(result.match, result.query)]
+        pair.candidates += result.candidates
         pair.verified += result.verified
         pair.consistent.extend(result.loops)
         for gate, count in result.rejected.items():
@@ -311,11 +316,13 @@ def _frames(count: int, pairs: Sequence[PairResult]) -> tuple[list[list[int]], l
             a = frontier.pop()
             for p in joined:
                 if p.match == a and p.query not in reached:
-                    frames[p.query] = frames[a] @ p.transform
-                    reached.add(p.query), frontier.append(p.query)
+                    b, frames[p.query] = p.query, frames[a] @ p.transform
                 elif p.query == a and p.match not in reached:
-                    frames[p.match] = frames[a] @ np.linalg.inv(p.transform)
-                    reached.add(p.match), frontier.append(p.match)
+                    b, frames[p.match] = p.match, frames[a] @ np.linalg.inv(p.transform)
+                else:
+                    continue
+                reached.add(b)
+                frontier.append(b)
     return components, frames
 
 

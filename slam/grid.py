@@ -79,14 +79,19 @@ def occupancy_grid(
     cols, rows = (np.ceil((top - origin) / resolution).astype(np.int64))
     shape = (int(rows), int(cols))
 
-    def counts_of(mask: np.ndarray) -> np.ndarray:
+    def cells_with(mask: np.ndarray, at_least: int) -> np.ndarray:
+        """Cells holding ``at_least`` of the masked points (counted per point, not per cell:
+        a large grid's cells outnumber a map's points)."""
         xy = points[mask, :2]
         col = np.floor((xy[:, 0] - origin[0]) / resolution).astype(np.int64)
         row = np.floor((xy[:, 1] - origin[1]) / resolution).astype(np.int64)
-        return np.bincount(row * shape[1] + col, minlength=shape[0] * shape[1]).reshape(shape)
+        flat, counts = np.unique(row * shape[1] + col, return_counts=True)
+        out = np.zeros(shape, dtype=bool)
+        out.flat[flat[counts >= at_least]] = True
+        return out
 
-    ground = counts_of(np.abs(height_above) <= ground_tolerance) > 0
-    obstacle = counts_of((height_above >= obstacle_min_height) & (height_above <= robot_height)) >= min_obstacle_points
+    ground = cells_with(np.abs(height_above) <= ground_tolerance, 1)
+    obstacle = cells_with((height_above >= obstacle_min_height) & (height_above <= robot_height), min_obstacle_points)
     radius = int(np.ceil(fill_radius / resolution))
     if radius > 0:
         disk = np.hypot(*np.mgrid[-radius:radius + 1, -radius:radius + 1]) <= radius + 1e-9

@@ -83,7 +83,8 @@ def fit_ground(
     cells, starts, counts = np.unique(flat[order], return_index=True, return_counts=True)
     rank = starts + np.floor((counts - 1) * (percentile / 100.0)).astype(np.int64)
     low = np.full(shape[0] * shape[1], np.nan)
-    keep = counts >= min_points
+    # A map too sparse for min_points anywhere still gets a ground from what it has.
+    keep = counts >= min(min_points, int(counts.max()))
     low[cells[keep]] = points[order[rank[keep]], 2]
     low = low.reshape(shape)
 

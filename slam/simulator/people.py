@@ -56,31 +56,58 @@ class Walkers:
                                                 np.where(u < ends[2], hw, hw - (u - ends[2]))))
         return np.stack([x, y], axis=-1)
 
-    def intersect(self, origins: np.ndarray, directions: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """First hit of each ray with the walkers placed at ``centres`` (N,P,2): (t (N,), normal (N,3)).
+    def intersect(self, origins: np.ndarray, directions: np.ndarray, centres: np.ndarray, beams: int) -> tuple[np.ndarray, np.ndarray]:
+        """First hit of a sweep's rays with the walkers: (t (N,), normal (N,3)), misses ``inf``.
 
-        A ray starting inside a walker does not see it; misses are ``inf``.
+        Rays are column-major, ``beams`` per firing column; ``centres`` (columns, P, 2) are the
+        walkers' positions at each column's time.  A ray starting inside a walker does not see it.
+        Only the rays whose azimuth passes near a walker are intersected with it: within a sweep
+        the sensor and a walker each move well under ``SWEEP_MARGIN_M``.
         """
-        o, d = origins[:, None, :], directions[:, None, :]
-        rel = o[..., :2] - centres  # (N,P,2)
-        a = (d[..., :2] ** 2).sum(-1)
-        b = (d[..., :2] * rel).sum(-1)
-        c = (rel**2).sum(-1) - PERSON_RADIUS_M**2
-        disc = b**2 - a * c
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t_side = (-b - np.sqrt(np.maximum(disc, 0.0))) / np.maximum(a, 1e-12)
-        z = o[..., 2] + t_side * d[..., 2]
-        side_ok = (disc >= 0) & (c > 0) & (t_side > 0) & (z >= 0.0) & (z <= PERSON_HEIGHT_M)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            t_top = np.broadcast_to((PERSON_HEIGHT_M - o[..., 2]) / d[..., 2], c.shape)
-        top_xy = rel + t_top[..., None] * d[..., :2]
-        top_ok = (o[..., 2] > PERSON_HEIGHT_M) & (t_top > 0) & ((top_xy**2).sum(-1) <= PERSON_RADIUS_M**2)
-        t_all = np.minimum(np.where(side_ok, t_side, np.inf), np.where(top_ok, t_top, np.inf))
-        who = np.argmin(t_all, axis=1)
-        rows = np.arange(len(origins))
-        t_hit = t_all[rows, who]
-        on_top = top_ok[rows, who] & (t_top[rows, who] <= t_hit)
-        hit_xy = rel[rows, who] + t_hit[:, None] * directions[:, :2]
-        normal = np.column_stack([hit_xy / PERSON_RADIUS_M, np.zeros(len(origins))])
-        normal[on_top] = (0.0, 0.0, 1.0)
-        return t_hit, normal
+        n = len(origins)
+        t_best = np.full(n, np.inf)
+        normal = np.zeros((n, 3))
+        azimuth = np.arctan2(directions[:, 1], directions[:, 0])
+        middle = origins[n // 2, :2]
+        for p in range(centres.shape[1]):
+            offset = centres[len(centres) // 2, p] - middle
+            distance = float(np.hypot(*offset))
+            reach = PERSON_RADIUS_M + SWEEP_MARGIN_M
+            if distance > reach:
+                gap = np.mod(azimuth - np.arctan2(offset[1], offset[0]) + np.pi, 2 * np.pi) - np.pi
+                rays = np.flatnonzero(np.abs(gap) < np.arcsin(reach / distance))
+            else:
+                rays = np.arange(n)
+            if len(rays) == 0:
+                continue
+            t, n_hit = _cylinder_hits(origins[rays], directions[rays], centres[rays // beams, p])
+            closer = t < t_best[rays]
+            t_best[rays[closer]] = t[closer]
+            normal[rays[closer]] = n_hit[closer]
+        return t_best, normal
+
+
+SWEEP_MARGIN_M = 0.6  # how far a walker and the sensor may move apart within one sweep, together
+
+
+def _cylinder_hits(o: np.ndarray, d: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entry of rays (o, d) into upright person cylinders standing at ``centre`` (one per ray)."""
+    rel = o[:, :2] - centre
+    a = (d[:, :2] ** 2).sum(-1)
+    b = (d[:, :2] * rel).sum(-1)
+    c = (rel**2).sum(-1) - PERSON_RADIUS_M**2
+    disc = b**2 - a * c
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t_side = (-b - np.sqrt(np.maximum(disc, 0.0))) / np.maximum(a, 1e-12)
+        t_top = (PERSON_HEIGHT_M - o[:, 2]) / d[:, 2]
+    z = o[:, 2] + t_side * d[:, 2]
+    side_ok = (disc >= 0) & (c > 0) & (t_side > 0) & (z >= 0.0) & (z <= PERSON_HEIGHT_M)
+    top_xy = rel + t_top[:, None] * d[:, :2]
+    top_ok = (o[:, 2] > PERSON_HEIGHT_M) & (t_top > 0) & ((top_xy**2).sum(-1) <= PERSON_RADIUS_M**2)
+    t_side = np.where(side_ok, t_side, np.inf)
+    t_top = np.where(top_ok, t_top, np.inf)
+    t = np.minimum(t_side, t_top)
+    hit_xy = rel + np.where(np.isfinite(t), t, 0.0)[:, None] * d[:, :2]
+    normal = np.column_stack([hit_xy / PERSON_RADIUS_M, np.zeros(len(o))])
+    normal[t_top < t_side] = (0.0, 0.0, 1.0)
+    return t, normal

@@ -190,11 +190,10 @@ class Simulation:
         if self.walkers is not None:
             # Each ray meets the walkers where they are at its column's firing time.
             centres = self.walkers.positions(self.sweep_start(index) + self.column_times(index))
-            per_ray = np.repeat(centres, self.preset.beams, axis=0)
-            walkers = self.walkers
+            walkers, beams = self.walkers, self.preset.beams
 
             def dynamic(origins: np.ndarray, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                return walkers.intersect(origins, rays, per_ray)
+                return walkers.intersect(origins, rays, centres, beams)
         return self.lidar.measure(self.column_poses(index), self._scan_rng(index), phase, directions, dynamic)
 
     def scan(self, index: int) -> Scan:

@@ -33,13 +33,14 @@ SCENARIO_FILE = "scenario.yaml"
 
 
 def simulation_options(world: str) -> dict[str, dict[str, Any]]:
-    """Layout, vehicle and route options ``run_simulate(**layout)`` accepts for ``world``.
+    """Layout, vehicle, sensor, motion and route options ``run_simulate(**options)`` accepts for ``world``.
 
-    ``{name: {"default": ..., "description": ..., "group": "layout" | "vehicle" | "route"}}``:
-    what a CLI needs to offer them as flags.
+    ``{name: {"default": ..., "description": ..., "group": "layout" | "vehicle" | "sensor" |
+    "motion" | "route"}}``: every scenario key below the top level, with its meaning.
     """
+    from slam.simulator.scenario import SensorSetup
     from slam.simulator.session import SimulationConfig
-    from slam.simulator.trajectory import VehicleConfig
+    from slam.simulator.trajectory import MotionOptions, VehicleConfig
     from slam.simulator.world import layout_model
 
     options: dict[str, dict[str, Any]] = {}
@@ -48,6 +49,9 @@ def simulation_options(world: str) -> dict[str, dict[str, Any]]:
     vehicle = VehicleConfig.default_for(world)
     for name, info in VehicleConfig.model_fields.items():
         options[name] = {"default": getattr(vehicle, name), "description": info.description, "group": "vehicle"}
+    for group, model in (("sensor", SensorSetup), ("motion", MotionOptions)):
+        for name, info in model.model_fields.items():
+            options[name] = {"default": info.default, "description": info.description, "group": group}
     config = SimulationConfig(world=world)
     options["opposite_cruise"] = {
         "default": config.resolved_opposite_cruise, "group": "route",

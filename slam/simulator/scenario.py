@@ -421,7 +421,6 @@ def random_scenario(seed: int) -> Scenario:
         layout["hall_length"] = _maybe(rng, 0.4, _uniform(rng, "indoor.hall_length", low=8.0,
                                                           high=max(8.0, layout["ring_length"] - 8.0)))
         vehicle["mount_height"] = float(np.round(min(vehicle["mount_height"], layout["ceiling_height"] - 0.6), 4))
-        vehicle["max_turn_rate"] = float(np.round(min(vehicle["max_turn_rate"], RANDOM_RANGES[f"{platform}.max_turn_rate"][1]), 4))
         cruise_offset = _uniform(rng, "route.cruise_offset", high=0.3)
     else:
         block = "orchard" if world == "orchard" else "vineyard"

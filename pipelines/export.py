@@ -19,6 +19,8 @@ import numpy as np
 from slam.errors import InputError
 
 if TYPE_CHECKING:
+    import pyproj
+
     from slam.config import GridConfig, LoopmapConfig
 
 FORMATS = ("laz", "las", "pcd", "ply")
@@ -40,7 +42,7 @@ class Georeference:
     crs: str | int
     map_to_crs: np.ndarray
 
-    def pyproj_crs(self):
+    def pyproj_crs(self) -> pyproj.CRS:
         import pyproj
 
         try:
@@ -56,7 +58,7 @@ class Georeference:
         try:
             matrix = np.asarray(data.get("map_to_crs", np.eye(4)), dtype=np.float64)
             crs = data["crs"]
-        except (KeyError, TypeError, ValueError) as exc:
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
             raise InputError(f"georeference: malformed ({exc})") from None
         if matrix.shape != (4, 4):
             raise InputError("georeference: map_to_crs must be a 4x4 matrix")
@@ -165,7 +167,10 @@ def _write_las(path, fmt, points, intensity, classes, gps_time, crs) -> None:
         las.classification = classes
     if gps_time is not None:
         las.gps_time = gps_time
-    las.write(str(path), laz_backend=laspy.LazBackend.Lazrs if fmt == "laz" else None)
+    if fmt == "laz":
+        las.write(str(path), do_compress=True, laz_backend=laspy.LazBackend.Lazrs)
+    else:
+        las.write(str(path), do_compress=False)
 
 
 def _write_pcd(path: Path, points: np.ndarray, intensity: np.ndarray | None) -> None:

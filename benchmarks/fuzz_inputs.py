@@ -1,0 +1,955 @@
+"""Fuzz campaign: broken inputs of every kind given to `map build` (and the other commands).
+
+    nice -n 10 .venv/bin/python benchmarks/fuzz_inputs.py --cases 1000 --seed 0 --out /tmp/fuzz [--jobs 2]
+    .venv/bin/python benchmarks/fuzz_inputs.py --cases 100 --mode reader   # in-process, the readers only
+
+Base inputs are small bags and scan folders written by loopmap's own writer
+(:mod:`slam.io.writer`) from the first real scans of ``shared/data/real/balm_ouster`` (thinned,
+so a case takes a second or two): rosbag2 mcap and sqlite3 folders, bare ``.mcap`` in the ROS 2
+and the ROS 1 profile, a ROS 1 ``.bag``, a KITTI ``.bin`` folder and ``.pcd`` / ``.ply`` folders.
+Each case mutates one of them, either byte by byte (truncation, bit flips, zeroed, repeated,
+spliced or garbage blocks, wrong CRCs, length fields claiming terabytes, sqlite pages) or
+message by message through the writer (NaN/inf/huge coordinates, empty clouds, short data,
+layouts out of range, fields missing or of other types, per-point times in other units,
+broken stamps, mixed sizes, several cloud topics, other message types).  Further cases give
+broken map databases to `map db info` / `map relocalize` / `map merge`, broken trajectories to
+`map eval-trajectory` and broken YAML to `--config`.
+
+Every case runs in a subprocess under a memory limit (RLIMIT_AS, ``--memory-gib``) and a
+timeout proportional to its input's size, and ends in one of:
+
+``ok``        exit 0, nothing lost (or lost with a warning: ``ok-warned``);
+``error``     exit 2 with exactly one stderr line starting ``error:``;
+``silent``    exit 0 with fewer scans than the input has messages and no warning;
+``noisy``     exit 2 with more than the one line;
+``traceback`` a Python traceback on stderr; ``hang`` the timeout; ``killed`` a signal / MemoryError;
+``other``     any other exit status.
+
+The targets: no ``traceback``, ``hang``, ``killed``, ``silent``, ``noisy`` or ``other``.  A cheap
+invocation keeps the campaign short (``--no-report --quiet``); no default is changed for it.
+``--mode reader`` runs only :func:`slam.io.open_source` and the iteration over every scan,
+in this process (what ``tests/test_fuzz.py`` runs): ``ok``/``ok-warned``/``error``/``silent``/
+``traceback`` (any exception other than ``InputError``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import random
+import resource
+import shutil
+import signal
+import struct
+import subprocess
+import sys
+import time
+import zipfile
+from collections import Counter, defaultdict
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+REAL = REPO.parent / "shared" / "data" / "real"
+BALM = REAL / "balm_ouster" / "bag"
+
+BAG_KINDS = ("rosbag2-mcap", "rosbag2-sqlite3", "mcap-ros2", "mcap-ros1", "ros1-bag")
+FOLDER_KINDS = ("kitti", "pcd", "ply")
+INPUT_KINDS = BAG_KINDS + FOLDER_KINDS
+OTHER_KINDS = ("db-info", "relocalize-db", "merge-db", "relocalize-query", "eval-trajectory", "config")
+BASE_SCANS = 6
+THIN = 8  # every 8th point of a real scan: ~1,500 points, a second per build
+TOPIC = "/points"
+FAILURES = ("traceback", "hang", "killed", "silent", "noisy", "other")
+
+
+# -- base inputs ------------------------------------------------------------------------------
+
+def base_scans(count: int = BASE_SCANS, thin: int = THIN) -> list:
+    """The first ``count`` real scans of the balm bag, every ``thin``-th point."""
+    import itertools
+
+    from slam.io import open_source
+    from slam.types import Scan
+
+    scans = []
+    for scan in itertools.islice(open_source(BALM), count):
+        keep = slice(None, None, thin)
+        scans.append(Scan(scan.index, scan.stamp_ns, scan.points[keep], scan.intensity[keep]))
+    return scans
+
+
+def bag_storage(kind: str) -> str:
+    return {"rosbag2-mcap": "mcap", "mcap-ros2": "mcap", "rosbag2-sqlite3": "sqlite3",
+            "ros1-bag": "ros1", "mcap-ros1": "mcap-ros1"}[kind]
+
+
+def write_messages(path: Path, kind: str, entries: list[tuple[str, str, int, Callable[[Any], Any]]]) -> Path:
+    """A bag of ``kind`` at ``path`` holding ``(topic, msgtype, log time, make(typestore))``
+    messages in the given order, written with :class:`slam.io.writer.BagSink`; returns the input
+    path to give `map build`."""
+    from slam.io.writer import BagSink
+
+    storage = bag_storage(kind)
+    target = {"ros1-bag": path / "in.bag", "mcap-ros1": path / "in.mcap"}.get(kind, path / "bag")
+    path.mkdir(parents=True, exist_ok=True)
+    sink = BagSink(target, storage)
+    connections: dict[str, Any] = {}
+    for topic, msgtype, _, _ in entries:
+        if topic not in connections:
+            connections[topic] = sink.add_topic(topic, msgtype)
+    for topic, msgtype, log_time, make in entries:
+        message = make(sink.typestore)
+        data = (sink.typestore.serialize_ros1 if sink.ros1 else sink.typestore.serialize_cdr)(message, msgtype)
+        sink.writer.write(connections[topic], int(log_time), data)
+    sink.close()
+    if kind == "mcap-ros2":  # the bare file, out of its rosbag2 folder
+        (mcap,) = target.glob("*.mcap")
+        shutil.move(str(mcap), path / "in.mcap")
+        shutil.rmtree(target)
+        return path / "in.mcap"
+    return target
+
+
+def write_kitti(path: Path, scans: list, times: list[float] | None = None) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    for number, scan in enumerate(scans):
+        values = np.zeros((len(scan.points), 4), np.float32)
+        values[:, :3] = scan.points
+        if scan.intensity is not None:
+            values[:, 3] = scan.intensity
+        values.tofile(path / f"{number:06d}.bin")
+    if times is not None:
+        (path / "times.txt").write_text("".join(f"{t!r}\n" for t in times))
+    return path
+
+
+def cloud_file_bytes(suffix: str, columns: list[tuple[str, np.ndarray]], count: int | None = None) -> bytes:
+    """A binary little-endian .pcd or .ply file of named columns (their dtypes as given)."""
+    n = len(columns[0][1]) if columns else 0
+    declared = n if count is None else count
+    record = np.zeros(n, dtype=[(name, values.dtype) for name, values in columns])
+    for name, values in columns:
+        record[name] = values
+    if suffix == ".pcd":
+        kind = {"f": "F", "i": "I", "u": "U"}
+        header = (
+            "# .PCD v0.7\nVERSION 0.7\n"
+            f"FIELDS {' '.join(n for n, _ in columns)}\n"
+            f"SIZE {' '.join(str(v.dtype.itemsize) for _, v in columns)}\n"
+            f"TYPE {' '.join(kind[v.dtype.kind] for _, v in columns)}\n"
+            f"COUNT {' '.join('1' for _ in columns)}\n"
+            f"WIDTH {declared}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {declared}\nDATA binary\n"
+        )
+    else:
+        names = {"f4": "float", "f8": "double", "i2": "short", "u2": "ushort", "i1": "char",
+                 "u1": "uchar", "i4": "int", "u4": "uint"}
+        properties = "".join(f"property {names[v.dtype.str[1:]]} {n}\n" for n, v in columns)
+        header = (
+            f"ply\nformat binary_little_endian 1.0\nelement vertex {declared}\n{properties}end_header\n"
+        )
+    return header.encode() + record.tobytes()
+
+
+def scan_columns(scan, dtype: str = "<f4") -> list[tuple[str, np.ndarray]]:
+    columns = [(axis, scan.points[:, k].astype(dtype)) for k, axis in enumerate("xyz")]
+    if scan.intensity is not None:
+        columns.append(("intensity", scan.intensity.astype("<f4")))
+    return columns
+
+
+def write_cloud_folder(path: Path, suffix: str, files: list[bytes]) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    for number, data in enumerate(files):
+        (path / f"scan_{number}{suffix}").write_bytes(data)
+    return path
+
+
+def cloud_message(scan, **changes: Any) -> Callable[[Any], Any]:
+    """``make(typestore)`` of a PointCloud2 of ``scan``, with fields of the message replaced."""
+    from slam.io.pointcloud2 import encode_pointcloud2
+
+    def make(typestore: Any) -> Any:
+        message = encode_pointcloud2(scan, typestore)
+        values = {k: (v(message, typestore) if callable(v) else v) for k, v in changes.items()}
+        return dataclasses.replace(message, **values)
+
+    return make
+
+
+def cloud_entries(scans: list, stamps: list[int] | None = None, **changes: Any) -> list:
+    """PointCloud2 entries of ``scans`` in order; the header stamps may differ from the log times."""
+    entries = []
+    for position, scan in enumerate(scans):
+        header_stamp = scan.stamp_ns if stamps is None else stamps[position]
+        stamped = dataclasses.replace(scan, stamp_ns=int(header_stamp))
+        entries.append((TOPIC, "sensor_msgs/msg/PointCloud2", scan.stamp_ns, cloud_message(stamped, **changes)))
+    return entries
+
+
+# -- message-level mutations (inputs written by the writer) -------------------------------------
+
+def _replace_points(scans: list, rng: random.Random, value: float, share: float) -> list:
+    out = []
+    for scan in scans:
+        points = scan.points.copy()
+        if rng.random() < 0.7:
+            rows = np.random.default_rng(rng.randrange(1 << 30)).random(len(points)) < share
+            points[rows, rng.randrange(3)] = value
+        out.append(dataclasses.replace(scan, points=points))
+    return out
+
+
+def _first_points(scan, count: int):
+    return dataclasses.replace(scan, points=scan.points[:count], intensity=scan.intensity[:count])
+
+
+def _fields(layout: list[tuple[str, int, int]]) -> Callable[[Any, Any], Any]:
+    """A ``fields`` replacement: ``(name, offset, datatype)`` per field."""
+    def make(message: Any, typestore: Any) -> list:
+        field_type = typestore.types["sensor_msgs/msg/PointField"]
+        return [field_type(name=n, offset=o, datatype=d, count=1) for n, o, d in layout]
+    return make
+
+
+def _packed(scan, layout: list[tuple[str, str]], extra_time: np.ndarray | None = None) -> tuple[bytes, list, int]:
+    """Data, (name, offset, datatype) fields and point_step of ``scan`` packed as ``layout``
+    (name, numpy type) columns: x/y/z/intensity come from the scan, ``time`` from extra_time."""
+    codes = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
+    names, formats, offsets, fields, offset = [], [], [], [], 0
+    for name, code in layout:
+        base = np.dtype("<" + code)
+        offset = -(-offset // base.itemsize) * base.itemsize
+        names.append(name); formats.append(base); offsets.append(offset)
+        fields.append((name, offset, codes[code] if code in codes else 7))
+        offset += base.itemsize
+    step = -(-offset // 4) * 4
+    records = np.zeros(len(scan.points), np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step}))
+    for name, code in layout:
+        if name in "xyz":
+            values = scan.points[:, "xyz".index(name)]
+            if code[0] in "iu":
+                values = np.clip(values * 100, -30000, 30000)  # centimetres
+        elif name == "intensity":
+            values = np.clip(scan.intensity, 0, 255)
+        else:
+            values = extra_time
+        records[name] = values
+    return records.tobytes(), fields, step
+
+
+def _layout_entries(scans: list, layout: list[tuple[str, str]], times: Callable[[Any, int], np.ndarray] | None = None) -> list:
+    entries = []
+    for position, scan in enumerate(scans):
+        extra = times(scan, position) if times else None
+        data, fields, step = _packed(scan, layout, extra)
+        n = len(scan.points)
+        entries.append((TOPIC, "sensor_msgs/msg/PointCloud2", scan.stamp_ns, cloud_message(
+            scan, fields=_fields(fields), point_step=step, row_step=step * n,
+            data=np.frombuffer(data, np.uint8).copy(), width=n,
+        )))
+    return entries
+
+
+def message_mutations() -> dict[str, Callable[[list, random.Random], tuple[list, dict]]]:
+    """name -> (scans, rng) -> (entries, expectations); expectations may hold ``args`` (extra
+    command-line arguments) and ``messages`` (the number of cloud messages, when it differs)."""
+    f4, u2 = 7, 4
+    xyz_i = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4")]
+
+    def sweep(scan, _):
+        return np.linspace(0.0, 0.1, len(scan.points))
+
+    def stamps(scans, rule):
+        return [int(rule(k, s.stamp_ns, scans)) for k, s in enumerate(scans)]
+
+    def some(rng, n):
+        return set(rng.sample(range(n), max(1, n // 3)))
+
+    # The last stamp a ROS 2 header holds (int32 seconds): 2038, decades after the recording.
+    far_future = (2**31 - 1) * 10**9
+
+    def far_one(rng, scans):
+        far = rng.randrange(len(scans))
+        return lambda k, st, _: far_future - 10**9 if k == far else st
+
+    def empty_some(scans, rng):
+        chosen = some(rng, len(scans))
+        return [dataclasses.replace(s, points=s.points[:0], intensity=s.intensity[:0]) if k in chosen else s
+                for k, s in enumerate(scans)]
+
+    table: dict[str, Callable[[list, random.Random], tuple[list, dict]]] = {
+        "nan-points": lambda s, r: (cloud_entries(_replace_points(s, r, np.nan, r.random())), {}),
+        "inf-points": lambda s, r: (cloud_entries(_replace_points(s, r, r.choice([np.inf, -np.inf]), r.random())), {}),
+        "huge-points": lambda s, r: (cloud_entries(_replace_points(s, r, r.choice([1e30, -1e38, 3e38, 1e12]), r.random())), {}),
+        "all-nan": lambda s, r: (cloud_entries([dataclasses.replace(x, points=x.points * np.nan) for x in s]), {}),
+        "empty-some": lambda s, r: (cloud_entries(empty_some(s, r)), {}),
+        "empty-all": lambda s, r: (cloud_entries([dataclasses.replace(x, points=x.points[:0], intensity=x.intensity[:0]) for x in s]), {}),
+        "data-short": lambda s, r: (cloud_entries(s, data=lambda m, t: m.data[: r.randrange(len(m.data))]), {}),
+        "data-long": lambda s, r: (cloud_entries(s, data=lambda m, t: np.concatenate([m.data, np.zeros(r.randrange(1, 999), np.uint8)])), {}),
+        "point-step-small": lambda s, r: (cloud_entries(s, point_step=r.choice([0, 1, 4, 8])), {}),
+        "point-step-huge": lambda s, r: (cloud_entries(s, point_step=r.choice([2**31, 2**32 - 1, 10**6])), {}),
+        "row-step-odd": lambda s, r: (cloud_entries(s, row_step=r.choice([0, 1, 2**32 - 1]), height=r.choice([1, 2, 3])), {}),
+        "width-huge": lambda s, r: (cloud_entries(s, width=r.choice([2**32 - 1, 10**9]), height=r.choice([1, 2**20])), {}),
+        "offset-out-of-range": lambda s, r: (cloud_entries(s, fields=_fields([("x", r.choice([16, 1000, 2**32 - 1]), f4), ("y", 4, f4), ("z", 8, f4)])), {}),
+        "missing-x": lambda s, r: (cloud_entries(s, fields=_fields([("y", 4, f4), ("z", 8, f4), ("intensity", 12, f4)])), {}),
+        "no-fields": lambda s, r: (cloud_entries(s, fields=[]), {}),
+        "unknown-datatype": lambda s, r: (cloud_entries(s, fields=_fields([("x", 0, r.choice([0, 9, 99])), ("y", 4, f4), ("z", 8, f4), ("intensity", 12, r.choice([0, 99]))])), {}),
+        "duplicate-fields": lambda s, r: (cloud_entries(s, fields=_fields([("x", 0, f4), ("x", 4, f4), ("y", 4, f4), ("z", 8, f4), ("", 12, u2)])), {}),
+        "x-float64": lambda s, r: (_layout_entries(s, [("x", "f8"), ("y", "f8"), ("z", "f8"), ("intensity", "f4")]), {}),
+        "xyz-int16": lambda s, r: (_layout_entries(s, [("x", "i2"), ("y", "i2"), ("z", "i2"), ("intensity", "u1")]), {}),
+        "intensity-uint8": lambda s, r: (_layout_entries(s, [("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "u1")]), {}),
+        "time-ns-uint32": lambda s, r: (_layout_entries(s, xyz_i + [("t", "u4")], lambda sc, k: sweep(sc, k) * 1e9), {}),
+        "time-us-float": lambda s, r: (_layout_entries(s, xyz_i + [("time", "f4")], lambda sc, k: sweep(sc, k) * 1e6), {}),
+        "time-absolute-s": lambda s, r: (_layout_entries(s, xyz_i + [("timestamp", "f8")], lambda sc, k: sc.stamp_ns * 1e-9 + sweep(sc, k)), {}),
+        "time-absolute-ns": lambda s, r: (_layout_entries(s, xyz_i + [("timestamp", "f8")], lambda sc, k: sc.stamp_ns + sweep(sc, k) * 1e9), {}),
+        "time-garbage": lambda s, r: (_layout_entries(s, xyz_i + [("time", "f4")], lambda sc, k: np.random.default_rng(k).normal(0, 1e30, len(sc.points)) * r.choice([1, np.nan])), {}),
+        "stamps-duplicated": lambda s, r: (cloud_entries(s, stamps(s, lambda k, st, sc: sc[max(k - 1, 0)].stamp_ns if k % 2 else st)), {}),
+        "stamps-equal": lambda s, r: (cloud_entries(s, stamps(s, lambda k, st, sc: sc[0].stamp_ns)), {}),
+        "stamps-decreasing": lambda s, r: (cloud_entries(s, stamps(s, lambda k, st, sc: sc[-1 - k].stamp_ns)), {}),
+        "stamps-shuffled": lambda s, r: (cloud_entries(s, r.sample([x.stamp_ns for x in s], len(s))), {}),
+        "stamps-zero": lambda s, r: (cloud_entries(s, [0] * len(s)), {}),
+        "stamps-far-future": lambda s, r: (cloud_entries(s, stamps(s, far_one(r, s))), {}),
+        "stamps-all-far-future": lambda s, r: (cloud_entries(s, stamps(s, lambda k, st, sc: far_future - (len(sc) - k) * 10**8)), {}),
+        "mixed-sizes": lambda s, r: (cloud_entries([_first_points(x, r.choice([1, 3, 50, 100_000])) for x in s]), {}),
+        "tiny-scans": lambda s, r: (cloud_entries([_first_points(x, r.randrange(1, 20)) for x in s]), {}),
+        "one-scan": lambda s, r: (cloud_entries(s[:1]), {"messages": 1}),
+        "big-endian-flag": lambda s, r: (cloud_entries(s, is_bigendian=True), {}),
+        "several-cloud-topics": lambda s, r: (
+            cloud_entries(s) + [("/other", "sensor_msgs/msg/PointCloud2", x.stamp_ns + 1, cloud_message(x)) for x in s],
+            {"args": r.choice([[], ["--topic", TOPIC], ["--topic", "/missing"]])},
+        ),
+        "other-types-only": lambda s, r: (
+            [("/chatter", "std_msgs/msg/String", x.stamp_ns, lambda t: t.types["std_msgs/msg/String"](data="hi")) for x in s],
+            {"args": r.choice([[], ["--topic", "/chatter"]])},
+        ),
+        "other-types-mixed": lambda s, r: (
+            cloud_entries(s) + [("/chatter", "std_msgs/msg/String", x.stamp_ns + 7, lambda t: t.types["std_msgs/msg/String"](data="x" * 9)) for x in s],
+            {},
+        ),
+        "no-messages": lambda s, r: ([], {}),
+    }
+    # a cloud topic without messages: the writer adds topics as messages come, so none here
+    return table
+
+
+def _kitti_like(kind: str, path: Path, scans: list, rng: random.Random, mutation: str) -> tuple[Path, dict]:
+    """Folder kinds: the message-level mutations that mean something for scan files."""
+    expect: dict = {}
+    if mutation in ("nan-points", "inf-points", "huge-points"):
+        value = {"nan-points": np.nan, "inf-points": np.inf, "huge-points": 1e30}[mutation]
+        scans = _replace_points(scans, rng, value, rng.random())
+    elif mutation == "all-nan":
+        scans = [dataclasses.replace(x, points=x.points * np.nan) for x in scans]
+    elif mutation in ("empty-some", "empty-all"):
+        chosen = range(len(scans)) if mutation == "empty-all" else rng.sample(range(len(scans)), 2)
+        scans = [dataclasses.replace(x, points=x.points[:0], intensity=x.intensity[:0]) if k in chosen else x
+                 for k, x in enumerate(scans)]
+    elif mutation == "tiny-scans":
+        scans = [dataclasses.replace(x, points=x.points[:3], intensity=x.intensity[:3]) for x in scans]
+    elif mutation == "one-scan":
+        scans, expect = scans[:1], {"messages": 1}
+    if kind == "kitti":
+        times = None
+        if mutation.startswith("stamps") or mutation.startswith("times"):
+            base = [k * 0.1 for k in range(len(scans))]
+            times = {
+                "stamps-duplicated": [0.0, 0.0] + base[2:],
+                "stamps-equal": [1.0] * len(scans),
+                "stamps-decreasing": base[::-1],
+                "stamps-shuffled": rng.sample(base, len(base)),
+                "stamps-zero": [0.0] * len(scans),
+                "stamps-far-future": base[:2] + [1e10] + base[3:],
+                "stamps-all-far-future": [1e12 + b for b in base],
+            }.get(mutation, [float("nan")] * len(scans))
+        folder = write_kitti(path, scans, times)
+        if mutation == "times-garbage":
+            (folder / "times.txt").write_bytes(rng.randbytes(rng.randrange(1, 200)))
+        elif mutation == "times-count":
+            (folder / "times.txt").write_text("0.0\n0.1\n")
+        elif mutation == "bin-odd-size":
+            target = folder / "000001.bin"
+            target.write_bytes(target.read_bytes()[:-rng.randrange(1, 16)])
+        return folder, expect
+    files = []
+    for scan in scans:
+        columns = scan_columns(scan)
+        if mutation == "x-float64":
+            columns = scan_columns(scan, "<f8")
+        elif mutation == "xyz-int16":
+            columns = [(a, np.clip(scan.points[:, k] * 100, -30000, 30000).astype("<i2")) for k, a in enumerate("xyz")]
+        elif mutation == "intensity-uint8":
+            columns = columns[:3] + [("intensity", np.clip(scan.intensity, 0, 255).astype("u1"))]
+        elif mutation == "missing-x":
+            columns = columns[1:]
+        elif mutation.startswith("time-"):
+            columns.append(("time", (np.linspace(0, 0.1, len(scan.points)) * rng.choice([1, 1e6, 1e9, 1.7e9])).astype("<f8")))
+        count = None
+        if mutation == "data-short":
+            count = len(scan.points) + rng.randrange(1, 10**6)
+        elif mutation == "width-huge":
+            count = rng.choice([10**12, 2**63 - 1, 2**64 + 5, -5])
+        files.append(cloud_file_bytes("." + kind, columns, count))
+    return write_cloud_folder(path, "." + kind, files), expect
+
+
+FOLDER_MUTATIONS = (
+    "nan-points", "inf-points", "huge-points", "all-nan", "empty-some", "empty-all", "tiny-scans",
+    "one-scan", "stamps-duplicated", "stamps-equal", "stamps-decreasing", "stamps-shuffled",
+    "stamps-zero", "stamps-far-future", "stamps-all-far-future", "times-garbage", "times-count",
+    "times-nan", "bin-odd-size", "x-float64", "xyz-int16", "intensity-uint8", "missing-x",
+    "time-units", "data-short", "width-huge",
+)
+
+
+# -- byte-level mutations -------------------------------------------------------------------
+
+def _mcap_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of an MCAP's top-level records, as far as they frame."""
+    records, position = [], 8
+    while position + 9 <= len(data):
+        opcode, length = data[position], struct.unpack_from("<Q", data, position + 1)[0]
+        records.append((position, opcode, length))
+        if position + 9 + length > len(data):
+            break
+        position += 9 + length
+    return records
+
+
+def _ros1_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, header length, data length) of a ROS 1 bag's top-level records."""
+    records, position = [], 13
+    while position + 4 <= len(data):
+        header = struct.unpack_from("<I", data, position)[0]
+        if position + 8 + header > len(data):
+            break
+        size = struct.unpack_from("<I", data, position + 4 + header)[0]
+        records.append((position, header, size))
+        position += 8 + header + size
+    return records
+
+
+def byte_mutation(data: bytes, rng: random.Random, name: str, file_kind: str) -> bytes:
+    """``data`` damaged the ``name`` way (``file_kind``: mcap, bag, db3, bin, pcd, ply, text)."""
+    out = bytearray(data)
+    n = len(out)
+
+    def span() -> tuple[int, int]:
+        start = rng.randrange(max(n, 1))
+        return start, min(n, start + rng.choice([1, 8, 64, 512, 4096, 65536, n]))
+
+    if name == "truncate":
+        cut = rng.choice([rng.randrange(max(n, 1)), rng.randrange(min(n, 64) or 1), n - rng.randrange(1, min(n, 64) or 2)])
+        return bytes(out[: max(cut, 0)])
+    if name == "bitflip":
+        for _ in range(rng.choice([1, 2, 8, 32])):
+            position = rng.randrange(n)
+            out[position] ^= 1 << rng.randrange(8)
+        return bytes(out)
+    if name == "zero-block":
+        a, b = span()
+        out[a:b] = bytes(b - a)
+        return bytes(out)
+    if name == "repeat-block":
+        a, b = span()
+        return bytes(out[:b] + out[a:b] + out[b:])
+    if name == "splice-block":
+        a, b = span()
+        target = rng.randrange(n)
+        piece = out[a:b]
+        out[target : target + len(piece)] = piece
+        return bytes(out[:n] if rng.random() < 0.5 else out)
+    if name == "garbage-insert":
+        at = rng.randrange(n + 1)
+        return bytes(out[:at] + rng.randbytes(rng.choice([1, 9, 100, 5000])) + out[at:])
+    if name == "garbage-overwrite":
+        a, b = span()
+        out[a:b] = rng.randbytes(b - a)
+        return bytes(out)
+    if name == "wrong-crc" and file_kind == "mcap":
+        chunks = [r for r in _mcap_records(data) if r[1] == 0x06]
+        if chunks:
+            offset = rng.choice(chunks)[0] + 9 + 24  # start, end, uncompressed size, then crc
+            out[offset : offset + 4] = rng.randbytes(4)
+            return bytes(out)
+    if name == "huge-length":
+        if file_kind == "mcap":
+            records = _mcap_records(data)
+            if records:
+                offset = rng.choice(records)[0]
+                out[offset + 1 : offset + 9] = struct.pack("<Q", rng.choice([2**40, 2**62, 2**64 - 1, 2**63]))
+                return bytes(out)
+        if file_kind == "bag":
+            records = _ros1_records(data)
+            if records:
+                offset, header, _ = rng.choice(records)
+                where = offset if rng.random() < 0.5 else offset + 4 + header
+                out[where : where + 4] = struct.pack("<I", rng.choice([2**32 - 1, 2**31, 2**30]))
+                return bytes(out)
+        if file_kind == "db3" and n > 100:
+            out[28:32] = struct.pack(">I", 2**31 - 1)  # the database size in pages
+            out[16:18] = rng.choice([b"\x00\x01", b"\xff\xff", b"\x00\x00"])  # page size
+            return bytes(out)
+        if file_kind in ("pcd", "ply"):
+            text = bytes(out)
+            for key in (b"POINTS ", b"WIDTH ", b"element vertex "):
+                at = text.find(key)
+                if at >= 0:
+                    end = text.find(b"\n", at)
+                    text = text[: at + len(key)] + str(rng.choice([10**12, 2**64, 2**31])).encode() + text[end:]
+            return text
+    if name == "sqlite-page" and file_kind == "db3" and n >= 1024:
+        page_size = struct.unpack_from(">H", data, 16)[0] or 65536
+        pages = max(n // page_size, 1)
+        page = rng.randrange(pages)
+        start = page * page_size + (100 if page == 0 else 0)
+        end = min(n, (page + 1) * page_size)
+        out[start:end] = rng.choice([bytes(end - start), rng.randbytes(end - start)])
+        return bytes(out)
+    return byte_mutation(data, rng, "bitflip", file_kind)
+
+
+BYTE_MUTATIONS = (
+    "truncate", "bitflip", "zero-block", "repeat-block", "splice-block", "garbage-insert",
+    "garbage-overwrite", "wrong-crc", "huge-length", "sqlite-page",
+)
+
+
+# -- cases ----------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class Case:
+    number: int
+    kind: str  # input kind, or one of OTHER_KINDS
+    mutation: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.number:04d}-{self.kind}-{self.mutation}"
+
+
+def plan_cases(count: int, seed: int, kinds: tuple[str, ...] = INPUT_KINDS + OTHER_KINDS) -> list[Case]:
+    """``count`` cases, the input kinds ~85 % of them (byte and message mutations alternating),
+    the other commands the rest; the same seed gives the same cases."""
+    rng = random.Random(seed)
+    messages = tuple(message_mutations())
+    input_kinds = [k for k in kinds if k in INPUT_KINDS]
+    other_kinds = [k for k in kinds if k in OTHER_KINDS]
+    cases = []
+    for number in range(count):
+        if other_kinds and (not input_kinds or rng.random() < 0.15):
+            kind = rng.choice(other_kinds)
+            mutation = rng.choice(OTHER_MUTATIONS[kind])
+        else:
+            kind = input_kinds[number % len(input_kinds)]
+            if rng.random() < 0.5:
+                mutation = "bytes:" + rng.choice(BYTE_MUTATIONS)
+            else:
+                mutation = rng.choice(FOLDER_MUTATIONS if kind in FOLDER_KINDS else messages)
+        cases.append(Case(number, kind, mutation, rng.randrange(1 << 31)))
+    return cases
+
+
+class Bases:
+    """The unmutated inputs (and a map database for the commands that read one), made once."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        shutil.rmtree(root, ignore_errors=True)
+        self.scans = base_scans()
+        self.inputs: dict[str, Path] = {}
+        for kind in BAG_KINDS:
+            self.inputs[kind] = write_messages(root / kind, kind, cloud_entries(self.scans))
+        self.inputs["kitti"] = write_kitti(root / "kitti", self.scans)
+        for suffix in ("pcd", "ply"):
+            self.inputs[suffix] = write_cloud_folder(
+                root / suffix, "." + suffix, [cloud_file_bytes("." + suffix, scan_columns(s)) for s in self.scans]
+            )
+        self._maps: dict[str, Path] = {}
+
+    def map_db(self, name: str = "map") -> Path:
+        """A map.db of the base mcap bag (built the first time it is asked for)."""
+        if name not in self._maps:
+            out = self.root / f"{name}_build"
+            command = [sys.executable, "-m", "pipelines.cli", "build", str(self.inputs["rosbag2-mcap"]),
+                       "--out", str(out), "--no-report", "--quiet", "--force"]
+            subprocess.run(command, check=True, cwd=REPO, capture_output=True)
+            self._maps[name] = out / "map.db"
+        return self._maps[name]
+
+
+def _main_file(path: Path, rng: random.Random) -> Path:
+    """The file of an input that byte mutations damage."""
+    if path.is_file():
+        return path
+    candidates = [p for p in sorted(path.iterdir()) if p.suffix in (".mcap", ".db3", ".bag", ".bin", ".pcd", ".ply")]
+    if (path / "metadata.yaml").is_file() and rng.random() < 0.1:
+        return path / "metadata.yaml"
+    if (path / "times.txt").is_file() and rng.random() < 0.2:
+        return path / "times.txt"
+    return rng.choice(candidates)
+
+
+def _copy_input(source: Path, target_dir: Path) -> Path:
+    target_dir.mkdir(parents=True, exist_ok=True)
+    if source.is_dir():
+        destination = target_dir / source.name
+        shutil.copytree(source, destination)
+    else:
+        destination = target_dir / source.name
+        shutil.copy(source, destination)
+    return destination
+
+
+def _file_kind(path: Path) -> str:
+    return {".mcap": "mcap", ".bag": "bag", ".db3": "db3", ".bin": "bin", ".pcd": "pcd", ".ply": "ply"}.get(path.suffix, "text")
+
+
+def make_input(case: Case, bases: Bases, directory: Path) -> tuple[Path, dict]:
+    """The damaged input of an input-kind case: (path to give `map build`, expectations)."""
+    rng = random.Random(case.seed)
+    if case.mutation.startswith("bytes:"):
+        path = _copy_input(bases.inputs[case.kind], directory)
+        target = _main_file(path, rng)
+        target.write_bytes(byte_mutation(target.read_bytes(), rng, case.mutation[6:], _file_kind(target)))
+        return path, {}
+    if case.kind in FOLDER_KINDS:
+        return _kitti_like(case.kind, directory / "in", list(bases.scans), rng, case.mutation)
+    entries, expect = message_mutations()[case.mutation](list(bases.scans), rng)
+    return write_messages(directory / "in", case.kind, entries), expect
+
+
+# -- the other commands ---------------------------------------------------------------------
+
+def _tum_lines(rng: random.Random, count: int = 30) -> list[str]:
+    lines = []
+    for k in range(count):
+        angle = 0.05 * k
+        lines.append(f"{k * 0.1:.3f} {k * 0.5:.6f} {np.sin(angle):.6f} 0 0 0 {np.sin(angle / 2):.6f} {np.cos(angle / 2):.6f}")
+    return lines
+
+
+def _broken_trajectory(rng: random.Random, mutation: str) -> str:
+    lines = _tum_lines(rng)
+    if mutation == "empty":
+        return ""
+    if mutation == "comments-only":
+        return "# t x y z qx qy qz qw\n"
+    if mutation == "nan":
+        k = rng.randrange(len(lines)); parts = lines[k].split(); parts[rng.randrange(8)] = rng.choice(["nan", "inf", "-inf"]); lines[k] = " ".join(parts)
+    elif mutation == "zero-quaternion":
+        k = rng.randrange(len(lines)); parts = lines[k].split(); parts[4:8] = ["0", "0", "0", "0"]; lines[k] = " ".join(parts)
+    elif mutation == "wrong-columns":
+        k = rng.randrange(len(lines)); lines[k] = " ".join(lines[k].split()[: rng.randrange(1, 12)])
+    elif mutation == "text":
+        lines[rng.randrange(len(lines))] = "not a pose at all"
+    elif mutation == "binary":
+        return rng.randbytes(rng.randrange(1, 500)).decode("latin-1")
+    elif mutation == "duplicate-stamps":
+        lines = [line.replace(line.split()[0], "1.000", 1) for line in lines]
+    elif mutation == "decreasing-stamps":
+        lines = lines[::-1]
+    elif mutation == "huge-values":
+        lines = [" ".join(["1e308"] + line.split()[1:]) if k % 3 == 0 else line for k, line in enumerate(lines)]
+    elif mutation == "one-pose":
+        lines = lines[:1]
+    elif mutation == "kitti-broken":
+        rows = [" ".join(["1", "0", "0", str(k), "0", "1", "0", "0", "0", "0", "1", "0"]) for k in range(20)]
+        rows[rng.randrange(20)] = rng.choice(["1 0 0", "nan " * 12, "x " * 12, ""])
+        return "\n".join(rows) + "\n"
+    elif mutation == "kitti-singular":
+        return "\n".join(" ".join(["0"] * 12) for _ in range(20)) + "\n"
+    elif mutation == "disjoint-stamps":
+        lines = [" ".join([str(1000 + float(line.split()[0]))] + line.split()[1:]) for line in lines]
+    return "\n".join(lines) + "\n"
+
+
+def _broken_yaml(rng: random.Random, mutation: str) -> str:
+    return {
+        "syntax": "odometry: [unclosed\n  - : :",
+        "wrong-type": rng.choice(["odometry: 5\n", "odometry:\n  voxel_size: fast\n", "loops: [1, 2]\n"]),
+        "unknown-key": "no_such_section:\n  x: 1\n",
+        "negative": rng.choice(["odometry:\n  voxel_size: -1\n", "odometry:\n  voxel_size: 0\n", "keyframes:\n  distance: -5\n"]),
+        "nan": rng.choice(["odometry:\n  voxel_size: .nan\n", "odometry:\n  voxel_size: .inf\n", "loops:\n  verification:\n    voxel_size: 1e308\n"]),
+        "binary": rng.randbytes(rng.randrange(1, 300)).decode("latin-1"),
+        "empty": "",
+        "list-top": "- a\n- b\n",
+        "deep": "a: " * 200 + "1\n",
+        "anchors": "a: &a [*a]\n",
+        "huge-int": "odometry:\n  max_points: 99999999999999999999999999\n",
+        "python-tag": "odometry: !!python/object/apply:os.system ['true']\n",
+        "missing-file": "",
+    }[mutation]
+
+
+def _tamper_db(data: bytes, rng: random.Random, mutation: str) -> bytes:
+    if mutation.startswith("bytes:"):
+        return byte_mutation(data, rng, mutation[6:], "db")
+    # Zip-level: one member replaced by garbage or dropped, the archive rewritten (unsigned).
+    import io
+
+    source = zipfile.ZipFile(io.BytesIO(data))
+    buffer = io.BytesIO()
+    names = source.namelist()
+    victim = rng.choice(names)
+    with zipfile.ZipFile(buffer, "w") as target:
+        for name in names:
+            content = source.read(name)
+            if name == victim:
+                if mutation == "member-dropped":
+                    continue
+                content = rng.randbytes(rng.randrange(1, 200)) if mutation == "member-garbage" else content[: len(content) // 2]
+            target.writestr(name, content)
+        target.comment = source.comment
+    return buffer.getvalue()
+
+
+OTHER_MUTATIONS: dict[str, tuple[str, ...]] = {
+    "db-info": tuple("bytes:" + m for m in BYTE_MUTATIONS[:8]) + ("member-dropped", "member-garbage", "member-truncated"),
+    "relocalize-db": ("bytes:truncate", "bytes:bitflip", "bytes:zero-block", "member-garbage"),
+    "merge-db": ("bytes:truncate", "bytes:bitflip", "bytes:repeat-block", "member-dropped"),
+    "relocalize-query": tuple("bytes:" + m for m in BYTE_MUTATIONS[:7]) + ("empty-all", "stamps-equal", "nan-points", "data-short"),
+    "eval-trajectory": ("empty", "comments-only", "nan", "zero-quaternion", "wrong-columns", "text", "binary",
+                        "duplicate-stamps", "decreasing-stamps", "huge-values", "one-pose", "kitti-broken",
+                        "kitti-singular", "disjoint-stamps"),
+    "config": ("syntax", "wrong-type", "unknown-key", "negative", "nan", "binary", "empty", "list-top", "deep",
+               "anchors", "huge-int", "python-tag", "missing-file"),
+}
+
+
+def case_command(case: Case, bases: Bases, directory: Path) -> tuple[list[str], dict, int]:
+    """(map arguments, expectations, input bytes) of a case, its inputs made in ``directory``."""
+    out = directory / "out"
+    cheap = ["--no-report", "--quiet"]
+    if case.kind in INPUT_KINDS:
+        path, expect = make_input(case, bases, directory)
+        return ["build", str(path), "--out", str(out), *cheap, *expect.get("args", [])], expect, _size(path)
+    rng = random.Random(case.seed)
+    if case.kind == "relocalize-query":
+        query_kind = rng.choice(BAG_KINDS)
+        inner = Case(case.number, query_kind, case.mutation, case.seed)
+        path, expect = make_input(inner, bases, directory)
+        return ["relocalize", str(bases.map_db()), str(path), "--out", str(out), "--no-report", "--quiet"], expect, _size(path)
+    if case.kind in ("db-info", "relocalize-db", "merge-db"):
+        db = directory / "map.db"
+        db.parent.mkdir(parents=True, exist_ok=True)
+        db.write_bytes(_tamper_db(bases.map_db().read_bytes(), rng, case.mutation))
+        if case.kind == "db-info":
+            return ["db", "info", str(db)], {}, _size(db)
+        if case.kind == "relocalize-db":
+            return ["relocalize", str(db), str(bases.inputs["rosbag2-mcap"]), "--out", str(out), "--no-report", "--quiet"], {}, _size(db)
+        first, second = (db, bases.map_db()) if rng.random() < 0.5 else (bases.map_db(), db)
+        return ["merge", str(first), str(second), "--out", str(directory / "merged.db"), "--quiet"], {}, _size(db)
+    if case.kind == "eval-trajectory":
+        directory.mkdir(parents=True, exist_ok=True)
+        estimate, truth = directory / "estimate.txt", directory / "truth.txt"
+        estimate.write_text(_broken_trajectory(rng, case.mutation), encoding="latin-1")
+        truth.write_text("\n".join(_tum_lines(rng)) + "\n")
+        if rng.random() < 0.5:
+            estimate, truth = truth, estimate
+        return ["eval-trajectory", str(estimate), str(truth)], {}, _size(directory)
+    if case.kind == "config":
+        directory.mkdir(parents=True, exist_ok=True)
+        config = directory / "config.yaml"
+        if case.mutation != "missing-file":
+            config.write_text(_broken_yaml(rng, case.mutation), encoding="latin-1")
+        return ["build", str(bases.inputs["rosbag2-mcap"]), "--config", str(config), "--out", str(out), *cheap], {}, _size(directory)
+    raise ValueError(case.kind)
+
+
+def _size(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
+
+
+# -- running and classifying ----------------------------------------------------------------
+
+def _limit_memory(limit_bytes: int) -> Callable[[], None]:
+    def apply() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (limit_bytes, limit_bytes))
+        os.setpgrp()  # so a timeout can end the odometry process too
+    return apply
+
+
+def classify(returncode: int | None, stderr: str, summary: dict | None, messages: int) -> str:
+    if returncode is None:
+        return "hang"
+    if "Traceback" in stderr:
+        return "traceback"
+    if returncode < 0 or returncode == 137 or "MemoryError" in stderr:
+        return "killed"
+    if returncode == 0:
+        if summary is not None and summary.get("warnings"):
+            return "ok-warned"
+        if summary is not None and int(summary.get("scans", messages)) < messages:
+            return "silent"
+        return "ok"
+    if returncode == 2:
+        lines = [line for line in stderr.splitlines() if line.strip()]
+        return "error" if len(lines) == 1 and lines[0].startswith("error:") else "noisy"
+    return "other"
+
+
+def run_case(case: Case, bases: Bases, root: Path, memory_gib: float, keep: bool) -> dict:
+    directory = root / case.name
+    shutil.rmtree(directory, ignore_errors=True)
+    started = time.monotonic()
+    try:
+        arguments, expect, size = case_command(case, bases, directory)
+    except Exception as error:  # a mutation the writer itself refuses: not a case
+        shutil.rmtree(directory, ignore_errors=True)
+        return {"case": case.name, "kind": case.kind, "mutation": case.mutation, "outcome": "skipped",
+                "detail": f"{type(error).__name__}: {error}"[:300]}
+    timeout = 60 + 30 * size / 1e6  # generous: the machine is shared, a healthy case takes ~2-8 s
+    process = subprocess.Popen(
+        [sys.executable, "-m", "pipelines.cli", *arguments], cwd=REPO, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, errors="replace", preexec_fn=_limit_memory(int(memory_gib * 2**30)),
+    )
+    try:
+        _, stderr = process.communicate(timeout=timeout)
+        returncode: int | None = process.returncode
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        _, stderr = process.communicate()
+        returncode = None
+    summary = None
+    summary_path = directory / "out" / "summary.json"
+    if returncode == 0 and summary_path.is_file():
+        summary = json.loads(summary_path.read_text())
+    messages = expect.get("messages", BASE_SCANS)
+    outcome = classify(returncode, stderr, summary, messages)
+    record = {
+        "case": case.name, "kind": case.kind, "mutation": case.mutation, "outcome": outcome,
+        "returncode": returncode, "seconds": round(time.monotonic() - started, 2), "bytes": size,
+        "stderr": stderr[-1500:] if outcome in FAILURES or outcome == "error" else "",
+        "warnings": (summary or {}).get("warnings", [])[:3],
+    }
+    if not keep or outcome not in FAILURES:
+        shutil.rmtree(directory, ignore_errors=True)
+    return record
+
+
+def reader_outcome(path: Path, messages: int) -> tuple[str, str]:
+    """In-process: open the input and read every scan; (outcome, detail)."""
+    from slam.errors import InputError
+    from slam.io import open_source
+
+    try:
+        source = open_source(path)
+        scans = sum(1 for _ in source)
+    except InputError as error:
+        text = str(error)
+        return ("error" if text and "\n" not in text else "noisy"), text[:300]
+    except Exception as error:  # what the CLI would show as a traceback
+        import traceback
+
+        return "traceback", "".join(traceback.format_exception(error))[-1500:]
+    if source.info.warnings:
+        return "ok-warned", "; ".join(source.info.warnings)[:300]
+    return ("silent" if scans < messages else "ok"), f"{scans} scans"
+
+
+def run_reader_case(case: Case, bases: Bases, root: Path, seconds: int = 60) -> dict:
+    directory = root / case.name
+    shutil.rmtree(directory, ignore_errors=True)
+    try:
+        path, expect = make_input(case, bases, directory)
+    except Exception as error:
+        shutil.rmtree(directory, ignore_errors=True)
+        return {"case": case.name, "kind": case.kind, "mutation": case.mutation, "outcome": "skipped",
+                "detail": f"{type(error).__name__}: {error}"[:300]}
+
+    def timed_out(*_: Any) -> None:
+        raise TimeoutError
+
+    previous = signal.signal(signal.SIGALRM, timed_out)
+    signal.alarm(seconds)
+    try:
+        outcome, detail = reader_outcome(path, expect.get("messages", BASE_SCANS))
+    except TimeoutError:
+        outcome, detail = "hang", f"over {seconds} s"
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    shutil.rmtree(directory, ignore_errors=True)
+    return {"case": case.name, "kind": case.kind, "mutation": case.mutation, "outcome": outcome, "detail": detail}
+
+
+def results_table(results: list[dict]) -> str:
+    """Markdown: outcomes per kind."""
+    outcomes = ["ok", "ok-warned", "error", *FAILURES]
+    counts: dict[str, Counter] = defaultdict(Counter)
+    for result in results:
+        counts[result["kind"]][result["outcome"]] += 1
+    kinds = [k for k in (*INPUT_KINDS, *OTHER_KINDS) if k in counts]
+    lines = ["| kind | cases | " + " | ".join(outcomes) + " |", "|---|---:|" + "---:|" * len(outcomes)]
+    total: Counter = Counter()
+    for kind in kinds:
+        row = counts[kind]
+        total.update(row)
+        cases = sum(v for k, v in row.items() if k != "skipped")
+        lines.append(f"| {kind} | {cases} | " + " | ".join(str(row[o]) for o in outcomes) + " |")
+    lines.append(f"| **all** | {sum(v for k, v in total.items() if k != 'skipped')} | " + " | ".join(f"**{total[o]}**" for o in outcomes) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cases", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("/tmp/loopmap_fuzz"))
+    parser.add_argument("--jobs", type=int, default=1)
+    parser.add_argument("--mode", choices=("cli", "reader"), default="cli")
+    parser.add_argument("--kinds", default=",".join(INPUT_KINDS + OTHER_KINDS), help="comma-separated kinds")
+    parser.add_argument("--first", type=int, default=0, help="skip the cases before this number (resume)")
+    parser.add_argument("--numbers", default="", help="comma-separated case numbers to run (again) only")
+    parser.add_argument("--memory-gib", type=float, default=4.0)
+    parser.add_argument("--keep", action="store_true", help="keep the inputs of failing cases")
+    args = parser.parse_args()
+    kinds = tuple(args.kinds.split(","))
+    if args.mode == "reader":
+        kinds = tuple(k for k in kinds if k in INPUT_KINDS)
+    args.out.mkdir(parents=True, exist_ok=True)
+    bases = Bases(args.out / "base")
+    cases = plan_cases(args.cases, args.seed, kinds)[args.first :]
+    if args.numbers:
+        wanted = {int(n) for n in args.numbers.split(",")}
+        cases = [c for c in cases if c.number in wanted]
+    if args.mode == "reader":  # the cases run in this process: the limit is this process's
+        limit = int(args.memory_gib * 2**30)
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    if args.mode == "cli" and any(c.kind in ("db-info", "relocalize-db", "merge-db", "relocalize-query") for c in cases):
+        bases.map_db()
+    results_path = args.out / f"results-{args.mode}-seed{args.seed}.jsonl"
+    started = time.monotonic()
+
+    def one(case: Case) -> dict:
+        if args.mode == "reader":
+            return run_reader_case(case, bases, args.out / "cases")
+        return run_case(case, bases, args.out / "cases", args.memory_gib, args.keep)
+
+    results = []
+    # The reader mode's alarm works in the main thread only: its cases run one after another.
+    jobs = 1 if args.mode == "reader" else max(1, args.jobs)
+    with results_path.open("a") as log, ThreadPoolExecutor(jobs) as pool:
+        for result in (map(one, cases) if jobs == 1 else pool.map(one, cases)):
+            results.append(result)
+            log.write(json.dumps(result) + "\n")
+            log.flush()
+            if result["outcome"] in FAILURES:
+                print(f"{result['case']}: {result['outcome']}: {(result.get('stderr') or result.get('detail') or '')[-400:]}", flush=True)
+    print(results_table(results))
+    print(f"{len(results)} cases in {time.monotonic() - started:.0f} s; results in {results_path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -179,7 +179,7 @@ class OrchardLayout(BaseModel):
     aisle_overshoot: float = Field(1.5, ge=0.5, le=10.0, description="drive past the row ends before turning (m)")
     turn_transition: float = Field(1.0, ge=0.0, le=5.0, description="clothoid length easing into and out of turns (m)")
     turn_style: str = Field("u", description="headland turns: u (U-turn), bulb (omega) or three-point (with reversing)")
-    landmarks: bool = Field(True, description="sheds, bins, trailer, tank in the headlands")
+    landmarks: bool = Field(True, description="sheds, bins, trailer, tank in the headlands, a fence round the block")
     crop: str = Field("apple", description="apple (tall spindle trees) or vine (trellised hedge)")
     missing_trees: float = Field(0.0, ge=0.0, le=0.5, description="share of tree positions left empty")
     canopy_density: float = Field(1.0, ge=0.2, le=1.5, description="scale of the season's leaf share")
@@ -798,9 +798,10 @@ def build_orchard(layout: OrchardLayout, season: str, seed: int, name: str = "or
             else:
                 _portable_toilet(builder, terrain, center, yaw)
                 obstacles.append(footprint(center, (1.1, 1.15), yaw))
-    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
-    fence_posts = _fence(builder, terrain, corners, layout_rng)
-    obstacles.append(np.column_stack([fence_posts, np.full(len(fence_posts), 0.1)]))
+    if layout.landmarks:  # an open field has neither landmarks nor a fence round the block
+        corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+        fence_posts = _fence(builder, terrain, corners, layout_rng)
+        obstacles.append(np.column_stack([fence_posts, np.full(len(fence_posts), 0.1)]))
 
     vertices, triangles, materials = builder.build()
     return World(name, season, seed, layout, vertices, triangles, materials, terrain,

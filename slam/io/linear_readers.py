@@ -152,11 +152,15 @@ class LinearBagReader:
         self.message_counts: Counter[int] = Counter()
         self.problems: list[str] = []
         self._typestores: dict[int, Any] = {}
+        self._prepare()
         # First pass: learn connections and count messages, note where the file breaks.
         for connection_id, _, _ in self._walk(wanted=frozenset()):
             self.message_counts[connection_id] += 1
 
     # -- format specific -------------------------------------------------------------------
+    def _prepare(self) -> None:
+        """What a format reads before the first pass (nothing by default)."""
+
     def _walk(self, wanted: frozenset[int]) -> Iterator[tuple[int, int, bytes | None]]:
         """``(connection id, log time ns, data)`` for every message, in file order.
 
@@ -236,6 +240,41 @@ class LinearMcapReader(LinearBagReader):
         self._schemas: dict[int, tuple[str, str, str]] = {}
         super().__init__(path)
 
+    def _prepare(self) -> None:
+        """Schemas and channels of the summary section, when the footer is intact: the data
+        section may have lost its own (inside a damaged first chunk) while later chunks read."""
+        path = self.path
+        file_size = path.stat().st_size
+        footer_size = 9 + 20 + len(MCAP_MAGIC)
+        if file_size < len(MCAP_MAGIC) + footer_size:
+            return
+        with path.open("rb") as stream:
+            stream.seek(file_size - footer_size)
+            footer = stream.read(footer_size)
+            if footer[:9] != b"\x02" + _U64.pack(20) or footer[-len(MCAP_MAGIC):] != MCAP_MAGIC:
+                return
+            end = file_size - footer_size
+            # Where the footer says the summary starts, and, for a file whose blocks moved (a
+            # block repeated or cut out before it), right after the data section's end record.
+            starts = [_U64.unpack_from(footer, 9)[0]]
+            tail_start = max(end - (16 << 20), 0)
+            stream.seek(tail_start)
+            data_end = stream.read(end - tail_start).rfind(b"\x0f" + _U64.pack(4))
+            if data_end >= 0:
+                starts.append(tail_start + data_end + 13)
+            for position in starts:
+                try:
+                    while len(MCAP_MAGIC) <= position < end:
+                        stream.seek(position)
+                        prefix = stream.read(9)
+                        opcode, length = prefix[0], _U64.unpack_from(prefix, 1)[0]
+                        if opcode in (0x03, 0x04):
+                            body = _read_exact(stream, length, end)
+                            (self._register_schema if opcode == 0x03 else self._register_channel)(body)
+                        position += 9 + length
+                except DAMAGED_RECORD + (IndexError,):
+                    continue  # damaged too: the data section's own records decide
+
     def _register_channel(self, body: bytes | memoryview) -> None:
         cursor = _Cursor(body)
         channel_id, schema_id = cursor.u16(), cursor.u16()
@@ -295,42 +334,85 @@ class LinearMcapReader(LinearBagReader):
         with self.path.open("rb") as stream:
             stream.seek(len(MCAP_MAGIC))
             offset = stream.tell()
-            try:
-                while True:
-                    offset = stream.tell()
-                    prefix = stream.read(9)
-                    if not prefix:
-                        self._problem("file ends without MCAP footer (truncated recording?)")
-                        return
-                    if len(prefix) < 9:
-                        raise TruncatedRecord
-                    opcode, length = prefix[0], _U64.unpack_from(prefix, 1)[0]
-                    if opcode in (0x02, 0x0F):  # Footer, DataEnd: the data section is over
-                        return
-                    if opcode == 0x05 and wanted:
-                        body = _read_exact(stream, length, file_size)
-                        yield from self._messages_in(iter([(opcode, memoryview(body))]), wanted)
-                    elif opcode == 0x05:
-                        # Counting pass: only the channel id matters; skip the payload.
-                        head = _read_exact(stream, min(length, 2), file_size)
-                        if length - len(head) > file_size - stream.tell():
+            while True:
+                try:
+                    while True:
+                        offset = stream.tell()
+                        prefix = stream.read(9)
+                        if not prefix:
+                            self._problem("file ends without MCAP footer (truncated recording?)")
+                            return
+                        if len(prefix) < 9:
                             raise TruncatedRecord
-                        stream.seek(length - len(head), 1)
-                        yield _U16.unpack(head)[0], 0, None
-                    elif opcode in (0x03, 0x04, 0x06):
-                        body = _read_exact(stream, length, file_size)
-                        if opcode == 0x03:
-                            self._register_schema(body)
-                        elif opcode == 0x04:
-                            self._register_channel(body)
+                        opcode, length = prefix[0], _U64.unpack_from(prefix, 1)[0]
+                        if opcode in (0x02, 0x0F):  # Footer, DataEnd: the data section is over
+                            if opcode == 0x02 and offset + 9 + length + len(MCAP_MAGIC) != file_size:
+                                raise TruncatedRecord  # a footer before the end is damage
+                            return
+                        if opcode == 0x05 and wanted:
+                            body = _read_exact(stream, length, file_size)
+                            yield from self._messages_in(iter([(opcode, memoryview(body))]), wanted)
+                        elif opcode == 0x05:
+                            # Counting pass: only the channel id matters; skip the payload.
+                            head = _read_exact(stream, min(length, 2), file_size)
+                            if length - len(head) > file_size - stream.tell():
+                                raise TruncatedRecord
+                            stream.seek(length - len(head), 1)
+                            yield _U16.unpack(head)[0], 0, None
+                        elif opcode in (0x03, 0x04, 0x06):
+                            body = _read_exact(stream, length, file_size)
+                            if opcode == 0x03:
+                                self._register_schema(body)
+                            elif opcode == 0x04:
+                                self._register_channel(body)
+                            else:
+                                yield from self._chunk_messages(body, offset, wanted)
                         else:
-                            yield from self._chunk_messages(body, offset, wanted)
-                    else:
-                        if length > file_size - stream.tell():
-                            raise TruncatedRecord
-                        stream.seek(length, 1)
-            except DAMAGED_RECORD:
-                self._problem(f"file truncated or damaged at byte {offset}: the records from there on are not read")
+                            if length > file_size - stream.tell():
+                                raise TruncatedRecord
+                            stream.seek(length, 1)
+                except DAMAGED_RECORD:
+                    resume = self._next_chunk(stream, offset + 1, file_size)
+                    if resume is None:
+                        self._problem(
+                            f"file truncated or damaged at byte {offset}: the records from there on are not read"
+                        )
+                        return
+                    self._problem(f"file damaged at byte {offset}: skipped to the next intact chunk at byte {resume}")
+                    stream.seek(resume)
+
+    def _next_chunk(self, stream: BinaryIO, start: int, file_size: int) -> int | None:
+        """Offset of the next record after ``start`` that frames as an MCAP chunk (opcode,
+        length within the file, a known compression, the sizes adding up), or None: where a
+        block was repeated or overwritten, the chunks after the damage are still readable."""
+        window = 1 << 20
+        position = start
+        while position < file_size:
+            stream.seek(position)
+            data = stream.read(window)
+            at = data.find(b"\x06")
+            while at >= 0:
+                if self._frames_as_chunk(stream, position + at, file_size):
+                    return position + at
+                at = data.find(b"\x06", at + 1)
+            position += window
+        return None
+
+    @staticmethod
+    def _frames_as_chunk(stream: BinaryIO, offset: int, file_size: int) -> bool:
+        stream.seek(offset)
+        head = stream.read(9 + _MCAP_CHUNK_PREFIX.size + 4)
+        if len(head) < 9 + _MCAP_CHUNK_PREFIX.size + 4:
+            return False
+        length = _U64.unpack_from(head, 1)[0]
+        name_length = _U32.unpack_from(head, 9 + _MCAP_CHUNK_PREFIX.size)[0]
+        if name_length > 8 or length > file_size - offset - 9:
+            return False
+        rest = stream.read(name_length + 8)
+        if len(rest) < name_length + 8 or bytes(rest[:name_length]).decode("ascii", "replace") not in DECOMPRESSORS:
+            return False
+        compressed = _U64.unpack_from(rest, name_length)[0]
+        return _MCAP_CHUNK_PREFIX.size + 4 + name_length + 8 + compressed == length
 
     def _chunk_messages(
         self, body: bytes, offset: int, wanted: frozenset[int]

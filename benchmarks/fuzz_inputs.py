@@ -809,7 +809,8 @@ def run_case(case: Case, bases: Bases, root: Path, memory_gib: float, keep: bool
         shutil.rmtree(directory, ignore_errors=True)
         return {"case": case.name, "kind": case.kind, "mutation": case.mutation, "outcome": "skipped",
                 "detail": f"{type(error).__name__}: {error}"[:300]}
-    timeout = 60 + 30 * size / 1e6  # generous: the machine is shared, a healthy case takes ~2-8 s
+    # Generous: a healthy case takes 2-8 s on an idle 2-core machine, 35 s at a load of 20.
+    timeout = 180 + 60 * size / 1e6
     process = subprocess.Popen(
         [sys.executable, "-m", "pipelines.cli", *arguments], cwd=REPO, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, errors="replace", preexec_fn=_limit_memory(int(memory_gib * 2**30)),

@@ -87,7 +87,8 @@ def _trunks_near_path(trunks_map: np.ndarray, path_xy: np.ndarray, distance: flo
 # -- an orchard mapped by `map build` -----------------------------------------------------------
 @pytest.fixture(scope="module")
 def orchard_truth(orchard_build):
-    """(build folder, trunks in the map frame, their rows, the driven path in the map frame)."""
+    """(build folder, trunks in the map frame, their rows, the driven path in the map frame,
+    the simulated world, the first scan's world pose)."""
     from slam.simulator import build_world
     from slam.trajectory import read_tum
 
@@ -121,7 +122,8 @@ def test_orchard_grid_puts_trunks_and_free_aisles_where_the_simulator_did(orchar
     grid = PgmGrid(out / "grid.yaml")
     near = _trunks_near_path(trunks, path_xy, 4.0)
     assert near.sum() >= 0.9 * len(trunks)
-    # A trunk: an occupied cell within 0.2 m of where the simulator planted it.
+    # A trunk: an occupied cell within 0.2 m of where the simulator planted it (the canopy and
+    # the weed strip are obstacles along the row too; the aisle checks below bound them).
     trunk_hit = (grid.at(trunks[near, :2], radius=2) == 100).any(axis=1)
     assert trunk_hit.mean() >= 0.9, trunk_hit.mean()
     # The aisle between the rows, along its centre line (away from the headland turns): free.

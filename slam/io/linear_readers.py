@@ -501,15 +501,65 @@ class LinearRos1BagReader(LinearBagReader):
             if stream.read(len(ROS1_MAGIC)) != ROS1_MAGIC:
                 raise TruncatedRecord  # callers check the magic first; this is a guard
             offset = stream.tell()
+            while True:
+                try:
+                    records = self._records(
+                        lambda size: _read_exact(stream, size, file_size), lambda: stream.tell() >= file_size
+                    )
+                    for header, data in records:
+                        yield from self._record_messages(header, data, offset, wanted)
+                        offset = stream.tell()
+                    return
+                except DAMAGED_RECORD:
+                    resume = self._next_chunk(stream, offset + 1, file_size)
+                    if resume is None:
+                        self._problem(
+                            f"file truncated or damaged at byte {offset}: the records from there on are not read"
+                        )
+                        return
+                    self._problem(f"file damaged at byte {offset}: skipped to the next intact chunk at byte {resume}")
+                    stream.seek(resume)
+                    offset = resume
+
+    # A chunk record's header holds the field "op" = 0x05, stored as its length (4) and text.
+    _CHUNK_OP_FIELD = _U32.pack(4) + b"op=\x05"
+
+    def _next_chunk(self, stream: BinaryIO, start: int, file_size: int) -> int | None:
+        """Offset of the next record after ``start`` that frames as a ROS 1 chunk (its header
+        parses, holds op=0x05 and a compression, and its data fit the file), or None."""
+        window = 1 << 20
+        position = start
+        while position < file_size:
+            stream.seek(position)
+            data = stream.read(window + 512)
+            at = data.find(self._CHUNK_OP_FIELD)
+            while 0 <= at < window:
+                found = self._chunk_start(stream, position + at, max(start, position + at - 512), file_size)
+                if found is not None:
+                    return found
+                at = data.find(self._CHUNK_OP_FIELD, at + 1)
+            position += window
+        return None
+
+    def _chunk_start(self, stream: BinaryIO, field: int, earliest: int, file_size: int) -> int | None:
+        """The start of the record whose header holds the op field at ``field``, if any."""
+        stream.seek(earliest)
+        before = stream.read(field - earliest + 1024)
+        for begin in range(field - 4, earliest - 1, -1):
+            relative = begin - earliest
+            if relative + 4 > len(before):
+                continue
+            header_length = _U32.unpack_from(before, relative)[0]
+            if not begin + 4 <= field < begin + 4 + header_length <= min(file_size - 4, earliest + len(before) - 4):
+                continue
             try:
-                records = self._records(
-                    lambda size: _read_exact(stream, size, file_size), lambda: stream.tell() >= file_size
-                )
-                for header, data in records:
-                    yield from self._record_messages(header, data, offset, wanted)
-                    offset = stream.tell()
+                header = self._header_fields(before[relative + 4 : relative + 4 + header_length])
             except DAMAGED_RECORD:
-                self._problem(f"file truncated or damaged at byte {offset}: the records from there on are not read")
+                continue
+            data_length = _U32.unpack_from(before, relative + 4 + header_length)[0]
+            if header.get("op") == b"\x05" and "compression" in header and data_length <= file_size - (begin + 8 + header_length):
+                return begin
+        return None
 
     def _record_messages(
         self,

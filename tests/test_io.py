@@ -724,3 +724,23 @@ def test_written_ros1_profile_mcap_reads_back_identical(tmp_path: Path, ouster_s
     assert source.info.fields == ["x", "y", "z", "intensity", "ring", "time"]
     assert_same_scans(list(source), ouster_scans)
     assert not source.info.warnings
+
+
+def test_record_walkers_resume_after_a_damaged_block(tmp_path: Path) -> None:
+    """A block repeated inside a bag costs the chunks it touches, not the rest of the file."""
+    scans = [
+        Scan(s.index, s.stamp_ns, s.points[::4], s.intensity[::4])
+        for s in itertools.islice(open_source(BALM_BAG), 40)
+    ]
+    for storage, name in (("ros1", "in.bag"), ("mcap-ros1", "in.mcap")):
+        bag = tmp_path / name
+        write_bag(bag, scans, storage=storage)
+        data = bag.read_bytes()
+        start, end = len(data) // 3, len(data) // 3 + len(data) // 10
+        damaged = tmp_path / f"damaged_{name}"
+        damaged.write_bytes(data[:end] + data[start:end] + data[end:])
+        source = open_source(damaged)
+        read = list(source)
+        assert 30 <= len(read) <= 40, (storage, len(read), source.info.warnings)
+        assert any("skipped to the next intact" in w for w in source.info.warnings)
+        assert [s.stamp_ns for s in read] == sorted({s.stamp_ns for s in read})  # the repeats dropped

@@ -25,6 +25,7 @@ files, but it is one more dependency for what is ~200 lines of framing on top of
 from __future__ import annotations
 
 import bz2
+import re
 import struct
 import zlib
 from collections import Counter
@@ -383,20 +384,41 @@ class LinearMcapReader(LinearBagReader):
 
     def _next_chunk(self, stream: BinaryIO, start: int, file_size: int) -> int | None:
         """Offset of the next record after ``start`` that frames as an MCAP chunk (opcode,
-        length within the file, a known compression, the sizes adding up), or None: where a
-        block was repeated or overwritten, the chunks after the damage are still readable."""
+        length within the file, a known compression, the sizes adding up) or as a message of
+        a known channel followed by another record, or None: where a block was repeated or
+        overwritten, the records after the damage are still readable."""
         window = 1 << 20
         position = start
         while position < file_size:
             stream.seek(position)
             data = stream.read(window)
-            at = data.find(b"\x06")
-            while at >= 0:
-                if self._frames_as_chunk(stream, position + at, file_size):
+            for match in re.finditer(b"[\x05\x06]", data):
+                at = match.start()
+                if at + 9 <= len(data) and _U64.unpack_from(data, at + 1)[0] > file_size - position - at - 9:
+                    continue  # the usual case: a "length" of random bytes, past the file's end
+                if self._frames_as_chunk(stream, position + at, file_size) if data[at] == 0x06 else (
+                    self._frames_as_message(stream, position + at, file_size)
+                ):
                     return position + at
-                at = data.find(b"\x06", at + 1)
             position += window
         return None
+
+    def _frames_as_message(self, stream: BinaryIO, offset: int, file_size: int) -> bool:
+        stream.seek(offset)
+        head = stream.read(9 + 2)
+        if len(head) < 11:
+            return False
+        length = _U64.unpack_from(head, 1)[0]
+        if not _MCAP_MESSAGE_PREFIX.size <= length <= file_size - offset - 9:
+            return False
+        if _U16.unpack_from(head, 9)[0] not in self.connections:
+            return False
+        following = offset + 9 + length
+        stream.seek(following)
+        after = stream.read(9)
+        if following == file_size:
+            return True
+        return len(after) == 9 and 0x01 <= after[0] <= 0x10 and _U64.unpack_from(after, 1)[0] <= file_size - following - 9
 
     @staticmethod
     def _frames_as_chunk(stream: BinaryIO, offset: int, file_size: int) -> bool:

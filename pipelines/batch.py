@@ -164,7 +164,7 @@ def _node() -> str | None:
 def build_session(bag: str, out_dir: str, config: dict, hash_mode: str = "sample", report: bool = True) -> dict:
     """Build one bag into ``out_dir`` unless its outputs exist under the same key; a
     summary, never raising for the bag's own failures (they are the batch's to list)."""
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     out = Path(out_dir)
     result = {"input": bag, "out": out_dir, "node": _node(), "pid": os.getpid()}
     try:
@@ -198,6 +198,7 @@ def build_session(bag: str, out_dir: str, config: dict, hash_mode: str = "sample
     import resource
 
     result["seconds"] = round(time.perf_counter() - start, 3)
+    result["cpu_seconds"] = round(time.process_time() - cpu_start, 3)  # all of this process's threads
     # The worker's peak over its life (Ray reuses workers): an upper bound of this task's.
     result["worker_max_rss_mib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     return result
@@ -261,12 +262,22 @@ class _Progress:
                             counts=f"{done} done, {failed} failed, {running} running")
 
 
+def _task_environment() -> dict:
+    """Workers of every node run with the driver's OpenMP wait policy (the `map` command sets
+    PASSIVE: spinning OpenMP threads burn the cores the other tasks of the node need); nodes
+    started by `ray start` would not have it."""
+    return {"env_vars": {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}}
+
+
 def _build_all(ray, jobs: list[dict], threads: int, max_retries: int, progress: bool, build: Callable) -> list[dict]:
     remote = ray.remote(build)
+    # No more than the largest node has: a task no node can hold would wait for ever.
+    largest = max((n["Resources"].get("memory", 0) for n in ray.nodes() if n.get("Alive")), default=0)
     refs = {}
     for job in jobs:
-        options = dict(num_cpus=threads, memory=memory_estimate(job["bytes"]), max_retries=max_retries,
-                       retry_exceptions=False, name=f"build {job['name']}")
+        memory = min(memory_estimate(job["bytes"]), int(largest)) if largest else memory_estimate(job["bytes"])
+        options = dict(num_cpus=threads, memory=memory, max_retries=max_retries,
+                       retry_exceptions=False, name=f"build {job['name']}", runtime_env=_task_environment())
         ref = remote.options(**options).remote(job["input"], job["out"], job["config"], job["hash_mode"], job["report"])
         refs[ref] = job
     slots = max(1, int(ray.cluster_resources().get("CPU", 1) // threads))
@@ -295,7 +306,7 @@ def ray_verifier(ray, max_retries: int):
     """A ``pipelines.merge.Verifier`` running each job as a Ray task (1 CPU)."""
     from pipelines.merge import verify_candidates
 
-    remote = ray.remote(verify_candidates).options(num_cpus=1, max_retries=max_retries)
+    remote = ray.remote(verify_candidates).options(num_cpus=1, max_retries=max_retries, runtime_env=_task_environment())
 
     def verify(jobs, loops_config):
         config = ray.put(loops_config)

@@ -73,6 +73,7 @@ class VerifyResult:
     verified: int
     loops: list  # slam.types.LoopEdge, accepted
     rejected: dict[str, int] = field(default_factory=dict)  # by the gate that rejected
+    cpu_seconds: float = 0.0  # the job's process CPU time
 
 
 @dataclass
@@ -84,6 +85,7 @@ class PairResult:
     accepted: int = 0
     consistent: list = field(default_factory=list)  # LoopEdge, mutually agreeing
     rejected: dict[str, int] = field(default_factory=dict)
+    cpu_seconds: float = 0.0
     joined: bool = False
     transform: np.ndarray | None = None  # query session frame -> match session frame
 
@@ -168,6 +170,7 @@ def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
     from slam.loops import LoopDetector
     from slam.types import Keyframe, LoopEdge, Place
 
+    cpu_start = time.process_time()
     config = LoopConfig(**loops_config)
     ver = config.verification
     cross = config.model_copy(update={"verification": ver.model_copy(update={
@@ -202,6 +205,7 @@ def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
                 break
             rejected[_gate(edge.reason)] += 1
     result.rejected = dict(rejected)
+    result.cpu_seconds = time.process_time() - cpu_start
     return result
 
 
@@ -269,6 +273,7 @@ def find_inter_session_loops(
         pair = pairs[(result.match, result.query)]
         pair.candidates += result.candidates
         pair.verified += result.verified
+        pair.cpu_seconds += result.cpu_seconds
         pair.consistent.extend(result.loops)
         for gate, count in result.rejected.items():
             pair.rejected[gate] = pair.rejected.get(gate, 0) + count
@@ -628,6 +633,7 @@ def _summary(sessions, databases, pairs, components, main, weights, graph, confi
             "consistent": len(p.consistent), "joined": p.joined,
             "kept_by_graph": int(sum(w > 0.5 for w in kept)) if p.joined else 0,
             "rejected": p.rejected, "reason": "joined" if p.joined else _pair_reason(p, minimum),
+            "cpu_seconds": round(p.cpu_seconds, 3),
         })
     return {
         "format": "loopmap-merge-1",

@@ -124,6 +124,9 @@ def _structured_dtype(msg: Any, layout: CloudLayout) -> np.dtype:
     table = _field_table(msg)
     byte_order = ">" if msg.is_bigendian else "<"
     point_step = int(msg.point_step)
+    if point_step > max(len(msg.data), 1):
+        # Also what keeps a damaged point_step (up to 4 GiB) from becoming a dtype's itemsize.
+        raise InputError(f"PointCloud2 point_step {point_step} is larger than its {len(msg.data)} bytes of data")
     names, formats, offsets = [], [], []
     for name in layout.used_fields:
         # Of a multi-count field only the first element is read: for x/y/z/intensity/ring/

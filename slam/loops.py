@@ -10,7 +10,7 @@ import numpy as np
 
 from slam.config import LoopConfig
 from slam.geometry import rotation_angle, yaw_rotation
-from slam.registration import align_clouds, competing_fit, prepare_cloud
+from slam.registration import align_clouds, competing_fit, prepare_cloud, too_far_apart
 from slam.retrieval import KeyIndex
 from slam.sequences import compare_sequences
 from slam.types import Keyframe, LoopEdge, Recognizer
@@ -166,28 +166,41 @@ class LoopDetector:
         # first stage agree that the places are a row apart: the finer stages could only
         # refine that to reject it, so ICP stops after that stage.
         alignment = align_clouds(
-            source, target, odometry_relative, ver, give_up_beyond=ver.max_separation + ver.separation_margin
+            source, target, odometry_relative, ver,
+            too_far_apart(ver.max_separation + ver.separation_margin, ver.separation_margin),
         )
         if alignment.fitness < ver.min_fitness and edge.yaw is not None:
             from_yaw = align_clouds(source, target, yaw_rotation(edge.yaw), ver)
             alignment = max(alignment, from_yaw, key=lambda result: result.fitness)
         edge.fitness, edge.rmse = alignment.fitness, alignment.rmse
         edge.transform, edge.information = alignment.transform, alignment.information
-        disagreement = np.linalg.inv(odometry_relative) @ alignment.transform
-        offset = float(np.linalg.norm(disagreement[:3, 3]))
-        turn = float(np.degrees(rotation_angle(disagreement)))
-        separation = float(np.linalg.norm(alignment.transform[:3, 3]))
-        if separation > ver.max_separation:
-            edge.reason = f"places {separation:.1f} m apart > {ver.max_separation:.1f} m"
+
+        def geometry_refusal(transform: np.ndarray) -> str | None:
+            """Why the gates on where a measurement puts the places refuse it, or None."""
+            disagreement = np.linalg.inv(odometry_relative) @ transform
+            offset = float(np.linalg.norm(disagreement[:3, 3]))
+            turn = float(np.degrees(rotation_angle(disagreement)))
+            separation = float(np.linalg.norm(transform[:3, 3]))
+            if separation > ver.max_separation:
+                return f"places {separation:.1f} m apart > {ver.max_separation:.1f} m"
+            if offset > allowed:
+                return f"odometry disagrees by {offset:.2f} m > {allowed:.2f} m"
+            if turn > ver.max_rotation_disagreement_deg:
+                return f"odometry disagrees by {turn:.0f} deg"
+            return None
+
+        refusal = geometry_refusal(alignment.transform)
+        if refusal is not None and refusal.startswith("places"):
+            edge.reason = refusal
         elif alignment.fitness < ver.min_fitness:
             edge.reason = f"fitness {alignment.fitness:.2f} < {ver.min_fitness:.2f}"
         elif alignment.rmse > ver.max_rmse:
             edge.reason = f"rmse {alignment.rmse:.3f} > {ver.max_rmse:.3f}"
-        elif offset > allowed:
-            edge.reason = f"odometry disagrees by {offset:.2f} m > {allowed:.2f} m"
-        elif turn > ver.max_rotation_disagreement_deg:
-            edge.reason = f"odometry disagrees by {turn:.0f} deg"
-        elif (competitor := competing_fit(source, target, alignment, ver)) is not None:
+        elif refusal is not None:
+            edge.reason = refusal
+        elif (competitor := competing_fit(
+            source, target, alignment, ver, admissible=lambda transform: geometry_refusal(transform) is None,
+        )) is not None:
             edge.reason = competitor
         else:
             edge.accepted = True

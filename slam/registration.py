@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -77,15 +78,15 @@ def align_places(
 
 
 def align_clouds(
-    src, tgt, initial: np.ndarray, config: VerificationConfig, give_up_beyond: float | None = None,
+    src, tgt, initial: np.ndarray, config: VerificationConfig,
+    enough_after_first_stage: Callable[[np.ndarray, np.ndarray], bool] | None = None,
 ) -> Alignment:
     """``align_places`` on clouds made by ``prepare_cloud``.
 
-    ``give_up_beyond`` (m): when the first stage ends with the two frames further apart than
-    this, within ``config.separation_margin`` of where it started, the finer stages are
-    skipped and that result is scored. The coarse stage has then confirmed what the initial
-    guess said, that the places are too far apart for a loop; the finer stages refine by
-    centimetres (docs/benchmarks.md)."""
+    ``enough_after_first_stage(start, transform)``: when it holds for the first stage's start
+    and result, the finer stages are skipped and that result is scored (at the inlier
+    distance). The finer stages refine by centimetres what the coarse one settled: a
+    decision the coarse result already makes needs no more (``too_far_apart``)."""
     import open3d as o3d
 
     _ready_for_alignment(src, tgt, config)
@@ -112,10 +113,7 @@ def align_clouds(
         if distance <= config.inlier_distance:
             scored = distance == config.inlier_distance
             break
-        if first_stage and give_up_beyond is not None and (
-            np.linalg.norm(transform[:3, 3]) > give_up_beyond
-            and np.linalg.norm((np.linalg.inv(start) @ transform)[:3, 3]) < config.separation_margin
-        ):
+        if first_stage and enough_after_first_stage is not None and enough_after_first_stage(start, transform):
             break
         first_stage = False
         distance = max(distance / 2.0, float(config.inlier_distance))
@@ -135,6 +133,20 @@ def align_clouds(
         correspondences=len(pairs),
         information=information,
     )
+
+
+def too_far_apart(beyond: float, margin: float) -> Callable[[np.ndarray, np.ndarray], bool]:
+    """For ``align_clouds``: a first stage that ends with the two frames more than ``beyond``
+    apart, within ``margin`` of where it started, has confirmed what the initial guess said:
+    the places are too far apart for a loop (the neighbouring orchard aisle)."""
+
+    def confirmed(start: np.ndarray, transform: np.ndarray) -> bool:
+        return bool(
+            np.linalg.norm(transform[:3, 3]) > beyond
+            and np.linalg.norm((np.linalg.inv(start) @ transform)[:3, 3]) < margin
+        )
+
+    return confirmed
 
 
 def plane_information(sources: np.ndarray, target_normals: np.ndarray, transform: np.ndarray) -> np.ndarray:
@@ -181,39 +193,57 @@ def restart_offsets(alignment: Alignment, distances: tuple[float, ...]) -> list[
     return offsets
 
 
-def competing_fit(src, tgt, alignment: Alignment, config: VerificationConfig) -> str | None:
+def competing_fit(
+    src, tgt, alignment: Alignment, config: VerificationConfig,
+    admissible: Callable[[np.ndarray], bool] | None = None,
+) -> str | None:
     """Why ``alignment`` is ambiguous, or None: ICP run again from ``restart_offsets`` of it
     must come back to the same measurement (within the inlier distance of every source point,
     or within ``ambiguity_chi2`` in the measurement's own information, which lets a restart
     wander along a direction the geometry does not constrain), or end at a fit clearly worse
-    than it. A restart that lands on a distinct pose fitting as well means the places match
-    in more than one way (a row of like trees, a corridor's repeated doors): the measurement
-    is then whichever alias ICP found first, and no gate on its fitness can tell which.
+    than it, or at a pose the caller's gates would refuse anyway (``admissible``: the places
+    too far apart, odometry disagreeing). A restart that lands on a distinct admissible pose
+    fitting as well means the places match in more than one way (a row of like trees, a
+    corridor's repeated doors): the measurement is then whichever alias ICP found first, and
+    no gate on its fitness can tell which.
 
     The two fits are compared on the points that witness their difference, those whose
     surface normal faces the way the pose change moves them (a trunk's side for a shift
     along the row; not the ground): ``witness_fitness``. As well means within two standard
-    errors of a share measured on ``effective_points`` independent points, at its largest."""
+    errors of a share measured on ``effective_points`` independent points, at its largest.
+    A restart whose first ICP stage already settles it (back at the accepted fit, or
+    inadmissible) skips the finer stages, which move it by centimetres."""
     distances = tuple(config.ambiguity_distances or ())
     if not distances:
         return None
     from scipy.spatial import cKDTree
 
     ensure_normals(src, config)
-    information = measurement_information(alignment, config)
     points, normals = np.asarray(src.points), np.asarray(src.normals)
-    targets = cKDTree(np.asarray(tgt.points))
+
+    def same_fit(transform: np.ndarray) -> bool:
+        moved = points @ (transform[:3, :3] - alignment.transform[:3, :3]).T + (
+            transform[:3, 3] - alignment.transform[:3, 3]
+        )
+        return float(np.sqrt(np.mean(np.sum(moved**2, axis=1)))) < config.inlier_distance
+
+    def settled(transform: np.ndarray) -> bool:
+        return same_fit(transform) or (admissible is not None and not admissible(transform))
+
+    information = measurement_information(alignment, config)
+    targets = None
     margin = 2.0 * 0.5 / float(np.sqrt(config.effective_points))
     for offset in restart_offsets(alignment, distances):
-        restart = align_clouds(src, tgt, alignment.transform @ offset, config)
-        moved = points @ (restart.transform[:3, :3] - alignment.transform[:3, :3]).T + (
-            restart.transform[:3, 3] - alignment.transform[:3, 3]
+        restart = align_clouds(
+            src, tgt, alignment.transform @ offset, config, lambda _, transform: settled(transform)
         )
-        if float(np.sqrt(np.mean(np.sum(moved**2, axis=1)))) < config.inlier_distance:
-            continue  # back to the same fit
+        if settled(restart.transform):
+            continue
         delta = tangent_offset(alignment.transform, restart.transform)
         if float(delta @ information @ delta) <= config.ambiguity_chi2:
             continue  # elsewhere only along what the geometry leaves free
+        if targets is None:
+            targets = cKDTree(np.asarray(tgt.points))
         ours, theirs = witness_fitness(points, normals, targets, alignment.transform, restart.transform, config)
         if theirs >= ours - margin:
             shift = float(np.linalg.norm(delta[3:]))

@@ -377,7 +377,7 @@ def _deep_merge(base: dict, override: dict) -> dict:
 def _read_yaml(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as exc:
+    except (yaml.YAMLError, ValueError, OSError) as exc:  # ValueError: not UTF-8 text
         raise LoopmapError(f"config {path} is not valid YAML: {exc}".replace("\n", " ")) from None
     if not isinstance(data, dict):
         raise LoopmapError(f"config {path} must be a mapping of sections")
@@ -398,8 +398,17 @@ def _config_data(name_or_path: str | Path) -> dict:
     data = _read_yaml(candidate)
     preset = data.pop("preset", None)
     if preset is not None:
-        data = _deep_merge(_config_data(str(preset)), data)
+        if Path(str(preset)).resolve() in _reading:
+            raise LoopmapError(f"config {candidate}: its preset chain comes back to {preset}")
+        _reading.add(candidate.resolve())
+        try:
+            data = _deep_merge(_config_data(str(preset)), data)
+        finally:
+            _reading.discard(candidate.resolve())
     return data
+
+
+_reading: set[Path] = set()  # the YAML files of the preset chain being read (a loop is an error)
 
 
 def config_overrides(name_or_path: str | Path) -> dict:

@@ -51,6 +51,17 @@ def test_config_yaml_round_trips(tmp_path: Path) -> None:
     assert load_config(path) == config
 
 
+def test_config_files_that_cannot_be_read_are_one_line_errors(tmp_path: Path) -> None:
+    """A preset chain that loops and a file that is not UTF-8 text name the file, not a traceback."""
+    (tmp_path / "a.yaml").write_text(f"preset: {tmp_path / 'b.yaml'}\n")
+    (tmp_path / "b.yaml").write_text(f"preset: {tmp_path / 'a.yaml'}\n")
+    with pytest.raises(LoopmapError, match="comes back to"):
+        load_config(tmp_path / "a.yaml")
+    (tmp_path / "binary.yaml").write_bytes(b"\xff\xfe\x00keyframes: 1\n")
+    with pytest.raises(LoopmapError, match="binary.yaml"):
+        load_config(tmp_path / "binary.yaml")
+
+
 # -- geometry ----------------------------------------------------------------------------
 
 def test_deskew_moves_points_to_the_stamp_frame() -> None:
@@ -296,7 +307,7 @@ def test_place_alignment_recovers_the_real_registration_pair(real_data: Path) ->
     assert result.rmse == pytest.approx(evaluation.inlier_rmse, rel=1e-12)
     # The information is the point-to-plane Hessian per pair: its translation block is the
     # mean outer product of unit normals, of trace 1.
-    assert np.trace(result.information[3:, 3:]) == pytest.approx(1.0, rel=1e-9)
+    assert np.trace(result.information[3:, 3:]) == pytest.approx(1.0, rel=1e-5)  # normals are float32-unit
 
 
 def test_ate_of_a_known_perturbation() -> None:
@@ -347,8 +358,9 @@ def test_assemble_map_in_chunks_keeps_one_point_per_voxel_of_the_whole() -> None
 
 @pytest.mark.parametrize("method", ["point-to-plane", "gicp"])
 def test_alignment_estimates_only_the_surfaces_its_method_uses(real_data: Path, method: str) -> None:
-    """A loop query is only ever a source: point-to-plane leaves it without normals (most of a
-    place's preparation), and the alignment is the same as from a source that has them."""
+    """A loop query is only ever a source: the alignment leaves it without normals (most of a
+    place's preparation), and is the same as from a source that has them. The target's
+    normals give the alignment's information whatever the method."""
     import open3d as o3d
 
     from slam.registration import align_clouds, ensure_normals, prepare_cloud
@@ -361,7 +373,7 @@ def test_alignment_estimates_only_the_surfaces_its_method_uses(real_data: Path, 
     src, tgt = prepare_cloud(source, ver), prepare_cloud(target, ver)
     lean = align_clouds(src, tgt, truth, ver)
     assert src.has_normals() is False
-    assert tgt.has_normals() is (method == "point-to-plane")
+    assert tgt.has_normals()
     assert src.has_covariances() is tgt.has_covariances() is (method == "gicp")
     full = align_clouds(
         ensure_normals(prepare_cloud(source, ver), ver), ensure_normals(prepare_cloud(target, ver), ver), truth, ver
@@ -393,14 +405,14 @@ def test_alignment_gives_up_after_its_first_stage_on_places_confirmed_too_far_ap
     stage."""
     import open3d as o3d
 
-    from slam.registration import align_clouds, prepare_cloud
+    from slam.registration import align_clouds, prepare_cloud, too_far_apart
 
     rng = np.random.default_rng(8)
     ver = load_config("orchard").loops.verification
     src, tgt = prepare_cloud(_orchard_rows(3.5, rng), ver), prepare_cloud(_orchard_rows(0.0, rng), ver)
     beyond = ver.max_separation + ver.separation_margin
     a_row_apart = _pose(0.0, 3.5, 0.0)
-    given_up = align_clouds(src, tgt, a_row_apart, ver, give_up_beyond=beyond)
+    given_up = align_clouds(src, tgt, a_row_apart, ver, enough_after_first_stage=too_far_apart(beyond, ver.separation_margin))
     every_stage = align_clouds(src, tgt, a_row_apart, ver)
     reg = o3d.pipelines.registration
     first_stage = reg.registration_icp(
@@ -414,7 +426,7 @@ def test_alignment_gives_up_after_its_first_stage_on_places_confirmed_too_far_ap
     for result in (given_up, every_stage):
         assert np.linalg.norm(result.transform[:3, 3]) == pytest.approx(3.5, abs=0.2)
     # Within reach of a loop, the limit changes nothing.
-    near = align_clouds(src, tgt, _pose(0.2, 0.4, 0.0), ver, give_up_beyond=beyond)
+    near = align_clouds(src, tgt, _pose(0.2, 0.4, 0.0), ver, enough_after_first_stage=too_far_apart(beyond, ver.separation_margin))
     near_every_stage = align_clouds(src, tgt, _pose(0.2, 0.4, 0.0), ver)
     assert np.linalg.norm(near.transform[:3, 3]) < 0.3
     assert np.allclose(near.transform, near_every_stage.transform, rtol=0, atol=1e-9)

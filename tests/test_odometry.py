@@ -198,11 +198,17 @@ def test_kiss_icp_leaves_scans_out_too(rows: Path) -> None:
 
     config = load_config("orchard", {"odometry": {"backend": "kiss-icp", "register_every": 2}})
     odometry = make_odometry(config)
-    interval, waited = [], 0
+    interval, waited, rough = [], 0, 0
     for scan in scans:
+        smooth = odometry.odometry.smooth
         ready = odometry.add(scan)
         waited += not ready  # left out: its step comes with the next registered scan's
+        # After a registration that corrected its guess beyond the threshold, the next scan
+        # registers at once: the full rate while the motion is not smooth.
+        assert smooth or ready
+        rough += not smooth
         interval += ready
+    assert rough >= 1
     interval += odometry.finish()
     assert [scan.index for scan, _ in interval] == [scan.index for scan in scans]
     assert 0.2 * len(scans) < waited <= len(scans) / 2
@@ -219,7 +225,8 @@ def test_register_every_changes_the_steps_and_one_registers_each_scan(corridor: 
     scans = [scan for _, scan in zip(range(60), open_source(corridor / "bag"))]
     config = load_config("indoor")
     assert config.odometry.register_every == 1
-    every = [step for scan in scans for _, step in make_odometry(config).add(scan)]
+    odometry = make_odometry(config)
+    every = [step for scan in scans for _, step in odometry.add(scan)]
     assert all(step.information is not None for step in every[1:])
     halved = _interval_run(scans, every=2)
     assert sum(step.information is None for _, step in halved) > 20

@@ -130,6 +130,13 @@ def choose_pointcloud_topic(
     return candidates[0]
 
 
+def _one_line(error: BaseException) -> str:
+    """A library's error on one line (rosbags quotes whole message definitions), at most 300
+    characters of it."""
+    text = " ".join(str(error).split()) or type(error).__name__
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
 class BagSource(ScanSource):
     """PointCloud2 messages of one topic of a bag, as scans."""
 
@@ -161,7 +168,7 @@ class BagSource(ScanSource):
             return None
         except Exception as error:  # rosbags raises several unrelated types for damage
             raise InputError(
-                f"{self.info.path}: cannot read topic {self.info.topic}: {error}"
+                f"{self.info.path}: cannot read topic {self.info.topic}: {_one_line(error)}"
             ) from None
         finally:
             messages.close()
@@ -191,7 +198,7 @@ class BagSource(ScanSource):
                 raise
             except Exception as error:  # damage past the index: keep what was read
                 self.warn(
-                    f"stopped reading {self.info.topic} after {position + 1} messages: {error}"
+                    f"stopped reading {self.info.topic} after {position + 1} messages: {_one_line(error)}"
                 )
                 break
             position += 1
@@ -199,7 +206,7 @@ class BagSource(ScanSource):
             try:
                 message = deserialise()
             except Exception as error:  # rosbags' serde errors vary by format and version
-                self._warn_skipped(label, f"cannot deserialise it ({error})")
+                self._warn_skipped(label, f"cannot deserialise it ({_one_line(error)})")
                 continue
             stamp_ns = header_stamp_ns(message)
             if stamp_ns == 0:

@@ -24,7 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from slam.errors import InputError
+from slam.types import InputError
 
 # Histogram of the SSIM differences per layer, as in the paper's Fig. 5b.
 DIFFERENCE_BIN_EDGES = (-np.inf, -0.3, -0.1, 0.0, 0.1, 0.3, np.inf)
@@ -65,6 +65,15 @@ class LayerSelection:
             ],
             "histogram_bin_edges": edges,
         }
+
+
+def calibration_gap(keyframes: Any) -> int:
+    """``min_index_gap`` for a session sampled with these keyframe settings: a positive must be
+    a revisit, at least a place's length of travel apart, not the next keyframe (which shares
+    most of its scans)."""
+    import math
+
+    return math.ceil(keyframes.place_length / keyframes.distance)
 
 
 def draw_triplets(

@@ -11,10 +11,12 @@ Conventions, stated once for the whole project:
   the sensor frame into the map frame); the map frame is the sensor frame of the first scan,
   as in KISS-ICP's odometry frame;
 * a trajectory is a pair ``(stamps_ns (K,) int64, poses (K, 4, 4) float64)``;
-* stamps are integer nanoseconds (ROS header stamps); per-point times are float64 seconds
-  relative to the header stamp.
+* stamps are integer nanoseconds (ROS header stamps); per-point times are seconds relative
+  to the header stamp, float64 from every reader (``slam.io``) and float32 in the
+  simulator's own ``Simulation.scan`` (what it writes to a bag).
 
-``descriptors`` depends on this module (and ``slam.errors``) only. ``slam`` never imports
+``descriptors`` depends on this module only (``InputError`` is re-exported here from
+``slam.errors``, a module that imports nothing). ``slam`` never imports
 ``descriptors``: loop detection, map.db and relocalization take recognizers through the
 ``Recognizer`` protocol below, and ``pipelines`` builds them (``descriptors.make_recognizer``,
 ``descriptors.from_state``).
@@ -26,6 +28,9 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
+
+# Re-exported so that ``descriptors`` needs this module only; slam.errors stays the errors' home.
+from slam.errors import InputError as InputError
 
 
 @dataclass

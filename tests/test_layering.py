@@ -2,8 +2,9 @@
 (module level, inside functions, under ``TYPE_CHECKING``) of ``slam`` and ``descriptors``.
 
 * ``slam`` imports neither ``descriptors`` nor ``pipelines``;
-* ``descriptors`` imports no ``pipelines``, and of ``slam`` only ``slam.types`` and
-  ``slam.errors``, which themselves import nothing of loopmap at module level.
+* ``descriptors`` imports no ``pipelines``, and of ``slam`` only ``slam.types``, which
+  imports nothing of loopmap at module level but ``slam.errors`` (re-exporting its
+  ``InputError``), which imports nothing of loopmap.
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("slam", "pipelines", "descriptors")
-DESCRIPTORS_MAY_IMPORT = ("slam.types", "slam.errors")
+DESCRIPTORS_MAY_IMPORT = ("slam.types",)
+# What slam.types itself may import of loopmap at module level.
+TYPES_MAY_IMPORT = ("slam.errors",)
 
 
 def _imports(source: str, package: str) -> list[tuple[int, str]]:
@@ -67,20 +70,25 @@ def test_slam_imports_neither_descriptors_nor_pipelines() -> None:
     assert _violations("slam", _slam_may_import) == []
 
 
-def test_descriptors_import_only_slam_types_and_errors() -> None:
+def test_descriptors_import_only_slam_types() -> None:
     assert _violations("descriptors", _descriptors_may_import) == []
 
 
-def test_the_modules_descriptors_may_import_are_leaves() -> None:
-    """slam.types and slam.errors import nothing of loopmap at module level (slam.types'
-    ``Place.thinned`` imports slam.geometry in its body, which imports no loopmap module)."""
-    for name in (*DESCRIPTORS_MAY_IMPORT, "slam.geometry"):
-        tree = ast.parse((ROOT / (name.replace(".", "/") + ".py")).read_text())
-        top = [node for node in tree.body if isinstance(node, (ast.Import, ast.ImportFrom))]
-        loopmap = [ast.unparse(node) for node in top
-                   if any(_within(m, p) for p in PACKAGES for m in
-                          ([a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]))]
-        assert loopmap == [], f"{name} imports {loopmap}"
+def _top_level_loopmap_imports(name: str) -> list[str]:
+    """The loopmap modules that module ``name`` imports at module level."""
+    tree = ast.parse((ROOT / (name.replace(".", "/") + ".py")).read_text())
+    top = ast.Module(body=[node for node in tree.body if isinstance(node, (ast.Import, ast.ImportFrom))], type_ignores=[])
+    package = name.rsplit(".", 1)[0]
+    return [module for _, module in _imports(ast.unparse(top), package) if any(_within(module, p) for p in PACKAGES)]
+
+
+def test_slam_types_stands_on_leaves_only() -> None:
+    """slam.types imports of loopmap, at module level, only slam.errors (for the
+    ``InputError`` it re-exports); slam.errors imports nothing of loopmap, and neither does
+    slam.geometry, which ``Place.thinned`` imports in its body."""
+    assert set(_top_level_loopmap_imports("slam.types")) <= set(TYPES_MAY_IMPORT)
+    for name in (*TYPES_MAY_IMPORT, "slam.geometry"):
+        assert _top_level_loopmap_imports(name) == [], name
 
 
 def test_the_checker_sees_every_kind_of_import() -> None:
@@ -97,6 +105,6 @@ def test_the_checker_sees_every_kind_of_import() -> None:
     assert [module for _, module in _imports("from . import types", "slam")] == ["slam.types"]
     assert not _slam_may_import("descriptors.base") and not _slam_may_import("pipelines.report")
     assert _slam_may_import("slam.loops") and _slam_may_import("numpy")
-    assert _descriptors_may_import("slam.types") and _descriptors_may_import("slam.errors")
-    for forbidden in ("slam", "slam.geometry", "slam.types_extra", "slam.loops", "pipelines.places"):
+    assert _descriptors_may_import("slam.types")
+    for forbidden in ("slam", "slam.errors", "slam.geometry", "slam.types_extra", "slam.loops", "pipelines.places"):
         assert not _descriptors_may_import(forbidden), forbidden

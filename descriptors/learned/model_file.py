@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from slam.errors import InputError
+from slam.types import InputError
 
 FORMAT = "loopmap-learned-recognizer/2"  # 2: content digests
 FORMAT_PREFIX = "loopmap-learned-recognizer/"

@@ -28,8 +28,8 @@ app = typer.Typer(
 def _program() -> None:
     # Runs before every command, so before small_gicp, faiss, open3d or torch load OpenMP:
     # libgomp's default spin-wait would burn the other cores through the stretches of
-    # single-threaded Python between OpenMP regions (the same poses, several times slower
-    # on a loaded machine). A user's own setting wins.
+    # single-threaded Python between OpenMP regions. It changes no result, only how the cores
+    # are shared. A user's own setting wins.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 

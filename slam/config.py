@@ -110,9 +110,9 @@ class VerificationConfig(_Section):
     max_correspondence: float = Field(
         2.0, gt=0, description="first (coarsest) ICP stage (m); later stages halve it"
     )
-    # 1e-6 ran most stages to their 20 iterations for sub-millimetre changes: 1e-4 verifies
-    # orchard-summer's 117 candidates in 8.2 instead of 10.0 s with the same loops and ATE
-    # (docs/benchmarks.md).
+    # 1e-4, not 1e-6: past this a stage's iterations change the fit by sub-millimetre amounts
+    # (1e-6 ran most stages to their 20 iterations), and orchard-summer keeps the same loops
+    # and ATE.
     convergence: float = Field(
         1e-4, gt=0, description="an ICP stage ends when fitness and RMSE change by less than this (relative)"
     )

@@ -1,7 +1,7 @@
 """Rigid-body and point-cloud helpers (conventions in ``slam.types``).
 
-scipy is imported where it is needed: the odometry process, which only deskews, starts
-0.2 s sooner without it.
+scipy is imported where it is needed, so importing this module (as ``slam.io`` does) loads
+no scipy (tests/test_io.py checks what ``import slam.io`` loads).
 """
 
 from __future__ import annotations
@@ -149,7 +149,8 @@ def interpolate_poses(
 
 def _voxel_groups(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
     """Point indices grouped by voxel, each group in input order, and where each group starts."""
-    # Column by column: reductions over the rows of an (N,3) array are several times slower.
+    # Column by column: each axis is reduced as one contiguous array, not across the rows
+    # of an (N,3) array.
     columns = []
     for axis in range(3):
         cell = np.floor(points[:, axis] * (1.0 / voxel_size))
@@ -158,8 +159,9 @@ def _voxel_groups(points: np.ndarray, voxel_size: float) -> tuple[np.ndarray, np
     axis_bits = [int(column.max()).bit_length() for column in columns]
     index_bits = (len(points) - 1).bit_length()
     if sum(axis_bits) + index_bits <= 63:
-        # Cell and point index packed into one int64: a plain sort of that (several times
-        # faster than an argsort) groups the voxels with each one's first point at its head.
+        # Cell and point index packed into one int64: a plain sort of the values (no
+        # argsort's indirection) groups the voxels, each in input order, its first point at
+        # its head.
         packed = columns[0]
         for axis in (1, 2):
             packed <<= axis_bits[axis]
@@ -203,7 +205,7 @@ def voxel_downsample(
         return (points, *attributes)
     order, starts = _voxel_groups(points, voxel_size)
     kept = np.sort(order[starts])
-    # take(): indexing the rows of an (N,3) array with [kept] is several times slower.
+    # take() copies whole rows, where [kept] goes through numpy's general fancy indexing.
     return (points.take(kept, axis=0), *(None if a is None else a.take(kept, axis=0) for a in attributes))
 
 
@@ -216,8 +218,8 @@ def voxel_centroids(
         return (points, *attributes)
     order, starts = _voxel_groups(points, voxel_size)
     counts = np.diff(starts, append=len(order)).astype(np.float64)
-    # Sums by each point's voxel number: bincount reads the columns where they lie, where
-    # summing the sorted groups first gathered every point (a third slower, same sums).
+    # Sums by each point's voxel number: bincount reads the columns where they lie instead of
+    # first gathering every point into voxel order (the same sums).
     sorted_voxel = np.zeros(len(order), dtype=np.intp)
     sorted_voxel[starts[1:]] = 1
     np.cumsum(sorted_voxel, out=sorted_voxel)
@@ -233,8 +235,8 @@ def voxel_centroids(
 
 
 def squared_norms(points: np.ndarray) -> np.ndarray:
-    """(N,) squared distance of each point to the origin, summed column by column: twice as
-    fast as ``einsum`` over the rows, several times a row-wise ``norm``."""
+    """(N,) squared distance of each point to the origin, summed column by column: three
+    whole-column products, not a reduction across the rows (``einsum``, a row-wise ``norm``)."""
     squared = points[:, 0] * points[:, 0]
     squared += points[:, 1] * points[:, 1]
     squared += points[:, 2] * points[:, 2]
@@ -252,7 +254,7 @@ def crop_range(
         keep &= squared >= min_range * min_range
     if keep.all():  # the common case, where copying every array was most of the cost
         return (points, *attributes)
-    # Rows taken by index (as in voxel_downsample): a boolean mask over the rows of an
-    # (N,3) array is 5x slower.
+    # Rows taken by index (as in voxel_downsample), not by a boolean mask over the rows of an
+    # (N,3) array.
     kept = np.flatnonzero(keep)
     return (points.take(kept, axis=0), *(None if a is None else a.take(kept, axis=0) for a in attributes))

@@ -53,7 +53,7 @@ class RecentPlacePoints:
         keys = np.concatenate([voxel_keys(points, self.voxel_size), self._keys[keep]])
         _, first = np.unique(keys, return_index=True)
         self._keys = keys[first]
-        # take(): indexing the rows of an (N,3) array with [rows] is several times slower.
+        # take() copies whole rows, where [rows] goes through numpy's general fancy indexing.
         self._points = np.concatenate([points, self._points.take(keep, axis=0)]).take(first, axis=0)
         self._travel = np.concatenate([np.full(len(points), travel), self._travel[keep]])[first]
         if intensity is None or self._intensity is None:

@@ -35,8 +35,8 @@ from slam.types import Place
 @contextmanager
 def one_torch_thread() -> Iterator[None]:
     """Run torch on one thread inside the block. Describing one place is too little work to
-    share: with a second thread a batch of one took 680 ms instead of 20 ms on a busy
-    2-core machine."""
+    share: handing it to a second thread costs more than the work itself, the more so on a
+    busy machine."""
     import torch
 
     previous = torch.get_num_threads()

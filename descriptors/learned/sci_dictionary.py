@@ -270,7 +270,7 @@ class SCIDictionary(LearnedRecognizer):
     def describe(self, place: Place) -> np.ndarray:
         # One image at a time, as `map build` asks: on one thread (as slam.retrieval runs
         # faiss), since torch's thread start-up costs more than the work, and far more on a
-        # busy machine (measured: 55 ms vs 1.9 s per place at a load of 10 on 2 cores).
+        # busy machine.
         with one_torch_thread():
             return self.describe_images(self.prepare(place)[None])[0]
 

@@ -320,8 +320,8 @@ def _turn_speed(vehicle: dict[str, float], radius: float) -> float:
 def estimated_duration(world: str, layout: dict[str, Any], vehicle: dict[str, float], cruises: int) -> float:
     """Rough duration of the full route (s, within ~25 %): what sizes a random scenario.
 
-    Building the route itself is exact but takes ~1 s per 600 m (its turns are solved
-    numerically), too slow to size layouts by trial.
+    Building the route itself is exact, but its turns are solved numerically, too costly to
+    size layouts by trial.
     """
     speed = vehicle["max_speed"]
     start_stop = speed / vehicle["max_accel"]  # time lost accelerating from and braking to rest

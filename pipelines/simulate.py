@@ -155,6 +155,7 @@ def run_simulate(
 
     try:
         odometry = list(zip(stamps_ns.tolist(), poses)) if gt_topic else None
+        gnss, extra = _gnss_messages(simulation)
         write_bag(
             staging / BAG_DIR,
             _with_progress(counted(simulation.scans()), simulation.n_scans, progress),
@@ -163,9 +164,15 @@ def run_simulate(
             frame_id="lidar",
             odometry=odometry,
             odometry_topic=gt_topic or "/ground_truth",
+            extra=extra,
         )
         write_tum(staging / GROUND_TRUTH_FILE, stamps_ns, poses)
-        metadata = simulation.metadata(topics={"points": topic, "ground_truth": gt_topic})
+        topics = {"points": topic, "ground_truth": gt_topic}
+        if gnss is not None:
+            topics["gnss"] = config.gnss.topic
+        metadata = simulation.metadata(topics=topics)
+        if gnss is not None:
+            metadata["gnss"] = _gnss_metadata(config.gnss, gnss)
         (staging / WORLD_FILE).write_text(json.dumps(metadata, indent=2) + "\n")
         config.write(staging / SCENARIO_FILE)
         _replace(staging, out)
@@ -190,6 +197,41 @@ def run_simulate(
         "scans_per_s": round(simulation.n_scans / elapsed, 2) if elapsed > 0 else None,
     }
     return summary
+
+
+def _gnss_messages(simulation: Any) -> tuple[Any, list]:
+    """The scenario's simulated fixes and their NavSatFix messages for ``write_bag`` (none
+    when its ``gnss`` section is off)."""
+    options = simulation.config.gnss
+    if not options.enabled:
+        return None, []
+    from slam.simulator.gnss import encode_navsatfix, simulate_gnss
+
+    track = simulate_gnss(simulation, options)
+    messages = [
+        (int(stamp), lambda typestore, seq, s=int(stamp), g=track.geodetic[k], c=track.covariance[k],
+         fixed=bool(track.state[k] != 2): encode_navsatfix(typestore, s, g, c, fixed, seq=seq))
+        for k, stamp in enumerate(track.stamps_ns)
+    ]
+    return track, [(options.topic, "sensor_msgs/msg/NavSatFix", messages)]
+
+
+def _gnss_metadata(options: Any, track: Any) -> dict[str, Any]:
+    """world.json's ``gnss``: the WGS84 origin of the world frame and what the receiver did."""
+    from slam.geodesy import EnuFrame
+
+    frame = EnuFrame(*options.origin)
+    return {
+        "origin": frame.to_json(),
+        "world_frame": "local ENU at the origin: x east, y north, z up",
+        "utm_epsg": frame.utm_epsg,
+        "topic": options.topic,
+        "rate_hz": options.rate_hz,
+        "lever_arm_m": list(options.lever_arm),
+        "messages": len(track.stamps_ns),
+        "epochs": track.counts(),
+        "multipath_stamps_ns": [int(s) for s in track.stamps_ns[track.multipath]],
+    }
 
 
 def _replace(staging: Path, out: Path) -> None:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import shutil
 import struct
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -173,6 +173,7 @@ def write_bag(
     frame_id: str = "lidar",
     odometry: Sequence[tuple[int, np.ndarray]] | None = None,
     odometry_topic: str = "/ground_truth",
+    extra: Sequence[tuple[str, str, Sequence[tuple[int, Callable[[Any, int], Any]]]]] = (),
     overwrite: bool = False,
 ) -> None:
     """Write ``scans`` as PointCloud2 messages on ``topic`` (and ``odometry`` poses) to a bag.
@@ -200,18 +201,24 @@ def write_bag(
     try:
         cloud_connection = sink.add_topic(topic, POINTCLOUD2)
         odometry_connection = sink.add_topic(odometry_topic, ODOMETRY) if pending_poses else None
+        # Every non-scan message as (stamp, order, connection, msgtype, encode), in stamp order.
+        pending: list[tuple[int, int, Any, str, Callable[[], Any]]] = []
+        for seq, (pose_stamp, pose) in enumerate(pending_poses):
+            pending.append((int(pose_stamp), 0, odometry_connection, ODOMETRY,
+                            lambda s=int(pose_stamp), p=pose, q=seq: encode_odometry(sink.typestore, s, p, frame_id, q)))
+        for order, (extra_topic, msgtype, messages) in enumerate(extra, start=1):
+            connection = sink.add_topic(extra_topic, msgtype)
+            for seq, (stamp, encode) in enumerate(messages):
+                pending.append((int(stamp), order, connection, msgtype,
+                                lambda e=encode, q=seq: e(sink.typestore, q)))
+        pending.sort(key=lambda item: (item[0], item[1]))
         next_pose = 0
 
         def write_poses_until(stamp_ns: int | None) -> None:
             nonlocal next_pose
-            while next_pose < len(pending_poses) and (
-                stamp_ns is None or int(pending_poses[next_pose][0]) <= stamp_ns
-            ):
-                pose_stamp, pose = pending_poses[next_pose]
-                message = encode_odometry(
-                    sink.typestore, int(pose_stamp), pose, frame_id, next_pose
-                )
-                sink.write(odometry_connection, int(pose_stamp), message, ODOMETRY)
+            while next_pose < len(pending) and (stamp_ns is None or pending[next_pose][0] <= stamp_ns):
+                stamp, _, connection, msgtype, encode = pending[next_pose]
+                sink.write(connection, stamp, encode(), msgtype)
                 next_pose += 1
 
         previous_stamp: int | None = None

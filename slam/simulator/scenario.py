@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from slam.errors import InputError, LoopmapError
+from slam.simulator.gnss import GnssOptions
 from slam.simulator.sensor import RATES_HZ, get_sensor
 from slam.simulator.trajectory import MotionOptions, VehicleConfig
 from slam.simulator.world import SEASONS, WORLDS, layout_model, make_layout
@@ -66,6 +67,7 @@ class Scenario(BaseModel):
     layout: dict[str, Any] = Field(default_factory=dict)
     vehicle: dict[str, float] = Field(default_factory=dict)
     motion: MotionOptions = Field(default_factory=MotionOptions)
+    gnss: GnssOptions = Field(default_factory=GnssOptions)
     start_stamp_ns: int = DEFAULT_START_STAMP_NS
 
     @field_validator("world")
@@ -105,6 +107,8 @@ class Scenario(BaseModel):
             VehicleConfig.default_for(self.world, **self.vehicle)
         except ValidationError as exc:
             raise LoopmapError(f"bad vehicle option {_problem(exc)}") from None
+        if self.gnss.enabled and self.world == "indoor":
+            raise LoopmapError("gnss: an office floor has no sky; GNSS is simulated in orchards and vineyards")
         return self
 
     @staticmethod
@@ -112,16 +116,22 @@ class Scenario(BaseModel):
         """Build from flat keyword options: layout, vehicle and sensor keys are sorted into their groups."""
         if world not in WORLDS:
             raise LoopmapError(f"unknown world {world!r}; expected one of {', '.join(WORLDS)}")
-        own = set(Scenario.model_fields) - {"layout", "vehicle", "sensor_setup", "motion", "format"}
+        own = set(Scenario.model_fields) - {"layout", "vehicle", "sensor_setup", "motion", "gnss", "format"}
         layout_keys = set(layout_model(world).model_fields)
         vehicle_keys = set(VehicleConfig.model_fields)
         sensor_keys = set(SensorSetup.model_fields)
         motion_keys = set(MotionOptions.model_fields)
-        grouped: dict[str, Any] = {"world": world, "layout": {}, "vehicle": {}, "sensor_setup": {}, "motion": {}}
+        gnss_keys = {f"gnss_{name}" for name in GnssOptions.model_fields if name != "enabled"}
+        grouped: dict[str, Any] = {"world": world, "layout": {}, "vehicle": {}, "sensor_setup": {}, "motion": {},
+                                   "gnss": {}}
         for key, value in options.items():
             if value is None and key not in ("scans", "opposite_cruise", "cruise_offset"):
                 continue
-            if key in own:
+            if key == "gnss":  # --gnss / --no-gnss
+                grouped["gnss"]["enabled"] = value
+            elif key in gnss_keys:  # --gnss-rate-hz 1, --gnss-multipath 0.05, ...
+                grouped["gnss"][key.removeprefix("gnss_")] = value
+            elif key in own:
                 grouped[key] = value
             elif key in layout_keys:
                 grouped["layout"][key] = value
@@ -132,7 +142,8 @@ class Scenario(BaseModel):
             elif key in motion_keys:
                 grouped["motion"][key] = value
             else:
-                known = ", ".join(sorted(layout_keys | vehicle_keys | sensor_keys | motion_keys | set(ROUTE_OPTIONS)))
+                known = ", ".join(sorted(layout_keys | vehicle_keys | sensor_keys | motion_keys | set(ROUTE_OPTIONS)
+                                         | gnss_keys | {"gnss"}))
                 raise LoopmapError(f"unknown {world} simulation option {key!r}; layout/vehicle/sensor/motion options are: {known}")
         try:
             return Scenario(**grouped)
@@ -141,9 +152,12 @@ class Scenario(BaseModel):
 
     def options(self) -> dict[str, Any]:
         """The scenario as flat keyword options (:meth:`from_options` gives it back)."""
-        flat: dict[str, Any] = {k: v for k, v in self if k not in ("layout", "vehicle", "sensor_setup", "motion", "format", "world")}
+        flat: dict[str, Any] = {k: v for k, v in self if k not in ("layout", "vehicle", "sensor_setup", "motion", "gnss",
+                                                                  "format", "world")}
         flat.update(self.sensor_setup.model_dump(exclude_defaults=True))
         flat.update(self.motion.model_dump(exclude_defaults=True))
+        for key, value in self.gnss.model_dump(exclude_defaults=True).items():
+            flat["gnss" if key == "enabled" else f"gnss_{key}"] = value
         flat.update(self.layout)
         flat.update(self.vehicle)
         return flat
@@ -171,6 +185,8 @@ class Scenario(BaseModel):
 
         data = self.model_dump(mode="json")
         data["route_offset"] = [float(v) for v in self.route_offset]
+        if not self.gnss.enabled:
+            del data["gnss"]  # scenarios without GNSS read as they did before it existed
         return yaml.safe_dump(data, sort_keys=False, default_flow_style=False)
 
     def write(self, path: Path) -> None:

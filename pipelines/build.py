@@ -69,6 +69,9 @@ class BuildPipeline:
         self.source = open_source(
             input_path, topic=config.input.topic, scan_range=tuple(scan_range) if scan_range is not None else None
         )
+        from slam.io.gnss import read_gnss  # NavSatFix fixes: docs/gnss.md
+
+        self.gnss_fixes = read_gnss(self.source, config.gnss.topic) if config.gnss.enabled else None
         try:
             self.recognizer = make_recognizer(config.recognizer.name, config.recognizer.options)
         except (KeyError, TypeError, ValueError) as exc:
@@ -167,13 +170,19 @@ class BuildPipeline:
             )
 
     def _optimize(self) -> None:
+        from pipelines.build_gnss import graph_priors
         from slam.graph import optimize
 
         self.keyframe_odometry = np.stack([kf.pose for kf in self.tracker.keyframes])
         with self.timer("optimization"):
+            # GNSS fixes screened against the odometry, floor planes (none by default).
+            self.priors = graph_priors(
+                self.config, self.gnss_fixes, self.scan_stamps, self.scan_poses, self.tracker.keyframes,
+                self.keyframe_odometry, self.odometry_shapes,
+            )
             self.graph = optimize(
                 self.keyframe_odometry, self.loops, self.config.graph, self.config.loops.verification,
-                self.odometry_shapes,
+                self.odometry_shapes, positions=self.priors.positions, floor=self.priors.floor,
             )
 
     def _correct_trajectory(self) -> None:
@@ -232,6 +241,11 @@ class BuildPipeline:
         write_tum(staging / "trajectory.tum", stamps, self.optimized_poses)
         write_tum(staging / "odometry.tum", stamps, self.odometry_poses)
         write_tum(staging / "keyframes.tum", np.array([kf.stamp_ns for kf in keyframes]), self.graph.poses)
+        if self.graph.map_to_prior is not None:
+            from pipelines.build_gnss import write_geojson
+
+            write_geojson(staging / "trajectory.geojson", self.priors, self.graph.map_to_prior, stamps,
+                          self.optimized_poses)
         write_loops(staging / "loops.csv", self.loops)
         write_g2o(
             staging / "graph.g2o", self.graph.poses, self.keyframe_odometry, self.loops,
@@ -246,10 +260,14 @@ class BuildPipeline:
         from slam.mapping import write_ply
 
         write_ply(staging / "map.ply", self.map_points, self.map_intensity)
-        from pipelines.export import write_map_products  # grid, trunks.csv, exports: docs/export.md
+        from pipelines.build_gnss import gnss_summary
+        from pipelines.export import Georeference, write_map_products  # grid, trunks.csv, exports: docs/export.md
 
+        self.gnss_summary = gnss_summary(self.priors, self.graph.map_to_prior, self.map_points)
+        georeference = self.gnss_summary.get("georeference")
         with self.timer("map_products"):
-            write_map_products(staging, self.map_points, self.map_intensity, self.config)
+            write_map_products(staging, self.map_points, self.map_intensity, self.config,
+                               georeference=Georeference.from_json(georeference) if georeference else None)
         with self.timer("database"):
             self._write_database(staging / "map.db")
         self.summary = self._summary()
@@ -322,6 +340,7 @@ class BuildPipeline:
             "config_digest": self.config.digest(),
             "version": slam.__version__,
         }
+        summary.update(self.gnss_summary)
         if self.ground_truth is not None:
             from slam.evaluation import build_errors
 

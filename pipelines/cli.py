@@ -61,6 +61,7 @@ def build(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="output folder (default: <input>_loopmap beside the input)"),
     config: Optional[str] = typer.Option(None, "--config", "-c", help="preset name (default, orchard, indoor) or YAML file"),
     topic: Optional[str] = typer.Option(None, help="PointCloud2 topic, when the bag has several"),
+    gnss_topic: Optional[str] = typer.Option(None, "--gnss-topic", help="NavSatFix topic, when the bag has several (docs/gnss.md)"),
     recognizer: Optional[str] = typer.Option(None, help="place recognizer (see `map recognizers`)"),
     model: Optional[Path] = typer.Option(None, "--model", help="trained weights of a learned recognizer (`map train`)"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth TUM trajectory: adds ATE and false-loop counts"),
@@ -78,6 +79,8 @@ def build(
         overrides: dict = {}
         if topic:
             overrides["input"] = {"topic": topic}
+        if gnss_topic:
+            overrides["gnss"] = {"topic": gnss_topic}
         if recognizer:
             overrides["recognizer"] = {"name": recognizer}
         if model:

@@ -188,6 +188,12 @@ class GraphConfig(_Section):
     robust_kernel: Literal["gnc", "cauchy", "huber", "none"] = "gnc"
     robust_kernel_width: float = Field(1.0, gt=0)
     max_iterations: int = Field(100, ge=1)
+    floor: Literal["off", "flat"] = Field(
+        "off", description="flat: every keyframe's height above the first keyframe's floor plane and its tilt "
+        "to it are the ones it sees (a ground-plane factor per keyframe, docs/gnss.md): flat floors stay flat"
+    )
+    floor_sigma: float = Field(0.02, gt=0, description="std dev of a keyframe's height above the floor (m)")
+    floor_tilt_sigma_deg: float = Field(0.5, gt=0, description="std dev of a keyframe's tilt to the floor (deg)")
 
 
 class MappingConfig(_Section):
@@ -225,6 +231,42 @@ class GridConfig(_Section):
         if not 0 <= self.trunk_band[0] < self.trunk_band[1]:
             raise ValueError("grid.trunk_band: need 0 <= low < high")
         return self
+
+
+class GnssConfig(_Section):
+    """GNSS fixes (NavSatFix) in `map build`: priors in a local ENU frame and a georeferenced
+    map (docs/gnss.md). Used whenever the bag has a NavSatFix topic."""
+
+    enabled: bool = Field(True, description="use the bag's NavSatFix fixes; false: build as if it had none")
+    topic: str | None = Field(None, description="NavSatFix topic (default: the bag's only one)")
+    lever_arm: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="antenna position in the LiDAR frame (m)"
+    )
+    origin: tuple[float, float, float] | None = Field(
+        None, description="WGS84 latitude, longitude (deg), ellipsoidal height (m) of the ENU frame; "
+        "default: the first usable fix (config.yaml records the one used)"
+    )
+    max_sigma: float = Field(1.0, gt=0, description="fixes with a larger horizontal std dev (m) are dropped")
+    unknown_sigma: float = Field(
+        5.0, gt=0, description="std dev (m) assumed for a fix that reports no covariance (so dropped by default)"
+    )
+    min_interval: float = Field(0.1, ge=0, description="fixes used at most this often (s); the others are thinned")
+    correlation_time: float = Field(
+        10.0, ge=0, description="errors of fixes less precise than white_sigma stay alike this long (s; RTK float "
+        "wanders for tens of seconds): such a fix's covariance is scaled by the used fixes within it, so a stretch "
+        "weighs about one fix per this time"
+    )
+    white_sigma: float = Field(
+        0.05, ge=0, description="fixes with a horizontal std dev up to this (m; RTK fixed) count as independent"
+    )
+    robust_kernel: Literal["huber", "cauchy"] = "huber"
+    robust_kernel_width: float = Field(1.345, gt=0, description="in standard deviations")
+    outlier_chi2: float = Field(
+        16.27, gt=0, description="a fix further from the odometry-fitted trajectory than this squared Mahalanobis "
+        "distance (16.27: 99.9 %, 3 dof) ..."
+    )
+    outlier_distance: float = Field(0.3, ge=0, description="... and than this (m) is an outlier (multipath, a jump)")
+    min_fixes: int = Field(10, ge=3, description="fewer usable fixes: GNSS unused (a warning says so)")
 
 
 class DatabaseConfig(_Section):
@@ -307,6 +349,7 @@ class LoopmapConfig(_Section):
     mapping: MappingConfig = Field(default_factory=MappingConfig)
     grid: GridConfig = Field(default_factory=GridConfig)
     database: DatabaseConfig = Field(default_factory=DatabaseConfig)
+    gnss: GnssConfig = Field(default_factory=GnssConfig)
     relocalization: RelocalizationConfig = Field(default_factory=RelocalizationConfig)
 
     @model_validator(mode="after")

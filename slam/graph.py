@@ -1,5 +1,9 @@
 """The pose graph (GTSAM): odometry between-factors, robust loop factors, Levenberg-Marquardt
-or graduated non-convexity; of one session (`optimize`) or several (`optimize_sessions`)."""
+or graduated non-convexity; of one session (`optimize`) or several (`optimize_sessions`).
+
+A single session's graph may also hold position priors (GNSS fixes, ``PositionPrior``) in an
+outside frame (local ENU) whose pose relative to the map frame is one more variable, and
+floor factors (``FloorPlane``) that keep keyframes on a flat floor."""
 
 from __future__ import annotations
 
@@ -20,6 +24,40 @@ class GraphResult:
     final_error: float
     iterations: int
     loop_weights: list[float] = field(default_factory=list)  # per accepted loop; GNC: 0 = rejected
+    map_to_prior: np.ndarray | None = None  # (4,4) map -> position-prior frame, with position priors
+
+
+@dataclass
+class PositionPrior:
+    """A measured position (``position``, prior frame, e.g. a GNSS antenna in ENU) of the point
+    ``point`` of keyframe ``keyframe``'s frame (the antenna where the odometry puts it at the
+    fix's stamp), with its 3x3 ``covariance``."""
+
+    keyframe: int
+    point: np.ndarray
+    position: np.ndarray
+    covariance: np.ndarray
+
+
+@dataclass
+class PositionPriors:
+    """Position priors and how they are weighed: ``map_to_prior`` is the initial map -> prior
+    frame transform (a variable of the graph, key K), ``kernel`` "huber", "cauchy" or "none"."""
+
+    priors: Sequence[PositionPrior]
+    map_to_prior: np.ndarray
+    kernel: str = "huber"
+    kernel_width: float = 1.345
+
+
+@dataclass
+class FloorPlane:
+    """What keyframe ``keyframe`` sees of the floor: the plane's unit normal (pointing up) in
+    its frame and the sensor's height above it (m)."""
+
+    keyframe: int
+    normal: np.ndarray
+    height: float
 
 
 def loop_covariance(edge: LoopEdge, config: VerificationConfig) -> np.ndarray:
@@ -87,6 +125,88 @@ def _loop_noise(edge: LoopEdge, config: GraphConfig, verification: VerificationC
     return gtsam.noiseModel.Robust.Create(kernel, noise)
 
 
+def _position_factor(prior: PositionPrior, alignment_key: int, noise):
+    """Error ``A (T_k point) - position``: A = map -> prior frame (key ``alignment_key``), T_k
+    the keyframe's pose. Jacobians in GTSAM's Pose3 tangent (rotation, translation; a
+    perturbation ``xi`` moves a pose to ``T Exp(xi)``)."""
+    import gtsam
+
+    from slam.geometry import skew_matrix
+
+    point = np.asarray(prior.point, dtype=np.float64)
+    measured = np.asarray(prior.position, dtype=np.float64)
+
+    def error(factor, values, jacobians):
+        alignment = values.atPose3(factor.keys()[0]).matrix()
+        pose = values.atPose3(factor.keys()[1]).matrix()
+        ra, rt = alignment[:3, :3], pose[:3, :3]
+        in_map = rt @ point + pose[:3, 3]
+        residual = ra @ in_map + alignment[:3, 3] - measured
+        if jacobians is not None:
+            jacobians[0] = np.hstack([-ra @ skew_matrix(in_map), ra])
+            jacobians[1] = ra @ np.hstack([-rt @ skew_matrix(point), rt])
+        return residual
+
+    return gtsam.CustomFactor(noise, [alignment_key, prior.keyframe], error)
+
+
+def _floor_factor(plane: FloorPlane, n0: np.ndarray, d0: float, noise):
+    """Error (height, tilt): keyframe ``plane.keyframe``'s height above the reference plane
+    ``n0 . x + d0 = 0`` (map frame) less the height it sees, and the cross product of the
+    reference normal with the normal it sees (rotated into the map frame): both zero on a
+    flat floor."""
+    import gtsam
+
+    from slam.geometry import skew_matrix
+
+    seen = np.asarray(plane.normal, dtype=np.float64)
+
+    def error(factor, values, jacobians):
+        pose = values.atPose3(factor.keys()[0]).matrix()
+        rotation, translation = pose[:3, :3], pose[:3, 3]
+        up = rotation @ seen
+        residual = np.concatenate([[n0 @ translation + d0 - plane.height], np.cross(n0, up)])
+        if jacobians is not None:
+            jacobian = np.zeros((4, 6))
+            jacobian[0, 3:] = n0 @ rotation
+            jacobian[1:, :3] = skew_matrix(n0) @ (-rotation @ skew_matrix(seen))
+            jacobians[0] = jacobian
+        return residual
+
+    return gtsam.CustomFactor(noise, [plane.keyframe], error)
+
+
+def _add_priors(graph, values, anchored: np.ndarray, positions: PositionPriors | None,
+                floor: Sequence[FloorPlane], config: GraphConfig) -> None:
+    """The position priors (and the map -> prior frame variable, key ``keyframes``, with a weak
+    prior at its initial value so that fixes along one line leave it well posed) and the floor
+    factors (relative to the first plane's keyframe at its ``anchored`` (initial) pose: the
+    first keyframe, which the map frame's anchor holds)."""
+    import gtsam
+
+    if positions is not None and len(positions.priors):
+        key = len(anchored)
+        values.insert(key, gtsam.Pose3(positions.map_to_prior))
+        weak = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1] * 3 + [10.0] * 3))
+        graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(positions.map_to_prior), weak))
+        for prior in positions.priors:
+            noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(prior.covariance, dtype=np.float64))
+            if positions.kernel == "cauchy":
+                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(positions.kernel_width), noise)
+            elif positions.kernel == "huber":
+                noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(positions.kernel_width), noise)
+            graph.add(_position_factor(prior, key, noise))
+    if floor:
+        # The reference floor in the map frame: the first plane's keyframe at its anchored pose.
+        anchor = np.asarray(anchored[floor[0].keyframe], dtype=np.float64)
+        n0 = anchor[:3, :3] @ floor[0].normal
+        d0 = float(floor[0].height - n0 @ anchor[:3, 3])
+        tilt = np.radians(config.floor_tilt_sigma_deg)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([config.floor_sigma, tilt, tilt, tilt]))
+        for plane in floor[1:]:
+            graph.add(_floor_factor(plane, n0, d0, noise))
+
+
 def _anchor(graph, key: int, pose: np.ndarray) -> None:
     import gtsam
 
@@ -100,19 +220,26 @@ def build_graph(
     verification: VerificationConfig,
     robust: bool = True,
     odometry_shapes: Sequence[np.ndarray | None] | None = None,
+    positions: PositionPriors | None = None,
+    floor: Sequence[FloorPlane] = (),
+    initial_poses: np.ndarray | None = None,
 ):
-    """The factor graph and initial values (keyframe ``i`` is variable ``i``).
+    """The factor graph and initial values (keyframe ``i`` is variable ``i``; its initial
+    value ``initial_poses[i]``, default the odometry).
 
     ``odometry_shapes[i]`` shapes the covariance of the factor from keyframe ``i - 1`` to ``i``
     (see ``odometry_covariance``). ``robust=False`` leaves the loop factors Gaussian (the g2o
-    format has no robust kernels).
+    format has no robust kernels). Position priors (map -> prior frame: variable K) and floor
+    factors come after the odometry and before the loops: known inliers for GNC.
     """
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     _anchor(graph, 0, odometry_poses[0])
-    _add_chain(graph, values, 0, odometry_poses, odometry_poses, config, odometry_shapes)
+    initial = odometry_poses if initial_poses is None else initial_poses
+    _add_chain(graph, values, 0, odometry_poses, initial, config, odometry_shapes)
+    _add_priors(graph, values, odometry_poses, positions, floor, config)
     for edge in loops:
         if edge.accepted:
             noise = _loop_noise(edge, config, verification, robust)
@@ -127,7 +254,7 @@ def _solve(graph, values, known_inliers: int, loops: int, config: GraphConfig):
 
     lm = gtsam.LevenbergMarquardtParams()
     lm.setMaxIterations(config.max_iterations)
-    if config.robust_kernel == "gnc":
+    if config.robust_kernel == "gnc" and loops:
         # Graduated non-convexity: starts convex and tightens towards truncated least squares,
         # so a large but true drift correction is not mistaken for an outlier the way a fixed
         # Cauchy/Huber width mistakes it; prior and odometry factors are known inliers.
@@ -148,19 +275,27 @@ def optimize(
     config: GraphConfig,
     verification: VerificationConfig,
     odometry_shapes: Sequence[np.ndarray | None] | None = None,
+    positions: PositionPriors | None = None,
+    floor: Sequence[FloorPlane] = (),
+    initial_poses: np.ndarray | None = None,
 ) -> GraphResult:
-    """Optimized keyframe poses; without accepted loops the odometry comes back unchanged."""
+    """Optimized keyframe poses; without accepted loops, position priors or floor factors the
+    odometry comes back unchanged. ``initial_poses``: where the optimization starts (default:
+    the odometry; the map -> prior frame starts at ``positions.map_to_prior``)."""
     graph, values = build_graph(
-        odometry_poses, loops, config, verification, odometry_shapes=odometry_shapes
+        odometry_poses, loops, config, verification, odometry_shapes=odometry_shapes,
+        positions=positions, floor=floor, initial_poses=initial_poses,
     )
     initial_error = graph.error(values)
     accepted = sum(1 for edge in loops if edge.accepted)
-    if not accepted:
+    with_priors = positions is not None and len(positions.priors) > 0
+    if not accepted and not with_priors and len(floor) < 2:
         return GraphResult(np.array(odometry_poses, copy=True), initial_error, initial_error, 0)
-    # The prior and the odometry factors come first: known inliers.
-    result, weights, iterations = _solve(graph, values, len(odometry_poses), accepted, config)
+    # The prior, the odometry, position and floor factors come first: known inliers.
+    result, weights, iterations = _solve(graph, values, graph.size() - accepted, accepted, config)
     poses = np.stack([result.atPose3(i).matrix() for i in range(len(odometry_poses))])
-    return GraphResult(poses, initial_error, graph.error(result), iterations, weights)
+    alignment = result.atPose3(len(odometry_poses)).matrix() if with_priors else None
+    return GraphResult(poses, initial_error, graph.error(result), iterations, weights, alignment)
 
 
 # -- several sessions ---------------------------------------------------------------------------

@@ -1,0 +1,97 @@
+"""`map build`'s GNSS and floor steps (docs/gnss.md): the priors of the pose graph, and the
+georeferenced outputs (summary.json ``gnss`` / ``georeference``, trajectory.geojson).
+
+Without a NavSatFix topic (or with ``gnss.enabled: false``) and with ``graph.floor: off``
+nothing here adds anything: the build is the one it was before.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from slam.config import LoopmapConfig
+from slam.graph import FloorPlane, PositionPriors
+
+
+@dataclass
+class GraphPriors:
+    """What the build's graph gets besides odometry and loops."""
+
+    positions: PositionPriors | None = None
+    floor: list[FloorPlane] = field(default_factory=list)
+    setup: object | None = None  # slam.gnss.GnssSetup
+    warning: str | None = None
+
+
+def graph_priors(config: LoopmapConfig, fixes, scan_stamps, scan_poses, keyframes, keyframe_poses,
+                 odometry_shapes) -> GraphPriors:
+    """The GNSS priors (screened for outliers against the odometry) and the floor planes."""
+    priors = GraphPriors()
+    if config.graph.floor == "flat":
+        from slam.floor import floor_planes
+
+        priors.floor = floor_planes(keyframes, keyframe_poses)
+        if not priors.floor:
+            print("warning: graph.floor is flat but the first keyframe sees no floor: no floor factors",
+                  file=sys.stderr)
+    if fixes is None:
+        return priors
+    from slam.gnss import gnss_priors, screen_outliers
+
+    keyframe_stamps = np.array([kf.stamp_ns for kf in keyframes])
+    setup, why_not = gnss_priors(fixes, config.gnss, np.asarray(scan_stamps), np.asarray(scan_poses),
+                                 keyframe_stamps, keyframe_poses)
+    if setup is None:
+        priors.warning = why_not
+        print(f"warning: {why_not}", file=sys.stderr)
+        return priors
+    screen_outliers(setup, keyframe_poses, odometry_shapes, config.gnss, config.graph, config.loops.verification)
+    if setup.outliers:
+        print(f"warning: {len(setup.outliers)} GNSS fixes disagree with the odometry (multipath or jumps) "
+              "and are not used: summary.json gnss.outliers", file=sys.stderr)
+    # GNC weighs Gaussian factors only (the screened fixes are known inliers there).
+    kernel = "none" if config.graph.robust_kernel == "gnc" else config.gnss.robust_kernel
+    priors.positions = setup.position_priors(kernel, config.gnss.robust_kernel_width)
+    priors.setup = setup
+    # config.yaml records the frame: the origin a default took is written back.
+    if config.gnss.origin is None:
+        frame = setup.frame
+        config.gnss.origin = (frame.latitude, frame.longitude, frame.height)
+    return priors
+
+
+def gnss_summary(priors: GraphPriors, map_to_enu: np.ndarray | None, map_points: np.ndarray) -> dict:
+    """summary.json's ``gnss`` and ``georeference`` entries ({} without GNSS)."""
+    if priors.setup is None:
+        return {"gnss": {"used": False, "warning": priors.warning}} if priors.warning else {}
+    from slam.gnss import georeference
+
+    setup = priors.setup
+    geo = georeference(setup, map_to_enu, map_points)
+    fixes = setup.fixes
+    return {
+        "gnss": {
+            "used": True,
+            "topic": fixes.topic,
+            "messages": len(fixes),
+            "unreadable": fixes.unreadable,
+            "priors": len(setup.priors),
+            "dropped": setup.dropped,
+            "outliers": setup.outliers,
+            **geo["frame"],
+        },
+        "georeference": geo["georeference"],
+    }
+
+
+def write_geojson(path: Path, priors: GraphPriors, map_to_enu: np.ndarray, stamps_ns, poses) -> None:
+    """trajectory.geojson (with GNSS only)."""
+    from slam.gnss import trajectory_geojson
+
+    data = trajectory_geojson(priors.setup.frame, map_to_enu, np.asarray(stamps_ns), poses, priors.setup.outliers)
+    path.write_text(json.dumps(data) + "\n")

@@ -1,0 +1,172 @@
+"""GNSS in `map build` (docs/gnss.md): a small simulated orchard with RTK fixes and multipath,
+built with and without its fixes; the ENU/UTM frame; the floor factor's geometry."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import run_map
+
+LEVER_ARM = (0.0, 0.0, 0.5)
+
+
+@pytest.fixture(scope="module")
+def gnss_session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A two-aisle orchard (one cruise) with 10 Hz RTK fixes and 10 % of the epochs in
+    multipath bursts, built with its fixes ("on") and with ``gnss.enabled: false`` ("off")."""
+    from pipelines.simulate import run_simulate
+
+    root = tmp_path_factory.mktemp("gnss")
+    run_simulate("orchard", root / "sim", seed=5, rows=2, row_length=8.0, cruises=1, max_speed=2.0, gnss=True,
+                 gnss_multipath=0.1, gnss_lever_arm=LEVER_ARM, progress=False)
+    outs = {"sim": root / "sim"}
+    for name, enabled in (("on", True), ("off", False)):
+        config = root / f"{name}.yaml"
+        config.write_text(f"preset: orchard\ngnss:\n  enabled: {str(enabled).lower()}\n  lever_arm: {list(LEVER_ARM)}\n")
+        out = root / name
+        result = run_map("build", str(root / "sim" / "bag"), "--config", str(config), "--gt",
+                         str(root / "sim" / "ground_truth.tum"), "--out", str(out), "--quiet", "--no-report")
+        assert result.returncode == 0, result.stderr
+        outs[name] = out
+    return outs
+
+
+def _summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_fix_topic_is_found_and_used(gnss_session) -> None:
+    gnss = _summary(gnss_session["on"])["gnss"]
+    world = json.loads((gnss_session["sim"] / "world.json").read_text())["gnss"]
+    assert gnss["used"] and gnss["topic"] == "/gnss" and gnss["messages"] == world["messages"]
+    assert gnss["dropped"]["no_fix"] == world["epochs"]["none"]
+    assert gnss["priors"] > 0.5 * world["messages"]
+
+
+def test_georeferenced_outputs(gnss_session) -> None:
+    import yaml
+
+    from slam.trajectory import read_tum
+
+    out = gnss_session["on"]
+    summary = _summary(out)
+    assert summary["gnss"]["utm_epsg"] == 32632 and summary["georeference"]["crs"] == "EPSG:32632"
+    origin = yaml.safe_load((out / "config.yaml").read_text())["gnss"]["origin"]
+    assert origin == pytest.approx([summary["gnss"]["origin"][k] for k in ("latitude_deg", "longitude_deg", "height_m")])
+    geojson = json.loads((out / "trajectory.geojson").read_text())
+    line = geojson["features"][0]["geometry"]
+    assert geojson["type"] == "FeatureCollection" and line["type"] == "LineString"
+    stamps, _ = read_tum(out / "trajectory.tum")
+    assert len(line["coordinates"]) == len(stamps)
+    lon, lat = np.array(line["coordinates"])[:, :2].T
+    assert np.all(np.abs(lat - 46.23) < 0.001) and np.all(np.abs(lon - 7.36) < 0.001)  # the simulator's origin
+    assert len(geojson["features"]) == 1 + len(summary["gnss"]["outliers"])
+
+
+def _georeferenced_error(sim: Path, out: Path) -> np.ndarray:
+    """Per-scan distance (m) of the build's georeferenced position from the true one."""
+    from slam.geodesy import EnuFrame
+    from slam.trajectory import read_tum
+
+    world = json.loads((sim / "world.json").read_text())
+    gnss = _summary(out)["gnss"]
+    truth_frame = EnuFrame(*(world["gnss"]["origin"][k] for k in ("latitude_deg", "longitude_deg", "height_m")))
+    frame = EnuFrame(*(gnss["origin"][k] for k in ("latitude_deg", "longitude_deg", "height_m")))
+    _, poses = read_tum(out / "trajectory.tum")
+    geodetic = frame.to_geodetic((np.array(gnss["map_to_enu"])[None] @ poses)[:, :3, 3])
+    estimated = truth_frame.to_enu(geodetic[:, 0], geodetic[:, 1], geodetic[:, 2])
+    _, truth = read_tum(sim / "ground_truth.tum")  # same stamps: every scan has a pose
+    truth = (np.array(world["first_scan_world_pose"])[None] @ truth)[:, :3, 3]
+    return np.linalg.norm(estimated - truth, axis=1)
+
+
+def test_multipath_is_listed_and_does_not_pull_the_map(gnss_session) -> None:
+    sim, out = gnss_session["sim"], gnss_session["on"]
+    multipath = set(json.loads((sim / "world.json").read_text())["gnss"]["multipath_stamps_ns"])
+    listed = {o["stamp_ns"] for o in _summary(out)["gnss"]["outliers"]}
+    assert len(multipath) >= 5
+    assert len(listed & multipath) >= 0.8 * len(multipath)  # found
+    assert len(listed - multipath) <= 0.2 * len(listed)  # and few good fixes taken for outliers
+    # Multipath puts fixes 1-5 m off: the map stays within decimetres of the truth.
+    error = _georeferenced_error(sim, out)
+    assert np.sqrt(np.mean(error**2)) < 0.10 and error.max() < 0.25
+
+
+def test_without_gnss_the_build_is_as_before(gnss_session) -> None:
+    from slam.trajectory import read_tum
+
+    out = gnss_session["off"]
+    summary = _summary(out)
+    assert "gnss" not in summary and "georeference" not in summary
+    assert not (out / "trajectory.geojson").exists()
+    _, poses = read_tum(out / "trajectory.tum")
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-9)  # the map frame: the first scan's
+    # The on-build keeps that frame too (its ENU frame is a transform beside it).
+    _, with_gnss = read_tum(gnss_session["on"] / "trajectory.tum")
+    np.testing.assert_allclose(with_gnss[0], np.eye(4), atol=1e-6)
+
+
+def test_las_export_carries_the_crs(gnss_session, tmp_path: Path) -> None:
+    import laspy
+
+    from pipelines.export import read_map
+
+    out = gnss_session["on"]
+    result = run_map("export", str(out), "--format", "las", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    las = laspy.read(tmp_path / "map.las")
+    assert las.header.parse_crs().to_epsg() == 32632
+    points, _ = read_map(out)
+    assert len(las.points) == len(points)
+    georeference = np.array(_summary(out)["georeference"]["map_to_crs"])
+    expected = points[:50] @ georeference[:3, :3].T + georeference[:3, 3]
+    np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z])[:50], expected, atol=0.002)
+
+
+def test_a_missing_gnss_topic_is_a_one_line_error(gnss_session, tmp_path: Path) -> None:
+    result = run_map("build", str(gnss_session["sim"] / "bag"), "--gnss-topic", "/fix", "--out", str(tmp_path / "o"),
+                     "--quiet")
+    assert result.returncode != 0
+    assert "no NavSatFix topic '/fix'" in result.stderr and "/gnss" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_enu_frame_and_utm_zones() -> None:
+    from slam.geodesy import EnuFrame
+
+    frame = EnuFrame(-39.6, 176.8, 20.0)  # Hawke's Bay: southern hemisphere, zone 60
+    assert frame.utm_epsg == 32760 and frame.utm_zone == "60S"
+    assert EnuFrame(46.23, 7.36, 480.0).utm_epsg == 32632
+    enu = np.array([[120.0, -80.0, 3.0], [0.0, 0.0, 0.0]])
+    geodetic = frame.to_geodetic(enu)
+    np.testing.assert_allclose(frame.to_enu(*geodetic.T), enu, atol=1e-6)
+    assert geodetic[0, 0] < -39.6 and geodetic[0, 1] > 176.8  # south and east of the origin
+    affine, residual = frame.enu_to_utm(np.array([[-200.0, -200.0, -5.0], [200.0, 200.0, 5.0]]))
+    assert residual < 0.01
+    scale = np.sqrt(abs(np.linalg.det(affine[:2, :2])))
+    assert 0.9995 < scale < 1.001  # UTM's scale, not a rigid transform
+
+
+def test_floor_factor_flattens_a_drifting_chain() -> None:
+    """A straight run on a flat floor whose odometry climbs 1 % ends on the floor with the
+    floor factors (the planes each keyframe sees are the true ones)."""
+    from slam.config import GraphConfig, VerificationConfig
+    from slam.graph import FloorPlane, optimize
+
+    keyframes = 30
+    odometry = np.tile(np.eye(4), (keyframes, 1, 1))
+    pitch = np.radians(0.6)  # the drift: a small pitch per step makes the chain climb
+    for i in range(1, keyframes):
+        step = np.eye(4)
+        step[:3, :3] = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0], [-np.sin(pitch), 0, np.cos(pitch)]])
+        step[0, 3] = 1.0
+        odometry[i] = odometry[i - 1] @ step
+    assert odometry[-1][2, 3] < -1.0  # the climb (pitching nose down: x forward, z up)
+    floor = [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0) for i in range(keyframes)]
+    result = optimize(odometry, [], GraphConfig(floor="flat"), VerificationConfig(), floor=floor)
+    assert np.max(np.abs(result.poses[:, 2, 3])) < 0.02
+    assert result.poses[-1][0, 3] > 25.0  # it still went forward

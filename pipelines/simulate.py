@@ -33,10 +33,10 @@ SCENARIO_FILE = "scenario.yaml"
 
 
 def simulation_options(world: str) -> dict[str, dict[str, Any]]:
-    """Layout, vehicle, sensor, motion and route options ``run_simulate(**options)`` accepts for ``world``.
+    """Layout, vehicle, sensor, motion, GNSS and route options ``run_simulate(**options)`` accepts for ``world``.
 
     ``{name: {"default": ..., "description": ..., "group": "layout" | "vehicle" | "sensor" |
-    "motion" | "route"}}``: every scenario key below the top level, with its meaning.
+    "motion" | "gnss" | "route"}}``: every scenario key below the top level, with its meaning.
     """
     from slam.simulator.scenario import SensorSetup
     from slam.simulator.session import SimulationConfig
@@ -52,6 +52,11 @@ def simulation_options(world: str) -> dict[str, dict[str, Any]]:
     for group, model in (("sensor", SensorSetup), ("motion", MotionOptions)):
         for name, info in model.model_fields.items():
             options[name] = {"default": info.default, "description": info.description, "group": group}
+    from slam.simulator.gnss import GnssOptions
+
+    for name, info in GnssOptions.model_fields.items():  # --gnss, --gnss-rate-hz 1, ...
+        options["gnss" if name == "enabled" else f"gnss_{name}"] = {
+            "default": info.default, "description": info.description, "group": "gnss"}
     config = SimulationConfig(world=world)
     options["opposite_cruise"] = {
         "default": config.resolved_opposite_cruise, "group": "route",

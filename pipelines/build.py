@@ -341,6 +341,7 @@ class BuildPipeline:
             "version": slam.__version__,
         }
         summary.update(self.gnss_summary)
+        summary["warnings"] += self.priors.warnings  # GNSS outliers, unused fixes, no floor seen
         if self.ground_truth is not None:
             from slam.evaluation import build_errors
 

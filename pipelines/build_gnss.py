@@ -8,7 +8,6 @@ nothing here adds anything: the build is the one it was before.
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,7 +24,8 @@ class GraphPriors:
     positions: PositionPriors | None = None
     floor: list[FloorPlane] = field(default_factory=list)
     setup: object | None = None  # slam.gnss.GnssSetup
-    warning: str | None = None
+    warning: str | None = None  # why the bag's fixes are unused
+    warnings: list[str] = field(default_factory=list)  # for summary.json's warnings (and the report's)
 
 
 def graph_priors(config: LoopmapConfig, fixes, scan_stamps, scan_poses, keyframes, keyframe_poses,
@@ -37,8 +37,7 @@ def graph_priors(config: LoopmapConfig, fixes, scan_stamps, scan_poses, keyframe
 
         priors.floor = floor_planes(keyframes, keyframe_poses)
         if not priors.floor:
-            print("warning: graph.floor is flat but the first keyframe sees no floor: no floor factors",
-                  file=sys.stderr)
+            priors.warnings.append("graph.floor is flat but the first keyframe sees no floor: no floor factors")
     if fixes is None:
         return priors
     from slam.gnss import gnss_priors, screen_outliers
@@ -48,12 +47,17 @@ def graph_priors(config: LoopmapConfig, fixes, scan_stamps, scan_poses, keyframe
                                  keyframe_stamps, keyframe_poses)
     if setup is None:
         priors.warning = why_not
-        print(f"warning: {why_not}", file=sys.stderr)
+        priors.warnings.append(why_not)
         return priors
     screen_outliers(setup, keyframe_poses, odometry_shapes, config.gnss, config.graph, config.loops.verification)
     if setup.outliers:
-        print(f"warning: {len(setup.outliers)} GNSS fixes disagree with the odometry (multipath or jumps) "
-              "and are not used: summary.json gnss.outliers", file=sys.stderr)
+        first = setup.fixes.stamps_ns[0]
+        listed = ", ".join(f"{(o['stamp_ns'] - first) * 1e-9:.1f}" for o in setup.outliers[:12])
+        more = f" and {len(setup.outliers) - 12} more" if len(setup.outliers) > 12 else ""
+        priors.warnings.append(
+            f"{len(setup.outliers)} GNSS fixes disagree with the odometry (multipath or jumps) and are not used, "
+            f"at {listed}{more} s after the first fix (summary.json gnss.outliers)"
+        )
     # GNC weighs Gaussian factors only (the screened fixes are known inliers there).
     kernel = "none" if config.graph.robust_kernel == "gnc" else config.gnss.robust_kernel
     priors.positions = setup.position_priors(kernel, config.gnss.robust_kernel_width)

@@ -87,7 +87,9 @@ def _georeferenced_error(sim: Path, out: Path) -> np.ndarray:
 def test_multipath_is_listed_and_does_not_pull_the_map(gnss_session) -> None:
     sim, out = gnss_session["sim"], gnss_session["on"]
     multipath = set(json.loads((sim / "world.json").read_text())["gnss"]["multipath_stamps_ns"])
-    listed = {o["stamp_ns"] for o in _summary(out)["gnss"]["outliers"]}
+    summary = _summary(out)
+    listed = {o["stamp_ns"] for o in summary["gnss"]["outliers"]}
+    assert any(f"{len(listed)} GNSS fixes disagree" in line for line in summary["warnings"])  # the report's too
     assert len(multipath) >= 5
     assert len(listed & multipath) >= 0.8 * len(multipath)  # found
     assert len(listed - multipath) <= 0.2 * len(listed)  # and few good fixes taken for outliers

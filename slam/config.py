@@ -62,7 +62,8 @@ class OdometryConfig(_Section):
     max_iterations: int = Field(500, ge=1)
     convergence_criterion: float = Field(1e-4, gt=0)
     max_threads: int | None = Field(
-        None, ge=0, description="registration threads; default (null or 0): all cores, os.cpu_count() at load"
+        None, ge=0, description="threads of the per-point steps (KD-tree, covariances); default (null or 0): all "
+        "cores, os.cpu_count() at load. The registrations' sums run on one thread: outputs do not depend on it"
     )
     register_every: int = Field(
         1, ge=1,

@@ -324,7 +324,7 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
             "descriptor_dtype": str(np.asarray(entry.descriptors).dtype),
             "faiss": f"recognizers/{name}/faiss.npy",
         })
-    created = database.created_utc or time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    created = database.created_utc or _creation_time()
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -355,11 +355,10 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
     os.chmod(temp, 0o666 & ~umask)
     try:
         with zipfile.ZipFile(temp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
-            archive.writestr("manifest.json", json.dumps(manifest, indent=1))
+            _write_member(archive, "manifest.json", json.dumps(manifest, indent=1))
             for name, array in arrays.items():
                 # Quantized coordinates are close to random bytes, which deflate barely: stored.
-                stored = zipfile.ZIP_STORED if name == "places/points.npy" else None
-                archive.writestr(name, _npy_bytes(array), compress_type=stored)
+                _write_member(archive, name, _npy_bytes(array), stored=name == "places/points.npy")
             archive.comment = f"{FORMAT}/{FORMAT_VERSION} sha256:".encode() + b"0" * _DIGEST_LENGTH
         # The digest covers every byte before it (archive and comment prefix) and is written
         # over the placeholder at the very end of the file.
@@ -377,6 +376,28 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
     database.digest = digest
     database.created_utc = created
     return digest
+
+
+def _creation_time() -> str:
+    """``created_utc`` of a new database: now, or ``SOURCE_DATE_EPOCH`` (seconds) where it is
+    set, the reproducible-builds convention, so that two builds of one input and config are
+    byte-identical (docs/database.md). It is the only field that tells two such builds apart."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    if epoch is None:
+        return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    try:
+        return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(int(epoch)))
+    except (ValueError, OverflowError, OSError):
+        raise InputError(f"SOURCE_DATE_EPOCH must be whole seconds since 1970, not {epoch[:40]!r}") from None
+
+
+def _write_member(archive: zipfile.ZipFile, name: str, data: bytes | str, stored: bool = False) -> None:
+    """One member, dated the ZIP epoch instead of by the clock, so that its header, like the
+    array in it, is the same bytes whenever it is written."""
+    info = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
+    info.external_attr = 0o644 << 16
+    archive.writestr(info, data, compress_type=zipfile.ZIP_STORED if stored else zipfile.ZIP_DEFLATED,
+                     compresslevel=1)
 
 
 def _sha256(f, length: int) -> str:

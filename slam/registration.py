@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -30,6 +31,26 @@ class Alignment:
     rmse: float
     correspondences: int
     information: np.ndarray
+
+
+@contextmanager
+def serial_open3d() -> Iterator[None]:
+    """Run Open3D on one thread inside, and restore its limit after.
+
+    Open3D's ICP and ``evaluate_registration`` sum their residuals and Hessians with TBB's
+    parallel reduce, whose split and join order follow the load: on several threads the same
+    clouds align to transforms that differ in the last bits from run to run, and a loop's
+    gates or the graph then make the outputs differ. Alone, a reduction has one order. The
+    per-point steps (normals, voxels, KD-tree) give the same result on any number of
+    threads and keep them."""
+    import open3d as o3d
+
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
 
 
 def _search(config: VerificationConfig):
@@ -103,12 +124,13 @@ def align_clouds(
     # first to pull in a revisit a few metres off, tight at the end to measure it.
     first_stage, scored = True, False  # scored: the last stage ran at the inlier distance
     while True:
-        result = register(
-            src, tgt, distance, transform, estimation,
-            reg.ICPConvergenceCriteria(
-                relative_fitness=config.convergence, relative_rmse=config.convergence, max_iteration=20,
-            ),
-        )
+        with serial_open3d():
+            result = register(
+                src, tgt, distance, transform, estimation,
+                reg.ICPConvergenceCriteria(
+                    relative_fitness=config.convergence, relative_rmse=config.convergence, max_iteration=20,
+                ),
+            )
         start, transform = transform, np.asarray(result.transformation)
         if distance <= config.inlier_distance:
             scored = distance == config.inlier_distance
@@ -118,7 +140,8 @@ def align_clouds(
         first_stage = False
         distance = max(distance / 2.0, float(config.inlier_distance))
     if not scored:  # a first stage tighter than the inlier distance, or given up after it
-        result = reg.evaluate_registration(src, tgt, float(config.inlier_distance), transform)
+        with serial_open3d():
+            result = reg.evaluate_registration(src, tgt, float(config.inlier_distance), transform)
     # The last stage ran at the inlier distance and Open3D scores its result at its final
     # transform: its fitness, RMSE and correspondences are those of evaluating it again (to
     # the last bit, tested).

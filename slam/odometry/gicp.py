@@ -55,12 +55,16 @@ class GicpOdometry:
         return source
 
     def _align(self, source, initial: np.ndarray, max_iterations: int | None = None):
+        # One thread: small_gicp sums the Hessian per thread over dynamically scheduled
+        # chunks, so on several threads the sums' order, hence the pose's last bits, change
+        # with the load and the thread count, and outputs are not reproducible. The KD-tree
+        # and covariances above are per point and use ``threads`` with identical results.
         result = None
         transform = initial
         for distance in self.config.gicp.correspondence_schedule:
             result = self._small_gicp.align(
                 self.local_map, source, transform,
-                max_correspondence_distance=distance, num_threads=self.threads,
+                max_correspondence_distance=distance, num_threads=1,
                 max_iterations=max_iterations or self.config.gicp.max_iterations,
             )
             transform = result.T_target_source

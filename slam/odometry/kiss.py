@@ -30,7 +30,9 @@ def kiss_config(config: OdometryConfig):
     kiss.adaptive_threshold.min_motion_th = config.min_motion_threshold
     kiss.registration.max_num_iterations = config.max_iterations
     kiss.registration.convergence_criterion = config.convergence_criterion
-    kiss.registration.max_num_threads = config.max_threads
+    # One thread: KISS-ICP sums its linear system with TBB's parallel reduce, whose order (so
+    # the pose's last bits) follows the load on several; outputs must not depend on it.
+    kiss.registration.max_num_threads = 1
     return kiss
 
 

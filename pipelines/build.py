@@ -92,6 +92,7 @@ class BuildPipeline:
         self.skipped_scans = 0
         self.loops = []
         self.scan_constraints = []  # per scan: slam.odometry.degeneracy.ScanConstraint or None
+        self.scan_fits: list[tuple[float | None, float | None]] = []  # per scan: inlier share, guess deviation
         self.odometry_shapes: list[np.ndarray | None] = []  # per keyframe, see OdometryUncertainty
 
     # -- the steps, in order -------------------------------------------------------------
@@ -147,6 +148,7 @@ class BuildPipeline:
                         None if step.information is None
                         else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
                     )
+                    self.scan_fits.append((step.inlier_share, step.guess_deviation))
                     uncertainty.add(step.pose, step.information)
                     with self.timer("keyframes"):  # deskewing the scan included
                         keyframe = self.tracker.add_sweep(done.index, done.stamp_ns, step.pose, step.sweep)
@@ -214,6 +216,8 @@ class BuildPipeline:
         self.health = diagnose_build(
             self.scan_indices, self.scan_stamps, self.odometry_poses, degenerate, self.graph.poses,
             self.loops, informations, self.graph.loop_weights,
+            inlier_share=[share for share, _ in self.scan_fits],
+            guess_deviation=[deviation for _, deviation in self.scan_fits],
         )
         for line in self.health.warnings():
             print(f"warning: {line}", file=sys.stderr)

@@ -27,6 +27,7 @@ LOOP_COLUMNS = (
 LOOPS_DETAIL_FORMAT = "loopmap-loops-detail-1"
 HEALTH_COLUMNS = (
     "scan_index", "stamp", "speed", "acceleration", "angular_acceleration", "velocity_jump", "degenerate",
+    "inlier_share", "guess_deviation", "poor_fit",
 )
 
 
@@ -103,7 +104,13 @@ def write_loop_details(path: Path, loops: Sequence[LoopEdge], loop_weights: Sequ
 
 def write_health(path: Path, scan_indices: Sequence[int], stamps_ns: Sequence[int], health) -> None:
     """``health.csv``: per scan, the odometry's speed (m/s), its jump in velocity (m/s^2,
-    rad/s^2) and the flags ``slam.health.assess_odometry`` raised."""
+    rad/s^2), the registration's inlier share and its deviation from the constant-velocity
+    prediction (m; empty where not measured), and the flags ``slam.health.assess_odometry``
+    raised."""
+
+    def optional(values, k: int) -> str:
+        return "" if values is None or not np.isfinite(values[k]) else f"{values[k]:.4f}"
+
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(HEALTH_COLUMNS)
@@ -111,4 +118,6 @@ def write_health(path: Path, scan_indices: Sequence[int], stamps_ns: Sequence[in
             writer.writerow([
                 index, f"{stamp * 1e-9:.9f}", f"{health.speed[k]:.4f}", f"{health.acceleration[k]:.4f}",
                 f"{health.angular_acceleration[k]:.4f}", int(health.velocity_jump[k]), int(health.degenerate[k]),
+                optional(health.inlier_share, k), optional(health.guess_deviation, k),
+                int(health.poor_fit[k]) if health.poor_fit is not None else 0,
             ])

@@ -497,6 +497,7 @@ def page_context(build: BuildOutput, facts: ReportFacts, images: dict[str, str],
         ["loopmap version (build / report)", f"{summary.get('version', 'unknown')} / {slam.__version__}"],
     ] + [["warning", str(warning)] for warning in summary.get("warnings", [])]
     return {
+        "health": _health_banner(summary.get("health")),
         "title": Path(str(summary.get("input", build.folder))).name, "summary": summary,
         "scans": summary.get("scans", len(facts.travel)), "travel": travel, "final_m": final_m,
         "final_deg": final_deg, "drift_percent": drift_percent, "cards": cards, "notes": facts.notes,
@@ -505,6 +506,26 @@ def page_context(build: BuildOutput, facts: ReportFacts, images: dict[str, str],
         "stages": [[k, f"{v:.2f}"] for k, v in summary.get("stage_seconds", {}).items()],
         "written": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": seconds,
     }
+
+
+HEADLINES = {
+    "corrected": ("good", "Map corrected: every accepted loop agrees with the optimized graph."),
+    "odometry only": ("warn", "Odometry only: no loop was accepted, so drift was not corrected."),
+    "doubtful": ("bad", "Correction doubtful: accepted loops still disagree with the optimized graph."),
+}
+
+
+def _health_banner(health: dict | None) -> dict | None:
+    """The build's self-diagnosis (summary.json ``health``, ``slam.health``) for the top of
+    the page: its map status and every warning; a doubtful odometry span turns a corrected
+    map's banner to a warning (None for builds made before the diagnosis existed)."""
+    if not health:
+        return None
+    tone, headline = HEADLINES.get(health.get("map_status"), ("warn", f"Map status: {health.get('map_status')}"))
+    lines = [str(line) for line in health.get("warnings", [])]
+    if (health.get("odometry") or {}).get("unreliable") and tone == "good":
+        tone, headline = "warn", headline + " Parts of the odometry are doubtful:"
+    return {"tone": tone, "headline": headline, "lines": lines}
 
 
 def _truth_table(truth: dict) -> dict:

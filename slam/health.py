@@ -27,6 +27,8 @@ from slam.geometry import rotation_vector
 # velocity beyond both this and the bag's own spread is not motion but a registration error.
 PLAUSIBLE_ACCELERATION = 9.81  # m/s^2
 PLAUSIBLE_ANGULAR_ACCELERATION = 2 * np.pi  # rad/s^2
+# Shortest time a velocity is measured over (``_baseline``).
+VELOCITY_BASELINE = 0.1  # s
 # 99 % of the chi-square distribution with 6 degrees of freedom.
 CHI2_6DOF_99 = 16.81
 
@@ -50,15 +52,31 @@ class OdometryHealth:
     degenerate: np.ndarray  # (N,) bool (False where not measured)
     acceleration_limit: float
     angular_acceleration_limit: float
+    inlier_share: np.ndarray | None = None  # (N,) the registration's matched share (NaN: not reported)
+    guess_deviation: np.ndarray | None = None  # (N,) m, registration against the prediction (NaN: none)
+    poor_fit: np.ndarray | None = None  # (N,) bool: inlier share far below the bag's own
+    inlier_share_floor: float | None = None
     spans: list[UnreliableSpan] = field(default_factory=list)
 
     def summary(self) -> dict:
+        def quantiles(values: np.ndarray | None) -> dict | None:
+            if values is None or not np.isfinite(values).any():
+                return None
+            finite = values[np.isfinite(values)]
+            return {key: round(float(np.percentile(finite, q)), 4) for key, q in (("min", 0), ("p05", 5),
+                                                                                ("median", 50), ("p95", 95),
+                                                                                ("max", 100))}
+
         return {
             "velocity_jumps": int(self.velocity_jump.sum()),
             "degenerate_scans": int(self.degenerate.sum()),
+            "poor_fit_scans": int(self.poor_fit.sum()) if self.poor_fit is not None else 0,
             "max_speed_mps": round(float(self.speed.max()), 3) if len(self.speed) else 0.0,
             "acceleration_limit_mps2": round(self.acceleration_limit, 3),
             "angular_acceleration_limit_radps2": round(self.angular_acceleration_limit, 3),
+            "inlier_share": quantiles(self.inlier_share),
+            "inlier_share_floor": None if self.inlier_share_floor is None else round(self.inlier_share_floor, 4),
+            "guess_deviation_m": quantiles(self.guess_deviation),
             "unreliable": [
                 {"first_scan": s.first_scan, "last_scan": s.last_scan, "reasons": s.reasons} for s in self.spans
             ],
@@ -75,12 +93,39 @@ def _robust_limit(values: np.ndarray, floor: float) -> float:
     return max(floor, median + 8.0 * mad)
 
 
+def _inlier_floor(shares: np.ndarray) -> float | None:
+    """median - 8 scaled MADs of the bag's inlier shares, at most half the median: a scan
+    matched that poorly is far outside what registration achieves in this scene (open or
+    narrow-field scenes never reach a fixed share), and loses most of its support."""
+    finite = shares[np.isfinite(shares)]
+    if len(finite) < 10:
+        return None
+    median = float(np.median(finite))
+    mad = 1.4826 * float(np.median(np.abs(finite - median)))
+    return min(0.5 * median, median - 8.0 * mad)
+
+
+def _baseline(stamps: np.ndarray) -> int:
+    """Scans between the poses a velocity is measured over: at least ``VELOCITY_BASELINE``
+    seconds, so that the noise of a jump in velocity (pose noise over the baseline squared)
+    is the same at 10 and 20 Hz."""
+    if len(stamps) < 2:
+        return 1
+    period = float(np.median(np.diff(stamps))) * 1e-9
+    return max(1, int(np.ceil(VELOCITY_BASELINE / period - 1e-6))) if period > 0 else 1
+
+
 def assess_odometry(
     scan_indices: Sequence[int], stamps_ns: Sequence[int], poses: np.ndarray,
     degenerate: Sequence[bool] | None = None, gap_scans: int = 10,
+    inlier_share: Sequence[float | None] | None = None, guess_deviation: Sequence[float | None] | None = None,
 ) -> OdometryHealth:
     """The odometry's health per scan; flagged scans within ``gap_scans`` of each other (and
-    degenerate runs) are merged into spans, each named by the input's scan indices."""
+    degenerate runs) are merged into spans, each named by the input's scan indices.
+
+    A jump in velocity at scan i compares the velocity over the ``_baseline`` k scans up to it
+    with that over the k scans before those; ``inlier_share`` and ``guess_deviation`` (None entries: not measured) are
+    the backend's per-scan fit and its disagreement with the constant-velocity prediction."""
     poses = np.asarray(poses)
     n = len(poses)
     stamps = np.asarray(stamps_ns, dtype=np.int64)
@@ -89,32 +134,54 @@ def assess_odometry(
     angular = np.zeros(n)
     if n >= 2:
         dt = np.maximum(np.diff(stamps) * 1e-9, 1e-6)
-        relative = np.einsum("nji,njk->nik", poses[:-1, :3, :3], poses[1:, :3, :3])
-        translation = np.diff(poses[:, :3, 3], axis=0)
-        velocity = translation / dt[:, None]
-        rates = np.array([rotation_vector(r) for r in relative]) / dt[:, None]
-        speed[1:] = np.linalg.norm(velocity, axis=1)
-        if n >= 3:
-            acceleration[2:] = np.linalg.norm(np.diff(velocity, axis=0), axis=1) / dt[1:]
-            angular[2:] = np.linalg.norm(np.diff(rates, axis=0), axis=1) / dt[1:]
-    limit = _robust_limit(acceleration[2:], PLAUSIBLE_ACCELERATION)
-    angular_limit = _robust_limit(angular[2:], PLAUSIBLE_ANGULAR_ACCELERATION)
+        speed[1:] = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) / dt
+        k = _baseline(stamps)
+        if n >= 2 * k + 1:
+            span = np.maximum((stamps[k:] - stamps[:-k]) * 1e-9, 1e-6)
+            velocity = (poses[k:, :3, 3] - poses[:-k, :3, 3]) / span[:, None]  # over [i-k, i], at i
+            relative = np.einsum("nji,njk->nik", poses[:-k, :3, :3], poses[k:, :3, :3])
+            rates = np.array([rotation_vector(r) for r in relative]) / span[:, None]
+            # At scan i >= 2k, the scan whose pose completes it: velocity over [i-k, i] against
+            # that over [i-2k, i-k].
+            between = np.maximum((stamps[2 * k:] - stamps[:-2 * k]) * 1e-9 / 2.0, 1e-6)
+            acceleration[2 * k:] = np.linalg.norm(velocity[k:] - velocity[:-k], axis=1) / between
+            angular[2 * k:] = np.linalg.norm(rates[k:] - rates[:-k], axis=1) / between
+    measured = acceleration[acceleration > 0]
+    limit = _robust_limit(measured, PLAUSIBLE_ACCELERATION)
+    angular_limit = _robust_limit(angular[angular > 0], PLAUSIBLE_ANGULAR_ACCELERATION)
     jumps = (acceleration > limit) | (angular > angular_limit)
     degenerate_flags = np.zeros(n, dtype=bool) if degenerate is None else np.asarray(degenerate, dtype=bool)
-    health = OdometryHealth(speed, acceleration, angular, jumps, degenerate_flags, limit, angular_limit)
-    health.spans = _spans(np.asarray(scan_indices), jumps, degenerate_flags, gap_scans)
+    shares = _optional(inlier_share, n)
+    deviations = _optional(guess_deviation, n)
+    floor = _inlier_floor(shares) if shares is not None else None
+    poor = (shares < floor) if floor is not None else np.zeros(n, dtype=bool)
+    health = OdometryHealth(speed, acceleration, angular, jumps, degenerate_flags, limit, angular_limit,
+                            shares, deviations, poor, floor)
+    health.spans = _spans(np.asarray(scan_indices), jumps, degenerate_flags, poor, gap_scans)
     return health
 
 
-def _spans(indices: np.ndarray, jumps: np.ndarray, degenerate: np.ndarray, gap: int) -> list[UnreliableSpan]:
-    # A lone degenerate scan is common and harmless (the local map carries it); a run of them
-    # as long as the merging gap is a stretch the odometry guessed through.
+def _optional(values: Sequence[float | None] | None, n: int) -> np.ndarray | None:
+    if values is None:
+        return None
+    array = np.array([np.nan if v is None else float(v) for v in values], dtype=float)
+    if len(array) != n:
+        raise ValueError(f"{len(array)} per-scan values for {n} scans")
+    return array
+
+
+def _spans(indices: np.ndarray, jumps: np.ndarray, degenerate: np.ndarray, poor: np.ndarray,
+           gap: int) -> list[UnreliableSpan]:
+    # A lone weak scan (degenerate, or matched poorly) is common and harmless: the local map
+    # carries it. A run of them as long as the merging gap is a stretch the odometry guessed
+    # through.
     flagged = jumps.copy()
+    weak = degenerate | poor
     run_start = None
-    for k, d in enumerate(np.append(degenerate, False)):
-        if d and run_start is None:
+    for k, w in enumerate(np.append(weak, False)):
+        if w and run_start is None:
             run_start = k
-        elif not d and run_start is not None:
+        elif not w and run_start is not None:
             if k - run_start >= gap:
                 flagged[run_start:k] = True
             run_start = None
@@ -126,6 +193,8 @@ def _spans(indices: np.ndarray, jumps: np.ndarray, degenerate: np.ndarray, gap: 
             reasons.append("velocity jump")
         if degenerate[k]:
             reasons.append("degenerate registration")
+        if poor[k]:
+            reasons.append("few points matched")
         if last is not None and k - last <= gap:
             span = spans[-1]
             span.last_scan = int(indices[k])
@@ -217,9 +286,11 @@ def diagnose_build(
     scan_indices: Sequence[int], stamps_ns: Sequence[int], odometry_poses: np.ndarray,
     degenerate: Sequence[bool], keyframe_poses: np.ndarray, loops: Sequence,
     loop_informations: Sequence[np.ndarray], loop_weights: Sequence[float],
+    inlier_share: Sequence[float | None] | None = None, guess_deviation: Sequence[float | None] | None = None,
 ) -> BuildHealth:
     """``assess_odometry`` of the scans and ``loop_residuals`` of the optimized keyframes."""
     return BuildHealth(
-        assess_odometry(scan_indices, stamps_ns, odometry_poses, degenerate),
+        assess_odometry(scan_indices, stamps_ns, odometry_poses, degenerate,
+                        inlier_share=inlier_share, guess_deviation=guess_deviation),
         loop_residuals(keyframe_poses, loops, loop_informations, loop_weights),
     )

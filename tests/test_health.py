@@ -64,3 +64,32 @@ def test_loop_residuals_tell_a_loop_the_graph_contradicts() -> None:
     assert not residuals[1].consistent and residuals[1].chi2 > CHI2_6DOF_99
     overruled = loop_residuals(poses, [agreeing], [information], [0.01])[0]
     assert not overruled.consistent
+
+
+def test_pose_noise_at_20_hz_is_not_a_jump_but_a_jump_is() -> None:
+    """Velocities are measured over at least 0.1 s: centimetre pose noise at 20 Hz (a jump in
+    velocity of ~10 m/s^2 between consecutive scans) is not flagged, a 0.5 m slip is."""
+    stamps, poses = _drive(600, rate=20.0)
+    poses[:, :3, 3] += np.random.default_rng(4).normal(0.0, 0.01, (600, 3))
+    health = assess_odometry(range(600), stamps, poses)
+    assert health.spans == []
+    poses[300:, 1, 3] += 0.5
+    slipped = assess_odometry(range(600), stamps, poses)
+    assert [(s.first_scan <= 300 <= s.last_scan) for s in slipped.spans] == [True]
+
+
+def test_a_run_of_poorly_matched_scans_is_a_span() -> None:
+    """The registration's inlier share far below the bag's own, for as long as the merging
+    gap, is a stretch odometry guessed through; a lone poor scan is not."""
+    stamps, poses = _drive(300)
+    shares = np.random.default_rng(5).uniform(0.7, 0.8, 300)
+    shares[50] = 0.1
+    shares[120:140] = 0.15
+    deviations = [None] + [0.01] * 299
+    health = assess_odometry(range(300), stamps, poses, inlier_share=[None, *shares[1:]],
+                             guess_deviation=deviations)
+    assert health.poor_fit[50] and health.poor_fit[120:140].all()
+    assert [(s.first_scan, s.last_scan) for s in health.spans] == [(120, 139)]
+    assert health.spans[0].reasons == ["few points matched"]
+    summary = health.summary()
+    assert summary["poor_fit_scans"] == 21 and summary["guess_deviation_m"]["median"] == 0.01

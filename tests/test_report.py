@@ -18,7 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipelines.report import FALSE_LOOP_M, TRUE_LOOP_M, compute_facts, load_build_output, write_report
+from pipelines.report import (
+    FALSE_LOOP_M, HEADLINES, TRUE_LOOP_M, _health_banner, compute_facts, load_build_output, write_report,
+)
 from slam.trajectory import read_tum
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -152,6 +154,10 @@ def test_orchard_build_writes_a_complete_report(orchard_build) -> None:
     assert facts.correction_m[-1] == pytest.approx(summary["total_correction_m"], abs=1e-3)
     assert facts.travel[-1] == pytest.approx(summary["travel_m"], abs=1e-2)
     assert f"{truth['optimized'].ate.rmse:.4f}" in text
+    # The self-diagnosis heads the page: the map's status, then each warning of the build.
+    assert text.index(HEADLINES[summary["health"]["map_status"]][1]) < text.index("Trajectories and loops")
+    for warning in summary["health"]["warnings"]:
+        assert warning in text
     # Loop labels and residuals.
     accepted = [row for row in facts.loops if row.accepted]
     assert len(accepted) == summary["accepted_loops"] > 0
@@ -287,4 +293,20 @@ def test_no_report_flag_and_a_build_without_loops(real_data: Path, tmp_path: Pat
     assert result.returncode == 0, result.stderr
     page, text = _check_page(out)
     assert "0 candidates, 0 accepted" in text
+    assert HEADLINES["odometry only"][1] in text
     assert not list(out.glob(".report-*")), "scratch folder left behind"
+
+
+def test_the_banner_says_when_a_map_is_not_reliably_corrected() -> None:
+    """A build whose graph still contradicts its loops is never headed "corrected", and a
+    corrected map with doubtful odometry is a warning that lists where."""
+    span = "odometry unreliable between scans 10 and 40 (velocity jump)"
+    doubtful = _health_banner({"map_status": "doubtful", "warnings": ["2 of 9 accepted loops still disagree"],
+                               "odometry": {"unreliable": []}})
+    assert doubtful["tone"] == "bad" and "doubtful" in doubtful["headline"]
+    assert "corrected:" not in doubtful["headline"].lower()
+    shaky = _health_banner({"map_status": "corrected", "warnings": [span],
+                            "odometry": {"unreliable": [{"first_scan": 10, "last_scan": 40}]}})
+    assert shaky["tone"] == "warn" and shaky["lines"] == [span]
+    assert _health_banner({"map_status": "corrected", "warnings": [], "odometry": {"unreliable": []}})["tone"] == "good"
+    assert _health_banner(None) is None

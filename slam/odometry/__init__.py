@@ -73,6 +73,12 @@ class OdometryStep:
     pose: np.ndarray
     sweep: Sweep
     information: np.ndarray | None = None  # 6x6 registration Hessian (rotation, translation)
+    # The registration's own measure of fit: the share of the scan's points it matched to the
+    # local map (None where the backend does not report it: KISS-ICP, left-out scans).
+    inlier_share: float | None = None
+    # How far registration moved the constant-velocity prediction, the second estimate of
+    # every scan: ``guess_deviation`` (m; None for left-out scans and the first scan).
+    guess_deviation: float | None = None
 
     @property
     def points(self) -> np.ndarray:
@@ -81,6 +87,17 @@ class OdometryStep:
     @property
     def intensity(self) -> np.ndarray | None:
         return self.sweep.intensity
+
+
+def guess_deviation(guess: np.ndarray, pose: np.ndarray, max_range: float) -> float:
+    """How far ``pose`` moves a point at ``max_range`` from where the prediction ``guess``
+    puts it, at most (KISS-ICP's measure of its constant-velocity prediction's error, which
+    its adaptive threshold is the spread of): the disagreement of the two estimates a scan
+    has, the one before registration and the one after."""
+    from slam.geometry import rotation_angle
+
+    deviation = np.linalg.inv(guess) @ pose
+    return float(2.0 * max_range * np.sin(rotation_angle(deviation) / 2.0) + np.linalg.norm(deviation[:3, 3]))
 
 
 class SweepPreparer:

@@ -18,7 +18,7 @@ import numpy as np
 
 from slam.config import OdometryConfig
 from slam.geometry import scaled_motion, yaw_rotation
-from slam.odometry import OdometryStep, Sweep, SweepPreparer
+from slam.odometry import OdometryStep, Sweep, SweepPreparer, guess_deviation
 from slam.types import Scan
 
 
@@ -108,14 +108,15 @@ class GicpOdometry:
         """Register a sweep ``prepare`` made (``register`` does both)."""
         cfg = self.config
         source = self._source(sweep)
-        information = None
+        information = inlier_share = deviation = None
         self.smooth = False
         if self._started and source.size() > 0:
             # statistics, not numpy: 2 against 130 us for twenty numbers, every registered scan.
             typical = statistics.median(self._recent_inliers) if self._recent_inliers else 1.0
             good_enough = cfg.gicp.hypothesis_inlier_ratio * typical
             # Cheapest first: constant velocity; then standing still; then turned in yaw.
-            best = self._best_of(source, [self._constant_velocity_guess()])
+            guess = self._constant_velocity_guess()
+            best = self._best_of(source, [guess])
             self.smooth = best[0] >= good_enough
             if best[0] < good_enough:
                 best = max(best, self._best_of(source, [self.pose]), key=lambda item: item[0])
@@ -126,6 +127,8 @@ class GicpOdometry:
             self._recent_inliers.append(best[0])
             new_pose = best[1].T_target_source
             information = np.asarray(best[1].H)
+            inlier_share = best[0]
+            deviation = guess_deviation(guess, new_pose, cfg.max_range)
             self.delta = np.linalg.inv(self.pose) @ new_pose
             self._last_steps = self._left_out + 1
             self.pose = new_pose
@@ -133,4 +136,7 @@ class GicpOdometry:
         self._left_out = 0
         self.local_map.insert(source, self.pose)
         self.sweeps.record(stamp_ns, self.pose)
-        return OdometryStep(pose=self.pose.copy(), sweep=sweep, information=information)
+        return OdometryStep(
+            pose=self.pose.copy(), sweep=sweep, information=information, inlier_share=inlier_share,
+            guess_deviation=deviation,
+        )

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from slam.config import OdometryConfig
-from slam.geometry import rotation_angle, scaled_motion
-from slam.odometry import OdometryStep, Sweep, SweepPreparer
+from slam.geometry import scaled_motion
+from slam.odometry import OdometryStep, Sweep, SweepPreparer, guess_deviation
 from slam.types import Scan
 
 
@@ -45,7 +45,7 @@ class KissOdometry:
         self.sweeps = SweepPreparer(config)
         # Whether the last registration's correction of the constant-velocity guess was
         # within KISS-ICP's own estimate of its prediction error (the adaptive threshold's
-        # sigma), measured as KISS-ICP measures it (``_model_error``).
+        # sigma), measured as KISS-ICP measures it (``guess_deviation``).
         self.smooth = False
         self._delta = np.eye(4)  # motion between the last two registered scans ...
         self._last_steps = 1  # ... which were this many scans apart
@@ -74,15 +74,10 @@ class KissOdometry:
         guess = kiss.last_pose @ kiss.last_delta
         sigma = kiss.adaptive_threshold.get_threshold()
         kiss.register_frame(sweep.points, np.empty(0))
-        error = _model_error(np.linalg.inv(guess) @ kiss.last_pose, self.config.max_range)
-        self.smooth = self._started and error <= sigma
-        self._started = True
+        error = guess_deviation(guess, kiss.last_pose, self.config.max_range)
+        started, self._started = self._started, True
+        self.smooth = started and error <= sigma
         self._delta, self._last_steps, self._left_out = kiss.last_delta, steps, 0
         self.sweeps.record(stamp_ns, kiss.last_pose)
-        return OdometryStep(pose=kiss.last_pose.copy(), sweep=sweep)
+        return OdometryStep(pose=kiss.last_pose.copy(), sweep=sweep, guess_deviation=error if started else None)
 
-
-def _model_error(deviation: np.ndarray, max_range: float) -> float:
-    """How far a pose correction moves a point at ``max_range`` at most: KISS-ICP's measure of
-    its constant-velocity prediction's error, which its adaptive threshold is the spread of."""
-    return float(2.0 * max_range * np.sin(rotation_angle(deviation) / 2.0) + np.linalg.norm(deviation[:3, 3]))

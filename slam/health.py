@@ -85,10 +85,15 @@ class OdometryHealth:
 
 def _robust_limit(values: np.ndarray, floor: float) -> float:
     """median + 8 scaled MADs of ``values``, at least ``floor``: far outside the bag's own
-    motion and beyond what the platform can do."""
+    motion and beyond what the platform can do. The bag's own spread is trusted only while
+    its typical value is plausible: odometry lost for the whole bag (a median jump in
+    velocity beyond what any platform sustains) has no "own motion" to compare with, and is
+    then held to ``floor`` alone."""
     if len(values) == 0:
         return floor
     median = float(np.median(values))
+    if median > floor:
+        return floor
     mad = 1.4826 * float(np.median(np.abs(values - median)))
     return max(floor, median + 8.0 * mad)
 

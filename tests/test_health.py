@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from slam.health import CHI2_6DOF_99, assess_odometry, loop_residuals
 from slam.types import LoopEdge
@@ -93,3 +94,14 @@ def test_a_run_of_poorly_matched_scans_is_a_span() -> None:
     assert health.spans[0].reasons == ["few points matched"]
     summary = health.summary()
     assert summary["poor_fit_scans"] == 21 and summary["guess_deviation_m"]["median"] == 0.01
+
+
+def test_odometry_lost_for_the_whole_bag_is_flagged_throughout() -> None:
+    """A bag whose every scan jumps (odometry lost from the start: 7 m/s zigzags for a walker)
+    has no plausible motion of its own to compare with: it is held to what a platform can do."""
+    stamps, poses = _drive(200, speed=1.0)
+    poses[:, 1, 3] += np.where(np.arange(200) % 2 == 0, 0.35, -0.35)
+    health = assess_odometry(range(200), stamps, poses)
+    assert health.acceleration_limit == pytest.approx(9.81)
+    assert health.velocity_jump[2:].mean() > 0.9
+    assert [(s.first_scan, s.last_scan) for s in health.spans] == [(2, 199)]

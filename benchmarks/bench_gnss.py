@@ -39,9 +39,11 @@ def simulate(out: Path, world: str, options: list[str]) -> None:
         run("simulate", world, "-o", str(out), "-q", "--force", *options)
 
 
-def build(bag: Path, out: Path, config: dict) -> dict:
+def build(bag: Path, out: Path, config: dict, reuse: bool = False) -> dict:
     import yaml
 
+    if reuse and (out / "summary.json").exists():
+        return json.loads((out / "summary.json").read_text())
     out.parent.mkdir(parents=True, exist_ok=True)
     config_file = out.parent / f"{out.name}.yaml"
     config_file.write_text(yaml.safe_dump(config))
@@ -97,6 +99,7 @@ def main() -> None:
     parser.add_argument("--ring-length", type=float, default=20.0)
     parser.add_argument("--skip-orchard", action="store_true")
     parser.add_argument("--skip-indoor", action="store_true")
+    parser.add_argument("--reuse", action="store_true", help="reuse builds already in --work (same code only)")
     args = parser.parse_args()
     work = args.work
     rows: list[tuple[str, ...]] = []
@@ -117,7 +120,7 @@ def main() -> None:
         ]
         for name, session, case in cases:
             out = work / f"build_{session.name}_{'off' if not case['gnss'].get('enabled', True) else 'on'}"
-            summary = build(session, out, case)
+            summary = build(session, out, case, args.reuse)
             gt = summary["ground_truth"]
             gnss = summary.get("gnss", {})
             geo = georeferenced_error(session, out, summary) if gnss.get("used") else None
@@ -139,7 +142,7 @@ def main() -> None:
         length = json.loads((office / "world.json").read_text())["driven_length_m"]
         for floor in ("off", "flat"):
             out = work / f"build_indoor_{floor}"
-            summary = build(office, out, {"preset": "indoor", "graph": {"floor": floor}})
+            summary = build(office, out, {"preset": "indoor", "graph": {"floor": floor}}, args.reuse)
             rows.append((
                 f"indoor 2 laps {length:.0f} m, floor {floor}", str(summary["scans"]), "-", "-",
                 f"{summary['ground_truth']['optimized_ate_rmse_m']:.3f}", "-", f"{z_drift(office, out):.3f}",

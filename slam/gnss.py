@@ -18,7 +18,8 @@ The steps (``gnss_priors`` then ``screen_outliers``, both called by ``map build`
    (multipath, a jump) and is dropped; repeated until none is left. The rest are the priors
    of the build's graph.
 
-The map frame stays the first scan's: the map -> ENU transform is a variable of the graph.
+The map frame stays the first scan's: the graph is solved in ENU and taken back to it, and the
+map -> ENU transform comes out of the same optimization (``slam.graph.optimize``).
 """
 
 from __future__ import annotations

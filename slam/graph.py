@@ -2,8 +2,8 @@
 or graduated non-convexity; of one session (`optimize`) or several (`optimize_sessions`).
 
 A single session's graph may also hold position priors (GNSS fixes, ``PositionPrior``) in an
-outside frame (local ENU) whose pose relative to the map frame is one more variable, and
-floor factors (``FloorPlane``) that keep keyframes on a flat floor."""
+outside frame (local ENU), the map -> ENU transform coming out with the poses, and floor
+factors (``FloorPlane``) that keep keyframes on one flat floor."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ class PositionPrior:
 @dataclass
 class PositionPriors:
     """Position priors and how they are weighed: ``map_to_prior`` is the initial map -> prior
-    frame transform (a variable of the graph, key K), ``kernel`` "huber", "cauchy" or "none"."""
+    frame transform, ``kernel`` "huber", "cauchy" or "none"."""
 
     priors: Sequence[PositionPrior]
     map_to_prior: np.ndarray
@@ -125,86 +125,64 @@ def _loop_noise(edge: LoopEdge, config: GraphConfig, verification: VerificationC
     return gtsam.noiseModel.Robust.Create(kernel, noise)
 
 
-def _position_factor(prior: PositionPrior, alignment_key: int, noise):
-    """Error ``A (T_k point) - position``: A = map -> prior frame (key ``alignment_key``), T_k
-    the keyframe's pose. Jacobians in GTSAM's Pose3 tangent (rotation, translation; a
-    perturbation ``xi`` moves a pose to ``T Exp(xi)``)."""
-    import gtsam
-
-    from slam.geometry import skew_matrix
-
-    point = np.asarray(prior.point, dtype=np.float64)
-    measured = np.asarray(prior.position, dtype=np.float64)
-
-    def error(factor, values, jacobians):
-        alignment = values.atPose3(factor.keys()[0]).matrix()
-        pose = values.atPose3(factor.keys()[1]).matrix()
-        ra, rt = alignment[:3, :3], pose[:3, :3]
-        in_map = rt @ point + pose[:3, 3]
-        residual = ra @ in_map + alignment[:3, 3] - measured
-        if jacobians is not None:
-            jacobians[0] = np.hstack([-ra @ skew_matrix(in_map), ra])
-            jacobians[1] = ra @ np.hstack([-rt @ skew_matrix(point), rt])
-        return residual
-
-    return gtsam.CustomFactor(noise, [alignment_key, prior.keyframe], error)
-
-
-def _floor_factor(plane: FloorPlane, n0: np.ndarray, d0: float, noise):
-    """Error (height, tilt): keyframe ``plane.keyframe``'s height above the reference plane
-    ``n0 . x + d0 = 0`` (map frame) less the height it sees, and the cross product of the
-    reference normal with the normal it sees (rotated into the map frame): both zero on a
-    flat floor."""
-    import gtsam
-
-    from slam.geometry import skew_matrix
-
-    seen = np.asarray(plane.normal, dtype=np.float64)
-
-    def error(factor, values, jacobians):
-        pose = values.atPose3(factor.keys()[0]).matrix()
-        rotation, translation = pose[:3, :3], pose[:3, 3]
-        up = rotation @ seen
-        residual = np.concatenate([[n0 @ translation + d0 - plane.height], np.cross(n0, up)])
-        if jacobians is not None:
-            jacobian = np.zeros((4, 6))
-            jacobian[0, 3:] = n0 @ rotation
-            jacobian[1:, :3] = skew_matrix(n0) @ (-rotation @ skew_matrix(seen))
-            jacobians[0] = jacobian
-        return residual
-
-    return gtsam.CustomFactor(noise, [plane.keyframe], error)
-
-
-def _add_priors(graph, values, anchored: np.ndarray, positions: PositionPriors | None,
+def _add_priors(graph, values, keyframes: int, initial: np.ndarray, positions: PositionPriors | None,
                 floor: Sequence[FloorPlane], config: GraphConfig) -> None:
-    """The position priors (and the map -> prior frame variable, key ``keyframes``, with a weak
-    prior at its initial value so that fixes along one line leave it well posed) and the floor
-    factors (relative to the first plane's keyframe at its ``anchored`` (initial) pose: the
-    first keyframe, which the map frame's anchor holds)."""
+    """The position priors (GPSFactorArm: the antenna ``point`` of its keyframe at
+    ``position``) and the floor factors (``_floor_prior``, relative to the first plane's
+    keyframe at its ``initial`` pose). Both are GTSAM's own factors: GNC copies every factor
+    it weighs, and a Python CustomFactor cannot be copied."""
     import gtsam
 
-    if positions is not None and len(positions.priors):
-        key = len(anchored)
-        values.insert(key, gtsam.Pose3(positions.map_to_prior))
-        weak = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1] * 3 + [10.0] * 3))
-        graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(positions.map_to_prior), weak))
+    if positions is not None:
         for prior in positions.priors:
             noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(prior.covariance, dtype=np.float64))
             if positions.kernel == "cauchy":
                 noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(positions.kernel_width), noise)
             elif positions.kernel == "huber":
                 noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(positions.kernel_width), noise)
-            graph.add(_position_factor(prior, key, noise))
+            graph.add(gtsam.GPSFactorArm(prior.keyframe, np.asarray(prior.position, dtype=np.float64),
+                                         np.asarray(prior.point, dtype=np.float64), noise))
     if floor:
-        # The reference floor in the map frame: the first plane's keyframe at its anchored pose.
-        anchor = np.asarray(anchored[floor[0].keyframe], dtype=np.float64)
-        n0 = anchor[:3, :3] @ floor[0].normal
-        d0 = float(floor[0].height - n0 @ anchor[:3, 3])
-        tilt = np.radians(config.floor_tilt_sigma_deg)
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([config.floor_sigma, tilt, tilt, tilt]))
-        for plane in floor[1:]:
-            graph.add(_floor_factor(plane, n0, d0, noise))
+        # The reference floor in the graph frame: the first plane's keyframe at its initial pose.
+        first = np.asarray(initial[floor[0].keyframe], dtype=np.float64)
+        n0 = first[:3, :3] @ _unit(floor[0].normal)
+        d0 = float(floor[0].height - n0 @ first[:3, 3])
+        for entry in floor[1:]:
+            graph.add(_floor_prior(entry, np.asarray(initial[entry.keyframe], dtype=np.float64), n0, d0, config))
+
+
+def _unit(vector) -> np.ndarray:
+    vector = np.asarray(vector, dtype=np.float64)
+    return vector / np.linalg.norm(vector)
+
+
+def _floor_prior(entry: FloorPlane, pose: np.ndarray, n0: np.ndarray, d0: float, config: GraphConfig):
+    """A pose prior that holds only what the floor fixes: the keyframe's tilt (the normal it
+    sees, ``R n``, is the reference ``n0``) and its height above the reference plane
+    ``n0 . x + d0 = 0`` (the one it sees). Its target is ``pose`` tilted and lifted onto the
+    floor; yaw and the horizontal position are free (variances of 1e6), so the target's
+    values there do not matter. A plain PriorFactorPose3: GNC copies every factor it weighs."""
+    import gtsam
+
+    from slam.geometry import rotation_matrix
+
+    seen = _unit(entry.normal)
+    up = pose[:3, :3] @ seen
+    axis = np.cross(up, n0)
+    angle = np.arctan2(np.linalg.norm(axis), float(up @ n0))
+    tilt = rotation_matrix(axis / np.linalg.norm(axis) * angle) if np.linalg.norm(axis) > 1e-12 else np.eye(3)
+    target = np.eye(4)
+    target[:3, :3] = tilt @ pose[:3, :3]
+    target[:3, 3] = pose[:3, 3] + (entry.height - d0 - n0 @ pose[:3, 3]) * n0
+    # Covariance in the keyframe's frame (GTSAM's Pose3 tangent: rotation, then translation):
+    # rotations about the floor normal and moves along the floor are free.
+    free, tilt_var, height_var = 1e6, np.radians(config.floor_tilt_sigma_deg) ** 2, config.floor_sigma**2
+    along = np.outer(seen, seen)
+    across = np.eye(3) - along
+    covariance = np.zeros((6, 6))
+    covariance[:3, :3] = tilt_var * across + free * along
+    covariance[3:, 3:] = height_var * along + free * across
+    return gtsam.PriorFactorPose3(entry.keyframe, gtsam.Pose3(target), gtsam.noiseModel.Gaussian.Covariance(covariance))
 
 
 def _anchor(graph, key: int, pose: np.ndarray) -> None:
@@ -229,17 +207,28 @@ def build_graph(
 
     ``odometry_shapes[i]`` shapes the covariance of the factor from keyframe ``i - 1`` to ``i``
     (see ``odometry_covariance``). ``robust=False`` leaves the loop factors Gaussian (the g2o
-    format has no robust kernels). Position priors (map -> prior frame: variable K) and floor
-    factors come after the odometry and before the loops: known inliers for GNC.
+    format has no robust kernels). Position priors and floor factors come after the odometry
+    and before the loops: known inliers for GNC.
+
+    With position priors the graph's frame is theirs (ENU): the keyframes start at
+    ``positions.map_to_prior`` times their initial poses, and the first one holds a weak prior
+    there instead of the anchor (the fixes place and orient the map; ``optimize`` takes the
+    result back to the map frame, where the first keyframe is where the odometry put it).
     """
     import gtsam
 
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
-    _anchor(graph, 0, odometry_poses[0])
     initial = odometry_poses if initial_poses is None else initial_poses
+    if positions is not None and len(positions.priors):
+        initial = np.asarray(positions.map_to_prior)[None] @ initial
+        weak = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1] * 3 + [10.0] * 3))
+        graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(initial[0]), weak))
+    else:
+        _anchor(graph, 0, odometry_poses[0])
+        positions = None
     _add_chain(graph, values, 0, odometry_poses, initial, config, odometry_shapes)
-    _add_priors(graph, values, odometry_poses, positions, floor, config)
+    _add_priors(graph, values, len(odometry_poses), initial, positions, floor, config)
     for edge in loops:
         if edge.accepted:
             noise = _loop_noise(edge, config, verification, robust)
@@ -294,7 +283,10 @@ def optimize(
     # The prior, the odometry, position and floor factors come first: known inliers.
     result, weights, iterations = _solve(graph, values, graph.size() - accepted, accepted, config)
     poses = np.stack([result.atPose3(i).matrix() for i in range(len(odometry_poses))])
-    alignment = result.atPose3(len(odometry_poses)).matrix() if with_priors else None
+    alignment = None
+    if with_priors:  # back from the priors' frame: the first keyframe defines the map frame
+        alignment = poses[0] @ np.linalg.inv(odometry_poses[0])
+        poses = np.linalg.inv(alignment)[None] @ poses
     return GraphResult(poses, initial_error, graph.error(result), iterations, weights, alignment)
 
 

@@ -172,3 +172,38 @@ def test_floor_factor_flattens_a_drifting_chain() -> None:
     result = optimize(odometry, [], GraphConfig(floor="flat"), VerificationConfig(), floor=floor)
     assert np.max(np.abs(result.poses[:, 2, 3])) < 0.02
     assert result.poses[-1][0, 3] > 25.0  # it still went forward
+
+
+def test_position_priors_and_floor_with_a_loop_under_gnc() -> None:
+    """GNC copies every factor it weighs: position priors, floor factors and a loop together.
+    The fixes (an ENU frame shifted and turned from the map frame) straighten a drifting
+    chain, and the map -> ENU transform comes back with the map frame at the first keyframe."""
+    from slam.config import GraphConfig, VerificationConfig
+    from slam.geometry import yaw_rotation
+    from slam.graph import FloorPlane, PositionPrior, PositionPriors, optimize
+    from slam.types import LoopEdge
+
+    truth = [np.eye(4)]
+    odometry = [np.eye(4)]
+    for i in range(1, 40):
+        step = yaw_rotation(np.pi / 10 if i % 10 == 0 else 0.0)
+        step[0, 3] = 1.0
+        truth.append(truth[-1] @ step)
+        odometry.append(odometry[-1] @ step @ yaw_rotation(0.01))
+    truth, odometry = np.stack(truth), np.stack(odometry)
+    map_to_enu = yaw_rotation(0.7)
+    map_to_enu[:3, 3] = [100.0, -50.0, 3.0]
+    lever = np.array([0.0, 0.0, 0.5])
+    priors = [PositionPrior(i, lever, (map_to_enu @ truth[i] @ np.append(lever, 1.0))[:3], np.eye(3) * 0.02**2)
+              for i in range(0, 40, 2)]
+    loop = LoopEdge(query_id=39, match_id=0, query_stamp_ns=0, match_stamp_ns=0, distance=0.1, yaw=0.0,
+                    accepted=True, fitness=0.9, rmse=0.05, transform=np.linalg.inv(truth[0]) @ truth[39],
+                    information=np.eye(6))
+    floor = [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0) for i in range(40)]
+    start = yaw_rotation(0.65)  # a rough initial map -> ENU
+    start[:3, 3] = [99.0, -49.0, 3.0]
+    result = optimize(odometry, [loop], GraphConfig(floor="flat"), VerificationConfig(),
+                      positions=PositionPriors(priors, start, "none"), floor=floor)
+    assert np.max(np.linalg.norm(result.poses[:, :3, 3] - truth[:, :3, 3], axis=1)) < 0.05
+    np.testing.assert_allclose(result.map_to_prior, map_to_enu, atol=0.02)
+    np.testing.assert_allclose(result.poses[0], np.eye(4), atol=1e-9)

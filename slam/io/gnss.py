@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from slam.errors import InputError
+from slam.io.pointcloud2 import header_stamp_ns
 from slam.io.source import ScanSource
 
 NAVSATFIX = "sensor_msgs/msg/NavSatFix"
@@ -74,7 +75,7 @@ def read_gnss(source: ScanSource, topic: str | None = None) -> GnssFixes | None:
             except Exception:  # noqa: BLE001 - rosbags' serde errors vary by format; counted
                 unreadable += 1
                 continue
-            stamp = int(message.header.stamp.sec) * 1_000_000_000 + int(message.header.stamp.nanosec)
+            stamp = header_stamp_ns(message)
             stamps.append(stamp if stamp else int(log_time))
             geodetic.append((message.latitude, message.longitude, message.altitude))
             status.append(int(message.status.status))

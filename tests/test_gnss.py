@@ -207,3 +207,33 @@ def test_position_priors_and_floor_with_a_loop_under_gnc() -> None:
     assert np.max(np.linalg.norm(result.poses[:, :3, 3] - truth[:, :3, 3], axis=1)) < 0.05
     np.testing.assert_allclose(result.map_to_prior, map_to_enu, atol=0.02)
     np.testing.assert_allclose(result.poses[0], np.eye(4), atol=1e-9)
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3", "ros1", "mcap-ros1"])
+def test_navsatfix_reads_back_from_every_storage(storage: str, tmp_path: Path) -> None:
+    """Fixes written beside scans read back with status, covariance and stamps (mcap-ros1
+    goes through the record walker)."""
+    from slam.io import open_source
+    from slam.io.gnss import read_gnss
+    from slam.io.writer import write_bag
+    from slam.simulator.gnss import encode_navsatfix
+    from slam.types import Scan
+
+    rng = np.random.default_rng(0)
+    start = 1_700_000_000_000_000_000
+    scans = [Scan(index=i, stamp_ns=start + i * 100_000_000, points=rng.normal(0, 5, (200, 3)).astype(np.float32),
+                  intensity=np.ones(200, np.float32)) for i in range(3)]
+    variances = np.array([4e-4, 4e-4, 1.6e-3])
+    fixes = [(start + k * 50_000_000,
+              lambda typestore, seq, k=k: encode_navsatfix(typestore, start + k * 50_000_000,
+                                                           np.array([46.0, 7.0, 400.0 + k]), variances, k != 2, seq=seq))
+             for k in range(5)]
+    path = tmp_path / {"ros1": "b.bag", "mcap-ros1": "b.mcap"}.get(storage, "b")
+    write_bag(path, scans, storage=storage, extra=[("/fix", "sensor_msgs/msg/NavSatFix", fixes)])
+    read = read_gnss(open_source(path))
+    assert read.topic == "/fix" and len(read) == 5
+    assert read.status.tolist() == [2, 2, -1, 2, 2]
+    np.testing.assert_array_equal(np.diff(read.stamps_ns), 50_000_000)
+    np.testing.assert_allclose(read.geodetic[:, 2], 400.0 + np.arange(5))
+    np.testing.assert_allclose(np.diagonal(read.covariance[0]), variances)
+    assert read.covariance_type.tolist() == [2, 2, 0, 2, 2]

@@ -28,9 +28,12 @@ def kitti_scan(real_data: Path) -> np.ndarray:
     return raw.reshape(-1, 4)[:, :3].astype(np.float64)
 
 
-def _run_map(*args: str) -> subprocess.CompletedProcess:
+def run_map(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """`map ARGS...` in a fresh interpreter from the repository root, its output captured as
+    text: the one way the tests run the command line (``env``: the whole environment, when a
+    test needs its own)."""
     return subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900
+        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900, cwd=REPO, env=env,
     )
 
 
@@ -38,7 +41,7 @@ def _run_map(*args: str) -> subprocess.CompletedProcess:
 def balm_build(real_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`map build` of the real balm bag (default config, report included), built once per session."""
     out = tmp_path_factory.mktemp("balm") / "out"
-    result = _run_map("build", str(real_data / "balm_ouster" / "bag"), "--out", str(out), "--quiet")
+    result = run_map("build", str(real_data / "balm_ouster" / "bag"), "--out", str(out), "--quiet")
     assert result.returncode == 0, result.stderr
     return out
 
@@ -51,7 +54,7 @@ def orchard_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]
     root = tmp_path_factory.mktemp("orchard")
     run_simulate("orchard", root / "sim", seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0, progress=False)
     out = root / "build"
-    result = _run_map(
+    result = run_map(
         "build", str(root / "sim" / "bag"), "--config", "orchard", "--gt",
         str(root / "sim" / "ground_truth.tum"), "--out", str(out), "--quiet",
     )

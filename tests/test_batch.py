@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import run_map
+
 ray = pytest.importorskip("ray")
 
 from pipelines.batch import build_session, expand_inputs, run_batch  # noqa: E402
@@ -165,11 +167,8 @@ def test_a_worker_killed_mid_task_is_retried(first_batch, bags, config, tmp_path
 def test_map_merge_of_two_databases_writes_the_merged_folder(first_batch, tmp_path: Path) -> None:
     sessions = first_batch.out / "sessions"
     out = tmp_path / "merged"
-    result = subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", "merge", str(sessions / "summer" / "map.db"),
-         str(sessions / "spring" / "map.db"), "--out", str(out), "--quiet"],
-        capture_output=True, text=True, timeout=900,
-    )
+    result = run_map("merge", str(sessions / "summer" / "map.db"), str(sessions / "spring" / "map.db"),
+                     "--out", str(out), "--quiet")
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "merge.json").read_text())
     assert summary["components"] == [["summer", "spring"]] and summary["apart"] == []
@@ -212,11 +211,8 @@ def test_map_batch_on_a_two_node_cluster(bags, tmp_path: Path) -> None:
         nodes.append(_start_node(["--head", "--port", str(port), "--include-dashboard", "false"], env))
         nodes.append(_start_node(["--address", f"{LOOPBACK}:{port}"], env))
         out = tmp_path / "out"
-        result = subprocess.run(
-            [sys.executable, "-m", "pipelines.cli", "batch", str(bags["summer"] / "bag"), str(bags["spring"] / "bag"),
-             "--out", str(out), "--config", "orchard", "--address", f"{LOOPBACK}:{port}", "--no-merge", "--quiet"],
-            capture_output=True, text=True, env=env, timeout=900,
-        )
+        result = run_map("batch", str(bags["summer"] / "bag"), str(bags["spring"] / "bag"), "--out", str(out),
+                         "--config", "orchard", "--address", f"{LOOPBACK}:{port}", "--no-merge", "--quiet", env=env)
         assert result.returncode == 0, result.stderr
         record = json.loads((out / "batch.json").read_text())
         assert [b["status"] for b in record["bags"]] == ["built", "built"]

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from conftest import run_map
+
 from slam.evaluation import absolute_trajectory_error
 from slam.trajectory import read_tum
 
@@ -18,12 +20,6 @@ OUTPUTS = (
     "graph.g2o", "config.yaml", "summary.json",
 )
 LOOP_HEADER = "query_id,match_id,query_stamp,match_stamp,distance,yaw,fitness,rmse,accepted,reason"
-
-
-def run_map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900
-    )
 
 
 def _loops(out: Path) -> list[dict]:

@@ -6,13 +6,13 @@ import hashlib
 import io
 import json
 import re
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import run_map
 
 from descriptors import from_state, make_recognizer
 from slam.config import load_config
@@ -20,10 +20,6 @@ from slam.database import database_from_keyframes, open_database, write_database
 from slam.errors import InputError
 from slam.geometry import transform_points, voxel_downsample, yaw_rotation
 from slam.types import Keyframe, LoopEdge, Place, SourceInfo
-
-
-def run_map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")

@@ -6,11 +6,12 @@ from __future__ import annotations
 import csv
 import json
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import run_map
 
 from pipelines.eval_recognition import (
     max_recall_at_full_precision,
@@ -20,12 +21,6 @@ from pipelines.eval_recognition import (
 )
 
 EXCLUDE_WINDOW_S = 15.0
-
-
-def run_map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=600
-    )
 
 
 # -- metrics on cases with known answers -----------------------------------------------

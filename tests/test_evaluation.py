@@ -5,11 +5,12 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import run_map
 
 from slam.errors import InputError
 from slam.evaluation import absolute_trajectory_error, associate, evaluate_trajectory, relative_pose_error
@@ -132,37 +133,33 @@ def test_kitti_and_tum_files_are_told_apart(tmp_path: Path) -> None:
         read_trajectory(tmp_path / "bad.txt")
 
 
-def _run_map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=120)
-
-
 def test_eval_trajectory_prints_the_known_numbers(tmp_path: Path) -> None:
     stamps, truth = _straight()
     drifted = truth.copy()
     drifted[:, :3, 3] *= 1.02
     write_tum(tmp_path / "gt.tum", stamps, truth)
     write_tum(tmp_path / "est.tum", stamps, _rigidly_moved(drifted))
-    result = _run_map("eval-trajectory", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"), "--json")
+    result = run_map("eval-trajectory", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"), "--json")
     assert result.returncode == 0, result.stderr
     numbers = json.loads(result.stdout)
     assert numbers["matched"] == len(stamps) and numbers["align"] == "se3"
     distance = STEP_M * np.arange(len(stamps))
     assert numbers["ate_rmse_m"] == pytest.approx(0.02 * distance.std(), abs=1e-4)
     assert [s["translation_percent"] for s in numbers["rpe"]] == pytest.approx([2.0, 2.0], abs=1e-3)
-    sim3 = json.loads(_run_map("eval-trajectory", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"),
-                               "--json", "--align", "sim3").stdout)
+    sim3 = json.loads(run_map("eval-trajectory", str(tmp_path / "est.tum"), str(tmp_path / "gt.tum"),
+                              "--json", "--align", "sim3").stdout)
     assert sim3["ate_rmse_m"] == pytest.approx(0.0, abs=1e-5) and sim3["scale"] == pytest.approx(1 / 1.02, abs=1e-5)
     # KITTI pose files (no stamps) associate pose by pose.
     _write_kitti(tmp_path / "gt_kitti.txt", truth)
     _write_kitti(tmp_path / "est_kitti.txt", drifted)
-    text = _run_map("eval-trajectory", str(tmp_path / "est_kitti.txt"), str(tmp_path / "gt_kitti.txt"), "--align", "none")
+    text = run_map("eval-trajectory", str(tmp_path / "est_kitti.txt"), str(tmp_path / "gt_kitti.txt"), "--align", "none")
     assert text.returncode == 0, text.stderr
     assert "translation 2.000 %" in text.stdout and f"{len(stamps)} poses" in text.stdout
     # Bad input: one line, exit 2.
     write_tum(tmp_path / "late.tum", stamps + 50_000_000, drifted)  # 50 ms off every ground-truth stamp
-    shifted = _run_map("eval-trajectory", str(tmp_path / "late.tum"), str(tmp_path / "gt.tum"))
+    shifted = run_map("eval-trajectory", str(tmp_path / "late.tum"), str(tmp_path / "gt.tum"))
     assert shifted.returncode == 2 and shifted.stderr.startswith("error: ") and "match in time" in shifted.stderr
-    missing = _run_map("eval-trajectory", str(tmp_path / "nope.tum"), str(tmp_path / "gt.tum"))
+    missing = run_map("eval-trajectory", str(tmp_path / "nope.tum"), str(tmp_path / "gt.tum"))
     assert missing.returncode == 2 and "nope.tum" in missing.stderr and "Traceback" not in missing.stderr
 
 

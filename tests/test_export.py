@@ -4,14 +4,12 @@ tiles, the CRS of a georeferenced export, ground classes against the simulator's
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from conftest import simulated_map
+from conftest import run_map, simulated_map
 
 EXPORT_SCANS = 240
 
@@ -39,16 +37,12 @@ def _map_cloud(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     return read_map(folder)
 
 
-def _run_map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=300)
-
-
 @pytest.mark.parametrize("fmt", ["las", "laz"])
 def test_las_and_laz_read_back_with_laspy(orchard_map, tmp_path: Path, fmt: str) -> None:
     import laspy
 
     _, folder = orchard_map
-    result = _run_map("export", str(folder), "--format", fmt, "--out", str(tmp_path))
+    result = run_map("export", str(folder), "--format", fmt, "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
     points, intensity = _map_cloud(folder)
     las = laspy.read(tmp_path / f"map.{fmt}")
@@ -123,7 +117,7 @@ def test_georeference_from_the_build_summary(orchard_map, tmp_path: Path) -> Non
     matrix = np.eye(4)
     matrix[:3, 3] = [400000.0, 6000000.0, 10.0]
     (build / "summary.json").write_text(json.dumps({"georeference": {"crs": 32632, "map_to_crs": matrix.tolist()}}))
-    result = _run_map("export", str(build), "--format", "las")
+    result = run_map("export", str(build), "--format", "las")
     assert result.returncode == 0, result.stderr
     las = laspy.read(build / "map.las")
     assert las.header.parse_crs().to_epsg() == 32632
@@ -135,7 +129,7 @@ def test_pcd_and_ply_read_back_with_open3d(orchard_map, tmp_path: Path, fmt: str
     import open3d as o3d
 
     _, folder = orchard_map
-    result = _run_map("export", str(folder), "--format", fmt, "--out", str(tmp_path))
+    result = run_map("export", str(folder), "--format", fmt, "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
     points, intensity = _map_cloud(folder)
     cloud = o3d.io.read_point_cloud(str(tmp_path / f"map.{fmt}"))
@@ -159,7 +153,7 @@ def test_tiles_cover_every_point_exactly_once(orchard_map, tmp_path: Path, fmt: 
     from pipelines.export import export_map
 
     _, folder = orchard_map
-    result = _run_map("export", str(folder), "--format", fmt, "--tile", "8", "--out", str(tmp_path))
+    result = run_map("export", str(folder), "--format", fmt, "--tile", "8", "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
     points, _ = _map_cloud(folder)
     manifest = json.loads((tmp_path / f"tiles_{fmt}" / "tiles.json").read_text())
@@ -225,7 +219,7 @@ def test_bad_export_input_is_one_line_and_exit_2(orchard_map, tmp_path: Path) ->
         (str(folder), "ply", []),  # would overwrite map.ply itself
     ]
     for path, fmt, extra in cases:
-        result = _run_map("export", path, "--format", fmt, *extra)
+        result = run_map("export", path, "--format", fmt, *extra)
         assert result.returncode == 2, (path, fmt, extra, result.stderr)
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
@@ -238,7 +232,7 @@ def test_export_of_a_map_build(orchard_build, tmp_path: Path) -> None:
     import laspy
 
     _, out = orchard_build
-    result = _run_map("export", str(out), "--format", "laz", "--out", str(tmp_path))
+    result = run_map("export", str(out), "--format", "laz", "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
     points, _ = _map_cloud(out)
     las = laspy.read(tmp_path / "map.laz")

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import run_map
+
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "benchmarks" / "fuzz_inputs.py"
 CLEAN = {"ok", "ok-warned", "error"}
@@ -73,10 +75,7 @@ def test_skipped_stamps_are_told_on_stderr_and_in_the_summary(fuzz, bases, tmp_p
     entries, _ = fuzz.message_mutations()["stamps-decreasing"](list(bases.scans), random.Random(0))
     bag = fuzz.write_messages(tmp_path / "in", "rosbag2-mcap", entries)
     out = tmp_path / "out"
-    result = subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", "build", str(bag), "--out", str(out), "--no-report"],
-        capture_output=True, text=True, timeout=600, cwd=REPO,
-    )
+    result = run_map("build", str(bag), "--out", str(out), "--no-report")
     assert result.returncode == 0, result.stderr
     warnings = json.loads((out / "summary.json").read_text())["warnings"]
     (stamps,) = [w for w in warnings if "stamps" in w]

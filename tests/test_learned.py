@@ -5,20 +5,16 @@ then used by `map build`, stored in its map database and used again by `map relo
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import run_map
+
 torch = pytest.importorskip("torch")
 
 LEARNED = ["triloc-netvlad", "iscat", "sci-dictionary"]
-
-
-def _map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900)
 
 
 # -- model files -----------------------------------------------------------------------------
@@ -113,7 +109,7 @@ def test_map_train_and_build_refuse_bad_requests(orchard_build: tuple[Path, Path
          "no such model file"),
     ]
     for args, message in cases:
-        result = _map(*args)
+        result = run_map(*args)
         assert result.returncode == 2, (args, result.stderr)
         assert message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr)
         assert len(result.stderr.strip().splitlines()) == 1, result.stderr
@@ -128,7 +124,7 @@ def trained(orchard_build: tuple[Path, Path], tmp_path_factory: pytest.TempPathF
     models = {}
     for name in LEARNED:
         out = root / f"{name}.safetensors"
-        result = _map(
+        result = run_map(
             "train", f"{name}:steps_per_epoch=3", "--bag", str(sim / "bag"), "--poses", str(sim / "ground_truth.tum"),
             "--config", "orchard", "--epochs", "1", "--seed", "1", "--out", str(out), "--quiet",
         )
@@ -161,18 +157,18 @@ def test_a_learned_recognizer_maps_and_relocalizes(orchard_build: tuple[Path, Pa
                                                     name: str, tmp_path: Path) -> None:
     sim, _ = orchard_build
     out = tmp_path / "build"
-    result = _map("build", str(sim / "bag"), "--config", "orchard", "--recognizer", name, "--model", str(trained[name]),
-                  "--gt", str(sim / "ground_truth.tum"), "--out", str(out), "--quiet", "--no-report")
+    result = run_map("build", str(sim / "bag"), "--config", "orchard", "--recognizer", name, "--model", str(trained[name]),
+                     "--gt", str(sim / "ground_truth.tum"), "--out", str(out), "--quiet", "--no-report")
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["keyframes"] > 20 and summary["ground_truth"]["false_loops"] == 0
     # Never worse than odometry alone, whatever a briefly trained network proposes.
     assert summary["ground_truth"]["optimized_ate_rmse_m"] <= summary["ground_truth"]["odometry_ate_rmse_m"] + 0.02
-    info = _map("db", "info", str(out / "map.db"))
+    info = run_map("db", "info", str(out / "map.db"))
     assert info.returncode == 0 and name in info.stdout, info.stderr
     relocalized = tmp_path / "reloc"
-    result = _map("relocalize", str(out / "map.db"), str(sim / "bag"), "--out", str(relocalized), "--quiet",
-                  "--no-report", "--stop", "60")
+    result = run_map("relocalize", str(out / "map.db"), str(sim / "bag"), "--out", str(relocalized), "--quiet",
+                     "--no-report", "--stop", "60")
     assert result.returncode == 0, result.stderr
     assert (relocalized / "summary.json").is_file()
 
@@ -182,7 +178,7 @@ def test_map_train_is_deterministic_with_its_seed(orchard_build: tuple[Path, Pat
     """The same command again gives the same file, byte for byte (weights and header)."""
     sim, _ = orchard_build
     again = tmp_path / "again.safetensors"
-    result = _map(
+    result = run_map(
         "train", "triloc-netvlad:steps_per_epoch=3", "--bag", str(sim / "bag"), "--poses", str(sim / "ground_truth.tum"),
         "--config", "orchard", "--epochs", "1", "--seed", "1", "--out", str(again), "--quiet",
     )

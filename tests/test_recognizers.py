@@ -6,12 +6,12 @@ sequence matching, the IVF index, and `map build --recognizer ...` end to end.""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import run_map
 
 from descriptors import from_state, make_recognizer, recognizer_names
 from descriptors.layer_selection import read_layers_file, select_effective_layers, write_layers_file
@@ -276,11 +276,8 @@ def revisit_orchard(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.mark.parametrize("name", ["mscd", "cylindrical-gabor"])
 def test_map_build_runs_with_the_recognizer(revisit_orchard: Path, tmp_path: Path, name: str) -> None:
     out = tmp_path / "out"
-    result = subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", "build", str(revisit_orchard / "bag"), "--config", "orchard",
-         "--recognizer", name, "--gt", str(revisit_orchard / "ground_truth.tum"), "--out", str(out), "--quiet"],
-        capture_output=True, text=True, timeout=600,
-    )
+    result = run_map("build", str(revisit_orchard / "bag"), "--config", "orchard", "--recognizer", name,
+                     "--gt", str(revisit_orchard / "ground_truth.tum"), "--out", str(out), "--quiet")
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recognizer"] == name

@@ -10,21 +10,17 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import run_map
+
 from pipelines.relocalize import read_reference
 from slam.database import open_database
 from slam.relocalization import map_alignment, pose_errors
 from slam.trajectory import read_tum
-
-
-def run_map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900)
 
 
 def _simulate(root: Path, **options) -> Path:

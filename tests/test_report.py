@@ -10,13 +10,14 @@ import json
 import re
 import shutil
 import subprocess
-import sys
 import tempfile
 from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from conftest import run_map
 
 from pipelines.report import (
     FALSE_LOOP_M, HEADLINES, TRUE_LOOP_M, _health_banner, compute_facts, load_build_output, write_report,
@@ -47,10 +48,6 @@ window.addEventListener("load", function () {
   document.body.appendChild(out);
 });
 </script>"""
-
-
-def run_map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=600)
 
 
 class _Page(HTMLParser):

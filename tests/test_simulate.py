@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
+from conftest import run_map
+
 from pipelines.simulate import run_simulate
 from slam.errors import LoopmapError
 from slam.simulator.scenario import RANDOM_CHOICES, RANDOM_RANGES
@@ -332,10 +334,6 @@ def test_importing_the_pipeline_is_cheap() -> None:
 # -- randomized scenarios ---------------------------------------------------------------------
 
 
-def _map_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pipelines", *args], capture_output=True, text=True)
-
-
 def test_random_scenarios_are_deterministic_per_seed() -> None:
     from slam.simulator.scenario import random_scenario
 
@@ -415,7 +413,7 @@ def test_randomized_run_replays_byte_identically(tmp_path: Path) -> None:
     """`--randomize` writes scenario.yaml; `--scenario` of that file gives the same bag and GT."""
     from slam.simulator.scenario import load_scenario, random_scenario
 
-    first = _map_cli("simulate", "--randomize", "11", "--scans", "3", "--out", str(tmp_path / "a"), "--quiet")
+    first = run_map("simulate", "--randomize", "11", "--scans", "3", "--out", str(tmp_path / "a"), "--quiet")
     assert first.returncode == 0, first.stderr
     scenario = load_scenario(tmp_path / "a" / "scenario.yaml")
     assert scenario == random_scenario(11).with_options(scans=3).resolved()
@@ -453,10 +451,10 @@ def test_bad_scenario_file_is_a_one_line_error(tmp_path: Path) -> None:
         assert "\n" not in str(caught.value)
     with pytest.raises(InputError, match="cannot read"):
         load_scenario(tmp_path / "missing.yaml")
-    result = _map_cli("simulate", "--scenario", str(bad), "--out", str(tmp_path / "x"))
+    result = run_map("simulate", "--scenario", str(bad), "--out", str(tmp_path / "x"))
     assert result.returncode == 2 and result.stderr.startswith("error: bad scenario"), result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
-    both = _map_cli("simulate", "orchard", "--randomize", "3", "--out", str(tmp_path / "x"))
+    both = run_map("simulate", "orchard", "--randomize", "3", "--out", str(tmp_path / "x"))
     assert both.returncode == 2 and "give one of" in both.stderr
     assert not (tmp_path / "x").exists()
 

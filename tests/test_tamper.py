@@ -8,24 +8,18 @@ import io
 import itertools
 import json
 import re
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import run_map
+
 from slam.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
 BALM_BAG = REPO.parent / "shared" / "data" / "real" / "balm_ouster" / "bag"
-
-
-def _map(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=600, cwd=REPO
-    )
 
 
 def one_line_refusal(call, *args) -> str:
@@ -50,7 +44,7 @@ def two_maps(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
         for s in itertools.islice(open_source(BALM_BAG), 12)
     ]
     write_bag(root / "bag", scans)
-    result = _map("build", str(root / "bag"), "--out", str(root / "out"), "--no-report", "--quiet")
+    result = run_map("build", str(root / "bag"), "--out", str(root / "out"), "--no-report", "--quiet")
     assert result.returncode == 0, result.stderr
     first = root / "out" / "map.db"
 
@@ -189,7 +183,7 @@ def test_map_db_info_and_relocalize_exit_2_with_one_line_on_a_tampered_map(two_m
         ["db", "info", str(tampered)],
         ["relocalize", str(tampered), str(BALM_BAG), "--out", str(tmp_path / "r"), "--quiet", "--no-report", "--stop", "2"],
     ):
-        result = _map(*arguments)
+        result = run_map(*arguments)
         lines = result.stderr.strip().splitlines()
         assert result.returncode == 2 and len(lines) == 1 and lines[0].startswith("error:"), result.stderr
         assert "hash does not match" in lines[0]

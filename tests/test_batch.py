@@ -25,6 +25,9 @@ from conftest import run_map
 
 ray = pytest.importorskip("ray")
 
+# Every test here needs the module's batch of simulated bags built (or a Ray cluster started).
+pytestmark = pytest.mark.slow
+
 from pipelines.batch import build_session, expand_inputs, run_batch  # noqa: E402
 from slam.config import load_config  # noqa: E402
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from conftest import run_map
 
@@ -30,6 +31,7 @@ def _loops(out: Path) -> list[dict]:
 # balm_build and orchard_build are session fixtures in conftest.py (the report tests share them).
 
 
+@pytest.mark.slow
 def test_balm_outputs_are_complete(balm_build: Path) -> None:
     for name in OUTPUTS:
         assert (balm_build / name).stat().st_size > 0, name
@@ -47,6 +49,7 @@ def test_balm_outputs_are_complete(balm_build: Path) -> None:
     assert "intensity" in cloud.point
 
 
+@pytest.mark.slow
 def test_balm_closes_the_revisit(balm_build: Path, real_data: Path) -> None:
     """Scans ~114 and ~176 are 2.2 m apart: the end of the walk must be tied back to it."""
     reference = read_tum(real_data / "balm_ouster" / "reference_lio_tum.txt")
@@ -60,6 +63,7 @@ def test_balm_closes_the_revisit(balm_build: Path, real_data: Path) -> None:
     assert revisit, f"no accepted loop at the revisit: {accepted}"
 
 
+@pytest.mark.slow
 def test_balm_trajectory_matches_the_reference(balm_build: Path, real_data: Path) -> None:
     # The reference is the authors' lidar-inertial odometry; consecutive poses agree to
     # 5-8 cm, so 0.25 m RMSE (measured: 0.06 m) is far below any tracking failure
@@ -71,6 +75,7 @@ def test_balm_trajectory_matches_the_reference(balm_build: Path, real_data: Path
     assert optimized.rmse <= odometry.rmse + 0.02
 
 
+@pytest.mark.slow
 def test_hku_livox_lands_near_the_optimized_reference(real_data: Path, tmp_path: Path) -> None:
     out = tmp_path / "hku"
     result = run_map("build", str(real_data / "hku_mb_livox" / "bag"), "--out", str(out), "--quiet")
@@ -82,6 +87,7 @@ def test_hku_livox_lands_near_the_optimized_reference(real_data: Path, tmp_path:
     assert summary["accepted_loops"] >= 1  # the walk turns back on itself several times
 
 
+@pytest.mark.slow
 def test_orchard_build_accepts_no_false_loop_and_never_worsens_odometry(orchard_build) -> None:
     sim, out = orchard_build
     summary = json.loads((out / "summary.json").read_text())

@@ -166,6 +166,7 @@ def test_database_of_another_version_is_refused_clearly(database_file: Path, tmp
     assert len(open_database(same)) == 4
 
 
+@pytest.mark.slow
 def test_map_build_writes_the_database(orchard_build: tuple[Path, Path]) -> None:
     from slam.trajectory import read_tum
 

@@ -100,6 +100,7 @@ def evaluation(small_orchard: Path, layers_file: Path) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_places_at_reference_poses(small_orchard: Path, tmp_path: Path) -> None:
     """Places take the file's poses (moved to the simulated world frame); scans in a gap of
     the pose file are skipped and counted."""
@@ -128,6 +129,7 @@ def test_places_at_reference_poses(small_orchard: Path, tmp_path: Path) -> None:
         assert len(sample.place.points) > 1000
 
 
+@pytest.mark.slow
 def test_calibrated_layers_file_is_what_mscd_reads(layers_file: Path, small_orchard: Path) -> None:
     import yaml
 
@@ -146,6 +148,7 @@ def test_calibrated_layers_file_is_what_mscd_reads(layers_file: Path, small_orch
     assert recognizer.describe(Place(0, 0, cloud)).shape == (len(chosen), 20, 60)
 
 
+@pytest.mark.slow
 def test_same_session_results(evaluation: Path) -> None:
     results = json.loads((evaluation / "recognition.json").read_text())
     assert set(results) == {"scan-context", "mscd-effective", "cg-seq"}
@@ -167,6 +170,7 @@ def test_same_session_results(evaluation: Path) -> None:
     assert protocol["db_pose_frame"].startswith("simulated world")
 
 
+@pytest.mark.slow
 def test_same_session_never_retrieves_its_own_time_window(evaluation: Path) -> None:
     with open(evaluation / "queries.csv") as f:
         rows = list(csv.DictReader(f))
@@ -193,6 +197,7 @@ def _one_line_error(result: subprocess.CompletedProcess, *words: str) -> None:
         assert word in lines[0], lines[0]
 
 
+@pytest.mark.slow
 def test_missing_poses_file(small_orchard: Path, tmp_path: Path) -> None:
     result = run_map(*_eval_args(small_orchard / "bag", tmp_path / "none.tum", tmp_path / "out", "-r", "scan-context"))
     _one_line_error(result, "not found")
@@ -202,6 +207,7 @@ def test_missing_poses_file(small_orchard: Path, tmp_path: Path) -> None:
     assert not (tmp_path / "out").exists() and not (tmp_path / "layers.yaml").exists()
 
 
+@pytest.mark.slow
 def test_poses_that_do_not_overlap_the_bag(small_orchard: Path, tmp_path: Path) -> None:
     from slam.trajectory import read_tum, write_tum
 
@@ -213,6 +219,7 @@ def test_poses_that_do_not_overlap_the_bag(small_orchard: Path, tmp_path: Path) 
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_bad_recognizers(small_orchard: Path, tmp_path: Path) -> None:
     poses = small_orchard / "ground_truth.tum"
     result = run_map(*_eval_args(small_orchard / "bag", poses, tmp_path / "a", "-r", "no-such-thing"))

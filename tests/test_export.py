@@ -37,6 +37,7 @@ def _map_cloud(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     return read_map(folder)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["las", "laz"])
 def test_las_and_laz_read_back_with_laspy(orchard_map, tmp_path: Path, fmt: str) -> None:
     import laspy
@@ -105,6 +106,7 @@ def test_georeferenced_laz_carries_the_crs(orchard_map, tmp_path: Path) -> None:
     np.testing.assert_allclose(np.column_stack([las.x, las.y, las.z]), expected, atol=0.001)
 
 
+@pytest.mark.slow
 def test_georeference_from_the_build_summary(orchard_map, tmp_path: Path) -> None:
     """`map export` takes the build's georeference from summary.json."""
     import shutil
@@ -145,6 +147,7 @@ def test_pcd_and_ply_read_back_with_open3d(orchard_map, tmp_path: Path, fmt: str
         assert (tmp_path / "map.pcd").stat().st_size == header_bytes + 16 * len(points)  # 4 float32 a point
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("fmt", ["laz", "pcd"])
 def test_tiles_cover_every_point_exactly_once(orchard_map, tmp_path: Path, fmt: str) -> None:
     import laspy
@@ -226,6 +229,7 @@ def test_bad_export_input_is_one_line_and_exit_2(orchard_map, tmp_path: Path) ->
     assert sorted(p.name for p in folder.iterdir()) == ["config.yaml", "map.ply"]
 
 
+@pytest.mark.slow
 def test_export_of_a_map_build(orchard_build, tmp_path: Path) -> None:
     """`map export` on what `map build` wrote: its config.yaml loads back, every point of
     map.ply is exported, ground and other classes both present."""

@@ -101,6 +101,7 @@ def orchard_truth(orchard_build):
     return out, _to_map(trunks_world, first), rows, gt_poses[:, :2, 3], world, first
 
 
+@pytest.mark.slow
 def test_orchard_grid_is_a_nav2_map(orchard_truth) -> None:
     out = orchard_truth[0]
     meta = yaml.safe_load((out / "grid.yaml").read_text())
@@ -117,6 +118,7 @@ def test_orchard_grid_is_a_nav2_map(orchard_truth) -> None:
     assert counts[0] > 10 * counts[100] > 0
 
 
+@pytest.mark.slow
 def test_orchard_grid_puts_trunks_and_free_aisles_where_the_simulator_did(orchard_truth) -> None:
     out, trunks, rows, path_xy, world, first = orchard_truth
     grid = PgmGrid(out / "grid.yaml")
@@ -141,6 +143,7 @@ def test_orchard_grid_puts_trunks_and_free_aisles_where_the_simulator_did(orchar
     assert (grid.at(path_xy)[:, 0] == 0).mean() >= 0.95
 
 
+@pytest.mark.slow
 def test_orchard_trunks_csv_finds_the_trees_and_their_rows(orchard_truth) -> None:
     from scipy.spatial import cKDTree
 

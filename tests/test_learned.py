@@ -93,6 +93,7 @@ def test_netvlad_is_orderless_unit_length_and_starts_from_kmeans() -> None:
 
 # -- the commands ----------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_map_train_and_build_refuse_bad_requests(orchard_build: tuple[Path, Path], tmp_path: Path) -> None:
     sim, _ = orchard_build
     bag, poses = str(sim / "bag"), str(sim / "ground_truth.tum")
@@ -133,6 +134,7 @@ def trained(orchard_build: tuple[Path, Path], tmp_path_factory: pytest.TempPathF
     return models
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", LEARNED)
 def test_map_train_writes_weights_and_a_record(trained: dict[str, Path], name: str) -> None:
     from descriptors import make_recognizer
@@ -152,6 +154,7 @@ def test_map_train_writes_weights_and_a_record(trained: dict[str, Path], name: s
     assert np.array_equal(recognizer.describe(place), again.describe(place))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", LEARNED)
 def test_a_learned_recognizer_maps_and_relocalizes(orchard_build: tuple[Path, Path], trained: dict[str, Path],
                                                     name: str, tmp_path: Path) -> None:
@@ -173,6 +176,7 @@ def test_a_learned_recognizer_maps_and_relocalizes(orchard_build: tuple[Path, Pa
     assert (relocalized / "summary.json").is_file()
 
 
+@pytest.mark.slow
 def test_map_train_is_deterministic_with_its_seed(orchard_build: tuple[Path, Path], trained: dict[str, Path],
                                                    tmp_path: Path) -> None:
     """The same command again gives the same file, byte for byte (weights and header)."""

@@ -111,6 +111,7 @@ def _loss(recognizer, data, triplets, margin: float = 0.5) -> float:
     return float(np.maximum(margin + d_pos - d_neg, 0).mean())
 
 
+@pytest.mark.slow
 def test_short_training_lowers_the_loss_and_the_model_file_round_trips(orchard_places, tmp_path: Path) -> None:
     from descriptors import from_state, make_recognizer
     from descriptors.learned.training import TrainingSettings

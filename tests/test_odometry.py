@@ -63,6 +63,7 @@ def gicp_run(corridor: Path) -> Run:
     return _odometry(corridor, "gicp")
 
 
+@pytest.mark.slow
 def test_kiss_icp_stalls_where_gicp_tracks(corridor: Path, gicp_run: Run) -> None:
     ground_truth = read_tum(corridor / "ground_truth.tum")
     true_travel = _travel(ground_truth[1][: len(gicp_run.poses)])
@@ -184,6 +185,7 @@ def rows(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_kiss_icp_leaves_scans_out_too(rows: Path) -> None:
     """The stream asks any backend whether the motion is smooth: KISS-ICP answers by its own
     adaptive threshold; interpolating the scans it leaves out costs little accuracy, and with

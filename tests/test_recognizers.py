@@ -273,6 +273,7 @@ def revisit_orchard(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root / "sim"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["mscd", "cylindrical-gabor"])
 def test_map_build_runs_with_the_recognizer(revisit_orchard: Path, tmp_path: Path, name: str) -> None:
     out = tmp_path / "out"

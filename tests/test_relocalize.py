@@ -50,6 +50,7 @@ def spring_relocalized(orchard_build: tuple[Path, Path], spring_query: Path, tmp
     return out
 
 
+@pytest.mark.slow
 def test_spring_queries_localize_in_the_summer_map(spring_relocalized: Path, spring_query: Path) -> None:
     summary = json.loads((spring_relocalized / "summary.json").read_text())
     scans = json.loads((spring_query / "world.json").read_text())["scans"]
@@ -72,6 +73,7 @@ def test_spring_queries_localize_in_the_summer_map(spring_relocalized: Path, spr
         assert (spring_relocalized / name).stat().st_size > 0, name
 
 
+@pytest.mark.slow
 def test_relocalized_poses_match_the_truth_without_the_tool_s_own_scoring(
     spring_relocalized: Path, spring_query: Path, orchard_build: tuple[Path, Path]
 ) -> None:
@@ -93,6 +95,7 @@ def test_relocalized_poses_match_the_truth_without_the_tool_s_own_scoring(
     assert np.median(pose_errors(poses[est], fitted)[0]) < 0.1
 
 
+@pytest.mark.slow
 def test_a_different_orchard_localizes_nothing(orchard_build: tuple[Path, Path], tmp_path: Path) -> None:
     other = _simulate(tmp_path / "other", season="spring", seed=11, cruises=1, max_speed=1.6, scans=150)
     out = tmp_path / "out"
@@ -110,6 +113,7 @@ def read_tum_or_empty(path: Path) -> int:
     return len(lines)
 
 
+@pytest.mark.slow
 def test_merge_puts_the_second_session_in_the_first_frame(
     orchard_build: tuple[Path, Path], spring_query: Path, tmp_path: Path
 ) -> None:

@@ -132,6 +132,7 @@ def _loop_rows(folder: Path) -> list[dict]:
 
 # -- simulated orchard with ground truth --------------------------------------------------
 
+@pytest.mark.slow
 def test_orchard_build_writes_a_complete_report(orchard_build) -> None:
     sim, out = orchard_build
     page, text = _check_page(out)
@@ -171,6 +172,7 @@ def test_orchard_build_writes_a_complete_report(orchard_build) -> None:
     assert truth["optimized"].rpe[0].pairs > 0 and np.isfinite(truth["optimized"].rpe[0].translation_percent)
 
 
+@pytest.mark.slow
 def test_orchard_report_opens_in_chromium_without_errors(orchard_build) -> None:
     _needs_chromium()
     _, out = orchard_build
@@ -179,6 +181,7 @@ def test_orchard_report_opens_in_chromium_without_errors(orchard_build) -> None:
     assert seen["broken"] == [] and seen["errors"] == [] and seen["console"] == [], seen
 
 
+@pytest.mark.slow
 def test_the_chromium_check_catches_a_broken_image(orchard_build, tmp_path: Path) -> None:
     """The check above can fail: point one image at a file that does not exist."""
     _needs_chromium()
@@ -194,6 +197,7 @@ def test_the_chromium_check_catches_a_broken_image(orchard_build, tmp_path: Path
     assert any("report_missing.png" in error for error in seen["errors"])
 
 
+@pytest.mark.slow
 def test_degeneracy_is_plotted_when_the_build_wrote_it(orchard_build, tmp_path: Path) -> None:
     _, out = orchard_build
     copy = tmp_path / "out"
@@ -215,6 +219,7 @@ def test_degeneracy_is_plotted_when_the_build_wrote_it(orchard_build, tmp_path: 
     assert "report_errors.png" in page.images
 
 
+@pytest.mark.slow
 def test_the_page_shows_markup_in_its_inputs_as_text(orchard_build, tmp_path: Path) -> None:
     """A bag path and a loop reason holding HTML are escaped by the templates, not run."""
     _, out = orchard_build
@@ -239,6 +244,7 @@ def test_the_page_shows_markup_in_its_inputs_as_text(orchard_build, tmp_path: Pa
 
 # -- the real balm bag --------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_balm_build_report_renders_without_ground_truth(balm_build: Path) -> None:
     page, text = _check_page(balm_build)
     assert "report_errors.png" not in page.images and "Against ground truth" not in text
@@ -251,6 +257,7 @@ def test_balm_build_report_renders_without_ground_truth(balm_build: Path) -> Non
         assert f"<td class=\"text\">{stage}</td>" in text
 
 
+@pytest.mark.slow
 def test_map_report_adds_the_reference_on_demand(balm_build: Path, real_data: Path, tmp_path: Path) -> None:
     copy = tmp_path / "balm"
     shutil.copytree(balm_build, copy)
@@ -264,6 +271,7 @@ def test_map_report_adds_the_reference_on_demand(balm_build: Path, real_data: Pa
     assert facts.truth["optimized"].ate.rmse < 0.25  # as test_build checks against the same reference
 
 
+@pytest.mark.slow
 def test_balm_report_opens_in_chromium_without_errors(balm_build: Path) -> None:
     _needs_chromium()
     seen = _open_in_chromium(balm_build)
@@ -279,6 +287,7 @@ def test_map_report_refuses_a_folder_that_is_not_a_build(tmp_path: Path) -> None
     assert not (tmp_path / "report.html").exists()
 
 
+@pytest.mark.slow
 def test_no_report_flag_and_a_build_without_loops(real_data: Path, tmp_path: Path) -> None:
     """Six real KITTI scans: no loop at all; --no-report writes none, `map report` adds it."""
     out = tmp_path / "kitti"

@@ -29,8 +29,8 @@ def rotation_angle(pose: np.ndarray) -> float:
 
 
 def rotation_vector(rotation: np.ndarray) -> np.ndarray:
-    """(3,) axis times angle of a (3,3) rotation. Every scan deskews with one: 12 us here
-    against 50 us through scipy's ``Rotation``."""
+    """(3,) axis times angle of a (3,3) rotation, in closed form (every scan deskews with one);
+    scipy's ``Rotation`` only near a half turn."""
     cos = (np.trace(rotation) - 1.0) / 2.0
     if cos < -0.99:  # near a half turn the antisymmetric part no longer tells the axis
         from scipy.spatial.transform import Rotation
@@ -67,8 +67,7 @@ def deskew(points: np.ndarray, times: np.ndarray, delta: np.ndarray, period: flo
     ``delta`` is the pose of the sensor at ``period`` seconds after the stamp expressed in
     the frame at the stamp (constant-velocity model); a point taken at time ``t`` was seen
     from ``delta^(t / period)`` — the same motion as ``scaled_motion``, applied with
-    Rodrigues' formula to the points directly: building one 3x3 matrix per point cost a
-    sixth of the odometry's time.
+    Rodrigues' formula to the points directly, without one 3x3 matrix per point.
     """
     if period <= 0 or len(points) == 0:
         return points

@@ -111,7 +111,8 @@ class GicpOdometry:
         information = inlier_share = deviation = None
         self.smooth = False
         if self._started and source.size() > 0:
-            # statistics, not numpy: 2 against 130 us for twenty numbers, every registered scan.
+            # statistics, not numpy: twenty numbers, every registered scan (numpy's per-call
+            # overhead is larger than the work).
             typical = statistics.median(self._recent_inliers) if self._recent_inliers else 1.0
             good_enough = cfg.gicp.hypothesis_inlier_ratio * typical
             # Cheapest first: constant velocity; then standing still; then turned in yaw.

@@ -46,6 +46,11 @@ class GicpConfig(_Section):
     screening_iterations: int = Field(
         10, ge=1, description="iterations that compare the yaw hypotheses before the best is registered in full"
     )
+    deskew_from_continuity: bool = Field(
+        False,
+        description="deskew each sweep again with the motion that makes it start where the last one ended, "
+        "and keep that registration unless it matches clearly fewer points (experimental: docs/odometry.md)",
+    )
 
 
 class OdometryConfig(_Section):

@@ -251,3 +251,32 @@ def test_max_threads_zero_is_all_cores_resolved_once_in_the_config() -> None:
         threads = odometry.threads if backend == "gicp" else odometry.kiss.config.registration.max_num_threads
         assert threads == cores
     assert load_config("default", {"odometry": {"max_threads": 1}}).odometry.max_threads == 1
+
+
+def test_deskewing_from_continuity_follows_a_swaying_sensor(tmp_path: Path) -> None:
+    """A hand-held sway changes the motion within a few sweeps: the recent average velocity
+    deskews it late, and each registered pose lands nearer the sweep's middle than its stamp.
+    Deskewed again with the motion that makes each sweep start where the last one ended, the
+    scan-to-scan rotations follow the truth more closely."""
+    from pipelines.simulate import run_simulate
+    from scipy.spatial.transform import Rotation
+
+    out = tmp_path / "sway"
+    run_simulate("indoor", out, scans=60, progress=False, sensor="os1-64", swing=7.0, swing_hz=0.9)
+    scans = list(open_source(out / "bag"))
+    stamps, truth = read_tum(out / "ground_truth.tum")
+
+    def rotation_error(continuity: bool) -> float:
+        config = load_config("indoor", {"odometry": {"gicp": {"deskew_from_continuity": continuity}}})
+        odometry = make_backend(config.odometry)
+        poses = np.stack([odometry.register(scan).pose for scan in scans])
+        true = truth[np.searchsorted(stamps, [scan.stamp_ns for scan in scans])]
+        errors = [
+            Rotation.from_matrix((np.linalg.inv(np.linalg.inv(true[k - 1]) @ true[k])
+                                  @ (np.linalg.inv(poses[k - 1]) @ poses[k]))[:3, :3]).magnitude()
+            for k in range(1, len(poses))
+        ]
+        return float(np.sqrt(np.mean(np.square(errors))))
+
+    with_continuity, without = rotation_error(True), rotation_error(False)
+    assert with_continuity < 0.87 * without  # 0.77-0.80 measured

@@ -37,6 +37,19 @@ class Sweep:
             return points
         return deskew(points, times, self._motion, self._period)
 
+    @property
+    def motion(self) -> np.ndarray | None:
+        """The motion over ``period`` that deskews the sweep (None: not deskewed)."""
+        return self._motion
+
+    @property
+    def period(self) -> float:
+        return self._period
+
+    def with_motion(self, motion: np.ndarray) -> Sweep:
+        """The same sweep deskewed with another motion over the same period."""
+        return Sweep(self.raw_points, self.intensity, self._times, motion, self._period)
+
     def deskew_all(self) -> np.ndarray:
         """(N,3) every point, deskewed (computed once, on the first call or use of ``points``)."""
         if self._deskewed is None:

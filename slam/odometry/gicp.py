@@ -44,6 +44,7 @@ class GicpOdometry:
         self.hypotheses_tried = 0
         # Inlier shares of the last scans: what "explains the scan well" means in this scene.
         self._recent_inliers: deque[float] = deque(maxlen=20)
+        self._end_pose: np.ndarray | None = None  # pose at the end of the last registered sweep
 
     def _source(self, sweep):
         """The registration's source: the deskewed voxel means, with their covariances."""
@@ -82,6 +83,36 @@ class GicpOdometry:
             initials = [max(screened, key=share).T_target_source]
         result = self._align(source, initials[0])
         return share(result), result
+
+    def _deskewed_from_continuity(self, sweep: Sweep, best: tuple[float, object]) -> tuple[Sweep, tuple[float, object]]:
+        """The sweep deskewed again, with a motion estimated from the scan itself, and its
+        registration, when that matches more of the scan's points than ``best`` did.
+
+        A sweep starts where the last one ended (``_end_pose``): that is a second estimate
+        of the pose at this stamp, besides the registration's. The motion that deskewed the
+        sweep is the recent average velocity, which lags whenever the motion changes (a
+        hand-held sensor's sway, a turn): registered, a sweep deskewed with a wrong motion
+        lands between its stamp and its middle, and the two estimates disagree by about half
+        the motion's error. The motion is corrected by that disagreement (once: iterating
+        it couples consecutive sweeps through ``_end_pose`` and does not converge), the sweep
+        is deskewed with it and registered from the first result, and kept unless it matches
+        clearly fewer points than the first registration did."""
+        if sweep.motion is None or self._end_pose is None or self._left_out:
+            return sweep, best
+        correction = np.linalg.inv(self._end_pose) @ best[1].T_target_source
+        refined_sweep = sweep.with_motion(correction @ sweep.motion)
+        source = self._source(refined_sweep)
+        if source.size() == 0:
+            return sweep, best
+        refined = self._align(source, best[1].T_target_source)
+        share = refined.num_inliers / max(source.size(), 1)
+        # Kept unless it matches clearly fewer points: two standard errors of a share measured
+        # on this many points (choosing by the larger share alone flips between the two
+        # motions from scan to scan, and the flips feed the next deskew).
+        spread = 2.0 * np.sqrt(max(best[0] * (1.0 - best[0]), 1e-12) / max(source.size(), 1))
+        if share >= best[0] - spread:
+            return refined_sweep, (share, refined)
+        return sweep, best
 
     def register(self, scan: Scan) -> OdometryStep:
         return self.register_sweep(scan.stamp_ns, self.prepare(scan))
@@ -125,6 +156,8 @@ class GicpOdometry:
                 self.hypotheses_tried += 1
                 wider = [self.pose @ yaw_rotation(np.radians(a)) for a in cfg.gicp.yaw_hypotheses_deg]
                 best = max(best, self._best_of(source, wider), key=lambda item: item[0])
+            if cfg.gicp.deskew_from_continuity:
+                sweep, best = self._deskewed_from_continuity(sweep, best)
             self._recent_inliers.append(best[0])
             new_pose = best[1].T_target_source
             information = np.asarray(best[1].H)
@@ -133,6 +166,8 @@ class GicpOdometry:
             self.delta = np.linalg.inv(self.pose) @ new_pose
             self._last_steps = self._left_out + 1
             self.pose = new_pose
+        # Where this sweep ends: the next one starts there (the motion spans the stamp interval).
+        self._end_pose = self.pose @ sweep.motion if sweep.motion is not None and not self._left_out else None
         self._started = True
         self._left_out = 0
         self.local_map.insert(source, self.pose)

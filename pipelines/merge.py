@@ -30,6 +30,8 @@
 from __future__ import annotations
 
 import json
+import os
+import secrets
 import tempfile
 import time
 from collections import Counter
@@ -524,8 +526,13 @@ def run_merge(
         from pipelines.output import check_output_dir
 
         check_output_dir(out, force)
-    with tempfile.TemporaryDirectory(prefix="loopmap-merge-") as scratch:
-        sessions, config = resolve_sessions(inputs, Path(scratch), config, topic, progress)
+    from slam.leftovers import removed_when_done
+
+    # The bags' builds: removed when the merge ends, however it ends.
+    scratch = Path(tempfile.gettempdir()) / f"loopmap-merge-{os.getpid()}-{secrets.token_hex(4)}"
+    with removed_when_done([scratch]):
+        scratch.mkdir(mode=0o700)
+        sessions, config = resolve_sessions(inputs, scratch, config, topic, progress)
         return merge_sessions(sessions, out, config, recognizer, force, verify, database_only)
 
 

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import secrets
 import shutil
-import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
 
 from slam.errors import LoopmapError
+from slam.leftovers import exchange, removed_when_done
 
 
 def check_output_dir(out: Path, force: bool) -> None:
@@ -22,20 +24,27 @@ def check_output_dir(out: Path, force: bool) -> None:
 @contextmanager
 def staged_output_dir(out: Path, force: bool = False) -> Iterator[Path]:
     """Yield a temp folder; on success it replaces ``out``, on any error it is removed and
-    ``out`` is left exactly as it was."""
+    ``out`` is left exactly as it was.
+
+    Killed at any moment (SIGKILL included), ``out`` is the previous output or the new one,
+    whole, and the temp folder is removed by a watcher (``slam.leftovers``): the new output
+    takes the place of the previous one in one atomic swap, which the temp folder's name then
+    holds. Where the file system cannot swap, the previous output is moved aside first and
+    the watcher puts it back if the process ends before the new one is in place."""
     out = Path(out).absolute()
     check_output_dir(out, force)
     out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        yield staging
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    previous = None
-    if out.exists():
-        previous = out.with_name(f".{out.name}.old-{staging.name.rsplit('-', 1)[-1]}")
-        out.rename(previous)
-    staging.rename(out)
-    if previous is not None:
-        shutil.rmtree(previous, ignore_errors=True)
+    token = f"{os.getpid()}-{secrets.token_hex(4)}"
+    staging = out.with_name(f".{out.name}.tmp-{token}")
+    previous = out.with_name(f".{out.name}.old-{token}")
+    with removed_when_done([staging, previous], restore=[(previous, out)]):
+        staging.mkdir()
+        try:
+            yield staging
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+        if not (out.exists() and exchange(staging, out)):
+            if out.exists():
+                out.rename(previous)
+            staging.rename(out)

@@ -125,7 +125,11 @@ def train_recognizer(
             raise InputError(f"{name}: {exc}") from None
     record = {"sessions": counts, "places": len(data), "sampling_seconds": round(sampling_seconds, 1),
               "keyframes": config.keyframes.model_dump(), "odometry_max_range": config.odometry.max_range}
-    recognizer.save(out, record)
+    from descriptors.learned.model_file import temporary_paths
+    from slam.leftovers import removed_when_done
+
+    with removed_when_done(temporary_paths(out)):  # a killed `map train` leaves no temporary
+        recognizer.save(out, record)
     return {"method": name, "out": str(out), "places": len(data), **recognizer.training}
 
 

@@ -19,7 +19,7 @@ import io
 import json
 import os
 import re
-import tempfile
+import secrets
 import time
 import zipfile
 import zlib
@@ -30,6 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from slam.errors import InputError
+from slam.leftovers import removed_when_done
 from slam.types import Recognizer, RecognizerFactory
 
 FORMAT = "loopmap-map-db"
@@ -346,22 +347,10 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
         "config": database.config,
         "members": sorted(arrays),
     }
-    handle, temp_name = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
-    os.close(handle)
-    temp = Path(temp_name)
-    # mkstemp makes the file private; the database gets the usual permissions of new files.
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(temp, 0o666 & ~umask)
-    try:
-        with zipfile.ZipFile(temp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
-            _write_member(archive, "manifest.json", json.dumps(manifest, indent=1))
-            for name, array in arrays.items():
-                # Quantized coordinates are close to random bytes, which deflate barely: stored.
-                _write_member(archive, name, _npy_bytes(array), stored=name == "places/points.npy")
-            archive.comment = f"{FORMAT}/{FORMAT_VERSION} sha256:".encode() + b"0" * _DIGEST_LENGTH
-        # The digest covers every byte before it (archive and comment prefix) and is written
-        # over the placeholder at the very end of the file.
+    temp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    # The temporary goes with the process, however it ends (``slam.leftovers``).
+    with removed_when_done([temp]):
+        _write_archive(temp, manifest, arrays)
         with open(temp, "r+b") as f:
             size = f.seek(0, os.SEEK_END)
             digest = _sha256(f, size - _DIGEST_LENGTH)
@@ -370,12 +359,22 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
             f.flush()
             os.fsync(f.fileno())
         os.replace(temp, path)
-    except BaseException:
-        temp.unlink(missing_ok=True)
-        raise
     database.digest = digest
     database.created_utc = created
     return digest
+
+
+def _write_archive(temp: Path, manifest: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+    """The archive at ``temp``, the digest in its comment still a placeholder; created anew
+    (mode ``x``), so with the usual permissions of new files."""
+    with zipfile.ZipFile(temp, "x", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+        _write_member(archive, "manifest.json", json.dumps(manifest, indent=1))
+        for name, array in arrays.items():
+            # Quantized coordinates are close to random bytes, which deflate barely: stored.
+            _write_member(archive, name, _npy_bytes(array), stored=name == "places/points.npy")
+        # The digest covers every byte before it (archive and comment prefix) and is
+        # written over this placeholder at the very end of the file.
+        archive.comment = f"{FORMAT}/{FORMAT_VERSION} sha256:".encode() + b"0" * _DIGEST_LENGTH
 
 
 def _creation_time() -> str:

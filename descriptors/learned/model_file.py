@@ -61,9 +61,17 @@ def _record_digest(training: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(training, sort_keys=True).encode()).hexdigest()
 
 
+def temporary_paths(path: str | Path) -> tuple[Path, Path]:
+    """The temporaries ``save_model`` writes the weights and the JSON of ``path`` to, beside
+    them, before renaming (a caller that must not leave them behind if killed watches them)."""
+    path = Path(path)
+    sidecar = sidecar_path(path)
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp"), sidecar.with_name(f".{sidecar.name}.{os.getpid()}.tmp")
+
+
 def save_model(path: str | Path, model: ModelData) -> tuple[Path, Path]:
     """Write the weights and the JSON; returns both paths."""
-    from safetensors.numpy import save_file
+    from safetensors.numpy import save
 
     path = Path(path)
     if path.suffix != ".safetensors":
@@ -81,11 +89,16 @@ def save_model(path: str | Path, model: ModelData) -> tuple[Path, Path]:
     sidecar = sidecar_path(path)
     record = {"format": FORMAT, "method": model.method, "weights": path.name, "weights_sha256": digest,
               "hyper": hyper, "training": training}
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary_json = sidecar.with_name(f".{sidecar.name}.{os.getpid()}.tmp")
+    temporary, temporary_json = temporary_paths(path)
     try:
-        save_file(weights, str(temporary), metadata=metadata)
+        # The bytes, written here: safetensors' save_file goes through a temporary of its own
+        # (.tmpXXXXXX), which a kill would leave behind under a name no one knows.
+        temporary.write_bytes(save(weights, metadata=metadata))
         temporary_json.write_text(json.dumps(record, indent=2, sort_keys=False) + "\n")
+        # Stopped at any moment, the model is the old pair, its weights alone, the new weights
+        # alone or the new pair: each loads (the JSON is optional), where new weights beside
+        # the old JSON would be refused as a mismatch.
+        sidecar.unlink(missing_ok=True)
         os.replace(temporary, path)
         os.replace(temporary_json, sidecar)
     finally:

@@ -57,8 +57,21 @@ def content_digest(method: str, hyper: dict[str, Any], weights: dict[str, np.nda
     return hasher.hexdigest()
 
 
+def _reproducible(value: Any) -> Any:
+    """The training record without its timings (keys ``seconds`` or ``*_seconds``, at any
+    depth): what the same command and seed reproduce, so that the weights file's bytes do."""
+    if isinstance(value, dict):
+        return {k: _reproducible(v) for k, v in value.items()
+                if not (isinstance(k, str) and (k == "seconds" or k.endswith("_seconds")))}
+    if isinstance(value, list):
+        return [_reproducible(v) for v in value]
+    return value
+
+
 def _record_digest(training: dict[str, Any]) -> str:
-    return hashlib.sha256(json.dumps(training, sort_keys=True).encode()).hexdigest()
+    """SHA-256 of the training record's reproducible part (``_reproducible``): the timings in
+    the JSON beside the weights are reported, not checked."""
+    return hashlib.sha256(json.dumps(_reproducible(training), sort_keys=True).encode()).hexdigest()
 
 
 def temporary_paths(path: str | Path) -> tuple[Path, Path]:

@@ -245,11 +245,12 @@ def test_max_threads_zero_is_all_cores_resolved_once_in_the_config() -> None:
     cores = os.cpu_count()
     assert load_config("default").odometry.max_threads == cores
     assert load_config("default", {"odometry": {"max_threads": 0}}).odometry.max_threads == cores
-    for backend in ("gicp", "kiss-icp"):
-        config = load_config("default", {"odometry": {"backend": backend}})
-        odometry = make_odometry(config).odometry
-        threads = odometry.threads if backend == "gicp" else odometry.kiss.config.registration.max_num_threads
-        assert threads == cores
+    gicp = make_odometry(load_config("default")).odometry
+    assert gicp.threads == cores  # the per-point steps; each registration's sums run on one thread
+    # KISS-ICP has one thread setting, its registration's reduction: one thread, so that the
+    # same input gives the same poses under any load (tests/test_determinism.py).
+    kiss = make_odometry(load_config("default", {"odometry": {"backend": "kiss-icp"}})).odometry
+    assert kiss.kiss.config.registration.max_num_threads == 1
     assert load_config("default", {"odometry": {"max_threads": 1}}).odometry.max_threads == 1
 
 

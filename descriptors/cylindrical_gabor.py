@@ -3,6 +3,8 @@
 A place is a cloud accumulated over a stretch of travel (``keyframes.place_length``; the
 paper uses 20-40 m). Steps (paper Sec. III-IV):
 
+0. (loopmap) The place is levelled on its ground (``level``, ``descriptors.leveling``): a
+   pitched mount or a slope tilts the keyframe frame differently for each direction.
 1. Origin at the cloud's centroid (viewpoint tolerance; ``origin="sensor"`` keeps the
    keyframe's sensor instead, see docs/recognizers.md). With ``pca=True`` the cloud is also
    turned so that its horizontal principal axis is +x (opposite-direction revisits then give
@@ -27,11 +29,13 @@ paper uses 20-40 m). Steps (paper Sec. III-IV):
 Matching is the Euclidean distance of the descriptors, L2-normalised so that a denser
 canopy (more occupied pixels) does not by itself move a place away (distances then lie in
 [0, 2], true matches typically 0.1-0.3 as for Scan Context's cosine distance, so one
-``loops.max_descriptor_distance`` serves both). Retrieval (faiss) uses the same vector.
+``loops.max_descriptor_distance`` serves both). Retrieval (faiss) uses the features folded
+so that a half-turned place has the same key (``retrieval_key``).
 
 Sequence-based temporal consistency: ``sequence_length`` (k) previous places,
 ``sequence_stride`` places apart, are matched with the current one
-(``slam.sequences``; reversed for an opposite-direction traversal).
+(``slam.sequences``; reversed for an opposite-direction traversal, whose database side is
+taken a place's length further on: ``opposite_offset``, as `map eval-recognition` does).
 
 The descriptor array is the feature vector followed by one value: the yaw of the image's
 column 0 in the place frame (the principal axis with PCA, else 0), from which ``compare``
@@ -48,6 +52,11 @@ import numpy as np
 from slam.types import Place
 
 BLOCKS = 4  # the paper's 4 x 4 grid of blocks per filter response
+# Descriptor version, stored in ``state()``: 3 = levelled on its ground (``level``) and a
+# half-turn-invariant retrieval key (1, unversioned: neither). A crop to ``radius`` round the
+# keyframe is an option, off by default: with opposite-direction sequences that compare a
+# place's length further on (slam.sequences) the whole place is what both visits share.
+VERSION = 3
 
 
 def principal_yaw(points: np.ndarray) -> float:
@@ -76,8 +85,11 @@ class CylindricalGabor:
         binarize: bool = True,
         pca: bool = True,
         origin: str = "centroid",
+        radius: float | None = None,
+        level: bool = True,
         sequence_length: int = 2,
         sequence_stride: int = 4,
+        version: int = VERSION,
     ) -> None:
         if columns < 2 * BLOCKS or rows < BLOCKS or columns % BLOCKS or rows % BLOCKS:
             raise ValueError(f"cylindrical-gabor: columns and rows must be multiples of {BLOCKS}")
@@ -89,6 +101,13 @@ class CylindricalGabor:
             raise ValueError(f"cylindrical-gabor: origin must be 'centroid' or 'sensor', not '{origin}'")
         if sequence_length < 0 or sequence_stride < 1:
             raise ValueError("cylindrical-gabor needs sequence_length >= 0 and sequence_stride >= 1")
+        if radius is not None and radius <= 0:
+            raise ValueError("cylindrical-gabor: radius must be > 0 (or null for the whole place)")
+        if version != VERSION:
+            raise ValueError(
+                f"cylindrical-gabor descriptors of version {version} (this loopmap makes version {VERSION}): "
+                "rebuild the map with `map build`"
+            )
         self.columns = int(columns)
         self.rows = int(rows)
         self.height_scale = float(height_scale)
@@ -98,6 +117,8 @@ class CylindricalGabor:
         self.binarize = bool(binarize)
         self.pca = bool(pca)
         self.origin = origin
+        self.radius = None if radius is None else float(radius)
+        self.level = bool(level)
         self.sequence_length = int(sequence_length)
         self.sequence_stride = int(sequence_stride)
 
@@ -196,8 +217,21 @@ class CylindricalGabor:
         return magnitude.reshape(b, BLOCKS, self.rows // BLOCKS, BLOCKS, self.columns // BLOCKS).mean(axis=(2, 4))
 
     # -- the recognizer interface --------------------------------------------------------
-    def describe(self, place: Place) -> np.ndarray:
+    def place_points(self, place: Place) -> np.ndarray:
+        """The place's points, levelled on their ground with ``level``
+        (``descriptors.leveling``), within ``radius`` (horizontally) of the keyframe when one
+        is given (default: the whole place, as the paper's place is)."""
         points = np.asarray(place.points, dtype=np.float64)
+        if self.level:
+            from descriptors.leveling import level
+
+            points = level(points)
+        if self.radius is None:
+            return points
+        return points[points[:, 0] ** 2 + points[:, 1] ** 2 < self.radius**2]
+
+    def describe(self, place: Place) -> np.ndarray:
+        points = self.place_points(place)
         if len(points) == 0:
             return np.zeros(self.feature_size + 1)
         canonical, yaw = self.canonical_frame(points)
@@ -212,7 +246,15 @@ class CylindricalGabor:
         return self.scales * self.orientations * BLOCKS * BLOCKS
 
     def retrieval_key(self, descriptor: np.ndarray) -> np.ndarray:
-        return np.asarray(descriptor[:-1], dtype=np.float32)
+        """The features; under PCA folded so that a half-turned place has the same key
+        (``f + h(f)`` and ``|f - h(f)|``, ``h`` the half turn; each part is at most twice the
+        features' distance away, so over sqrt(8) the key distance of two places is at most
+        their ``compare`` distance, whichever way round they lie)."""
+        features = np.asarray(descriptor[:-1], dtype=np.float64)
+        if not self.pca:
+            return features.astype(np.float32)
+        turned = self._half_turn(features)
+        return (np.concatenate([features + turned, np.abs(features - turned)]) / np.sqrt(8.0)).astype(np.float32)
 
     def _half_turn(self, features: np.ndarray) -> np.ndarray:
         """The features of the same cloud turned by pi about z: the image's columns shift by
@@ -243,6 +285,9 @@ class CylindricalGabor:
             "binarize": self.binarize,
             "pca": self.pca,
             "origin": self.origin,
+            "radius": self.radius,
+            "level": self.level,
             "sequence_length": self.sequence_length,
             "sequence_stride": self.sequence_stride,
+            "version": VERSION,
         }

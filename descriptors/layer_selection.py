@@ -67,6 +67,15 @@ class LayerSelection:
         }
 
 
+def calibration_gap(keyframes: Any) -> int:
+    """``min_index_gap`` for a session sampled with these keyframe settings: a positive must be
+    a revisit, at least a place's length of travel apart, not the next keyframe (which shares
+    most of its scans)."""
+    import math
+
+    return math.ceil(keyframes.place_length / keyframes.distance)
+
+
 def draw_triplets(
     positions: np.ndarray,
     count: int = 3000,

@@ -42,8 +42,9 @@ class MSCD(LayeredPolarContext):
         layers: Sequence[int] | None = None,
         layers_file: str | None = None,
         min_points: int = 10,
+        level: bool = True,
     ) -> None:
-        super().__init__(rings, sectors, max_radius, variant, n_layers, height_range, layers, layers_file)
+        super().__init__(rings, sectors, max_radius, variant, n_layers, height_range, layers, layers_file, level)
         if min_points < 0:
             raise ValueError("mscd: min_points must be >= 0")
         self.min_points = int(min_points)

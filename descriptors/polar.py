@@ -96,6 +96,7 @@ class LayeredPolarContext:
         height_range: Sequence[float] = (-2.0, 6.0),
         layers: Sequence[int] | None = None,
         layers_file: str | None = None,
+        level: bool = True,
     ) -> None:
         variant = variant or self.default_variant
         if variant not in VARIANTS:
@@ -115,13 +116,19 @@ class LayeredPolarContext:
             layers = sorted({int(i) for i in layers})
             if not layers or layers[0] < 0 or layers[-1] >= n_layers:
                 raise ValueError(f"{self.name}: layers must be indices in [0, {n_layers - 1}], got {layers}")
+        # Levelled on its ground first (descriptors.leveling): a pitched mount or a slope
+        # tilts the place frame differently for each driving direction.
+        self.level = bool(level)
         self.rings = int(rings)
         self.sectors = int(sectors)
         self.max_radius = float(max_radius)
         self.variant = variant
         self.n_layers = int(n_layers)
         self.height_range = (low, high)
-        # The paper's effective layers of 8 (its layers 2-4, 0-based here) when none is given.
+        # Effective layers not given: `map build` (and `map eval-recognition`) choose them on
+        # the mapping session with ``fit``; until then, and where the session has no revisit
+        # to choose from, the paper's effective layers of 8 (its layers 2-4, 0-based here).
+        self.needs_calibration = self.variant == "effective" and layers is None
         self.layers = layers if layers is not None else [i for i in (1, 2, 3) if i < self.n_layers]
 
     # -- what subclasses provide --------------------------------------------------------
@@ -140,9 +147,18 @@ class LayeredPolarContext:
             return list(self.layers)
         return list(range(1 if self.variant == "single" else self.n_layers))
 
+    def prepared(self, points: np.ndarray) -> np.ndarray:
+        """The place cloud as the grid is made of it: levelled on its ground with ``level``."""
+        if not self.level:
+            return points
+        from descriptors.leveling import level
+
+        return level(points)
+
     def layer_stack(self, points: np.ndarray) -> np.ndarray:
         """All ``n_layers`` layers ``(n_layers, rings, sectors)`` of a cloud (what layer
         selection works on), whatever the variant."""
+        points = self.prepared(points)
         flat, mask = layered_bins(
             points, self.n_layers, self.rings, self.sectors, self.max_radius, self.height_range
         )
@@ -151,7 +167,7 @@ class LayeredPolarContext:
 
     def describe(self, place: Place) -> np.ndarray:
         if self.variant == "single":
-            return self._single(place.points)
+            return self._single(self.prepared(place.points))
         stack = self.layer_stack(place.points)
         return stack if self.variant == "multi" else stack[self.layers]
 
@@ -167,10 +183,25 @@ class LayeredPolarContext:
         ``LayerSelection``."""
         from descriptors.layer_selection import select_effective_layers
 
-        selection = select_effective_layers([self.layer_stack(p.points) for p in places], positions, **options)
+        return self.fit_stacks([self.layer_stack(p.points) for p in places], positions, **options)
+
+    def fit_stacks(self, stacks: Sequence[np.ndarray], positions: np.ndarray, **options: Any):
+        """``fit`` on the places' ``layer_stack``s (what a build keeps per keyframe until the
+        session is mapped, instead of the clouds)."""
+        from descriptors.layer_selection import select_effective_layers
+
+        selection = select_effective_layers(stacks, positions, **options)
         self.layers = list(selection.layers)
         self.variant = "effective"
+        self.needs_calibration = False
         return selection
+
+    def describe_stack(self, stack: np.ndarray) -> np.ndarray:
+        """The descriptor of a place from its full ``layer_stack`` (``describe`` for the
+        multi-layer variants)."""
+        if self.variant == "single":
+            raise ValueError(f"{self.name}: the single-layer variant is not made from a layer stack")
+        return stack if self.variant == "multi" else stack[self.layers]
 
     def state(self) -> dict[str, Any]:
         return {
@@ -181,4 +212,5 @@ class LayeredPolarContext:
             "n_layers": self.n_layers,
             "height_range": list(self.height_range),
             "layers": list(self.layers),
+            "level": self.level,
         }

@@ -37,8 +37,9 @@ class ScanContext(LayeredPolarContext):
         height_range: Sequence[float] = (-2.0, 6.0),
         layers: Sequence[int] | None = None,
         layers_file: str | None = None,
+        level: bool = True,
     ) -> None:
-        super().__init__(rings, sectors, max_radius, variant, n_layers, height_range, layers, layers_file)
+        super().__init__(rings, sectors, max_radius, variant, n_layers, height_range, layers, layers_file, level)
         self.height_offset = float(height_offset)
 
     def _single(self, points: np.ndarray) -> np.ndarray:

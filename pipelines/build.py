@@ -94,6 +94,7 @@ class BuildPipeline:
         self.scan_constraints = []  # per scan: slam.odometry.degeneracy.ScanConstraint or None
         self.scan_fits: list[tuple[float | None, float | None]] = []  # per scan: inlier share, guess deviation
         self.odometry_shapes: list[np.ndarray | None] = []  # per keyframe, see OdometryUncertainty
+        self.layer_calibration: list[dict] = []  # per recognizer whose layers this session chose
 
     # -- the steps, in order -------------------------------------------------------------
     def run(self) -> dict:
@@ -125,6 +126,13 @@ class BuildPipeline:
         uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
         self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
         detector = LoopDetector(self.config.loops, self.recognizer)
+        # Recognizers whose effective layers this session chooses (``needs_calibration``) keep
+        # each place's layer stack until the session is tracked; the mapping one's loops are
+        # then detected over the keyframes in the same order (see _calibrate).
+        stacks: dict[str, list[np.ndarray]] = {
+            name: [] for name, recognizer in self.database_recognizers if getattr(recognizer, "needs_calibration", False)
+        }
+        deferred = self.database_recognizers[0][0] in stacks
         # Described, a place is only needed for ICP verification and map.db, which both
         # voxelize it coarser: keeping every place at full resolution was most of a long
         # build's memory.
@@ -156,12 +164,17 @@ class BuildPipeline:
                         continue
                     self.odometry_shapes.append(uncertainty.take(keyframe.pose))
                     with self.timer("recognition"):
-                        keyframe.descriptor = self.recognizer.describe(keyframe.place)
-                        for name, recognizer in self.database_recognizers[1:]:
-                            keyframe.stored_descriptors[name] = recognizer.describe(keyframe.place)
+                        for position, (name, recognizer) in enumerate(self.database_recognizers):
+                            if name in stacks:
+                                stacks[name].append(recognizer.layer_stack(keyframe.place.points).astype(np.float32))
+                            elif position == 0:
+                                keyframe.descriptor = recognizer.describe(keyframe.place)
+                            else:
+                                keyframe.stored_descriptors[name] = recognizer.describe(keyframe.place)
                     keyframe.place = keyframe.place.thinned(kept_place_voxel)
-                    with self.timer("loops"):
-                        self.loops.extend(detector.add(keyframe))
+                    if not deferred:
+                        with self.timer("loops"):
+                            self.loops.extend(detector.add(keyframe))
                 if scan is None:
                     break
         with self.timer("keyframes"):
@@ -170,6 +183,47 @@ class BuildPipeline:
             raise InputError(
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
+        if stacks:
+            self._calibrate(stacks)
+        if deferred:
+            with self.timer("loops"):
+                for keyframe in self.tracker.keyframes:
+                    self.loops.extend(detector.add(keyframe))
+
+    def _calibrate(self, stacks: dict[str, list[np.ndarray]]) -> None:
+        """Choose the effective layers of the recognizers in ``stacks`` on this session
+        (``fit_stacks``: the SSIM triplet selection, positives revisits by odometry at least
+        a place's length of travel apart) and describe every keyframe with them. A session
+        without a revisit keeps the recognizer's default layers, with a warning; the choice
+        is in each recognizer's state in map.db and in summary.json's ``layer_calibration``."""
+        import sys
+
+        from descriptors.layer_selection import calibration_gap
+
+        positions = np.stack([keyframe.pose[:3, 3] for keyframe in self.tracker.keyframes])
+        for position, (name, recognizer) in enumerate(self.database_recognizers):
+            if name not in stacks:
+                continue
+            with self.timer("recognition"):
+                entry: dict = {"recognizer": name, "chosen": True}
+                try:
+                    selection = recognizer.fit_stacks(
+                        stacks[name], positions, min_index_gap=calibration_gap(self.config.keyframes)
+                    )
+                    entry["triplets"] = selection.triplets
+                    entry["score"] = [round(float(v), 4) for v in selection.score]
+                except InputError as exc:
+                    entry.update(chosen=False, reason=str(exc))
+                    print(f"warning: {name}: effective layers not chosen ({exc}); using layers "
+                          f"{list(recognizer.layers)}", file=sys.stderr)
+                entry["layers"] = [int(i) for i in recognizer.layers]
+                self.layer_calibration.append(entry)
+                for keyframe, stack in zip(self.tracker.keyframes, stacks.pop(name)):
+                    descriptor = recognizer.describe_stack(stack.astype(np.float64))
+                    if position == 0:
+                        keyframe.descriptor = descriptor
+                    else:
+                        keyframe.stored_descriptors[name] = descriptor
 
     def _optimize(self) -> None:
         from pipelines.build_gnss import graph_priors
@@ -325,6 +379,7 @@ class BuildPipeline:
             "keyframes": len(self.tracker.keyframes),
             "travel_m": round(self.tracker.travel, 3),
             "recognizer": self.recognizer.name,
+            "layer_calibration": self.layer_calibration,
             "candidates": len(self.loops),
             "verified": sum(1 for e in self.loops if not np.isnan(e.fitness)),
             "accepted_loops": sum(1 for e in self.loops if e.accepted),

@@ -14,7 +14,6 @@ the ``effective`` variant.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +29,7 @@ def calibrate_layers(
     force: bool = False, progress: bool = True, **selection_options: Any,
 ):
     """Run the selection and write ``out``; returns (``LayerSelection``, recognizer label)."""
-    from descriptors.layer_selection import select_effective_layers, write_layers_file
+    from descriptors.layer_selection import calibration_gap, select_effective_layers, write_layers_file
     from pipelines.eval_recognition import make_spec_recognizer, parse_recognizer_spec
     from pipelines.places import PlaceSampler, read_reference_poses
     from pipelines.progress import progress_bar
@@ -61,7 +60,7 @@ def calibrate_layers(
             stacks.append(model.layer_stack(sample.place.points))
             positions.append(sample.position.copy())
     # Positives must be revisits, not the next keyframe (which shares most of the place's scans).
-    min_index_gap = math.ceil(config.keyframes.place_length / config.keyframes.distance)
+    min_index_gap = calibration_gap(config.keyframes)
     selection = select_effective_layers(
         stacks, np.asarray(positions), triplets=triplets, min_index_gap=min_index_gap, seed=seed,
         **selection_options,

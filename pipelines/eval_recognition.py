@@ -185,6 +185,7 @@ class DescribedSession:
     descriptors: dict[str, list[np.ndarray]] = field(default_factory=dict)
     keys: dict[str, np.ndarray] = field(default_factory=dict)
     describe_seconds: dict[str, float] = field(default_factory=dict)
+    layers: dict[str, list[int]] = field(default_factory=dict)  # per layered recognizer: the layers used
     counts: Any = None  # pipelines.places.SamplingCounts
     sampling_seconds: float = 0.0
 
@@ -196,35 +197,70 @@ def describe_session(bag: Path, poses: Path, config: LoopmapConfig, recognizers:
                      topic: str | None = None, progress: bool = False, title: str = "places"
                      ) -> DescribedSession:
     """Sample the places of ``bag`` at ``poses`` and describe each with every recognizer
-    (place clouds are dropped once described)."""
+    (place clouds are dropped once described; effective layers still to choose are chosen on
+    this session, see ``describe_samples``)."""
+    from descriptors.layer_selection import calibration_gap
     from pipelines.places import PlaceSampler, read_reference_poses
     from pipelines.progress import progress_bar
 
     reference = read_reference_poses(poses)
     sampler = PlaceSampler(bag, reference, config, topic=topic)
+    start = time.perf_counter()
+    with progress_bar(f"{title}: {Path(bag).parent.name}/{Path(bag).name}", len(sampler), progress) as bar:
+        session = describe_samples(sampler.samples(bar.advance), recognizers, bag, reference,
+                                   calibration_gap(config.keyframes))
+    session.sampling_seconds = time.perf_counter() - start - sum(session.describe_seconds.values())
+    session.counts = sampler.counts  # the sampler raised already if no scan had a pose
+    return session
+
+
+def describe_samples(samples, recognizers: dict[str, Any], bag: Path, reference: Any,
+                     calibration_gap: int | None = None) -> DescribedSession:
+    """Describe ``pipelines.places.PlaceSample``s (any iterable, in stamp order) with every
+    recognizer; the place clouds are not kept. ``sampling_seconds`` and ``counts`` are the
+    caller's to fill.
+
+    A recognizer that wants its effective layers chosen (``needs_calibration``: effective
+    variant, no layers given) has them chosen on these places, as `map build` chooses them on
+    its mapping session: ``fit_stacks`` on the places' layer stacks, positives revisits at
+    least ``calibration_gap`` places apart; a session without a revisit keeps the default
+    layers. Describe the database session first: the query session then uses its layers.
+    """
     session = DescribedSession(Path(bag), reference)
     stamps, positions = [], []
     descriptors: dict[str, list[np.ndarray]] = {label: [] for label in recognizers}
     keys: dict[str, list[np.ndarray]] = {label: [] for label in recognizers}
     seconds = dict.fromkeys(recognizers, 0.0)
-    start = time.perf_counter()
-    with progress_bar(f"{title}: {Path(bag).parent.name}/{Path(bag).name}", len(sampler), progress) as bar:
-        for sample in sampler.samples(bar.advance):
-            stamps.append(sample.stamp_ns)
-            positions.append(sample.position.copy())
-            for label, recognizer in recognizers.items():
-                tic = time.perf_counter()
+    stacks = {label: [] for label, r in recognizers.items() if getattr(r, "needs_calibration", False)}
+    for sample in samples:
+        stamps.append(sample.stamp_ns)
+        positions.append(sample.position.copy())
+        for label, recognizer in recognizers.items():
+            tic = time.perf_counter()
+            if label in stacks:
+                stacks[label].append(recognizer.layer_stack(sample.place.points))
+            else:
                 descriptor = recognizer.describe(sample.place)
-                key = np.asarray(recognizer.retrieval_key(descriptor), dtype=np.float32)
-                seconds[label] += time.perf_counter() - tic
                 descriptors[label].append(descriptor)
-                keys[label].append(key)
-    session.sampling_seconds = time.perf_counter() - start - sum(seconds.values())
-    session.counts = sampler.counts  # the sampler raised already if no scan had a pose
+                keys[label].append(np.asarray(recognizer.retrieval_key(descriptor), dtype=np.float32))
+            seconds[label] += time.perf_counter() - tic
     session.stamps_ns = np.asarray(stamps, dtype=np.int64)
-    session.positions = np.asarray(positions, dtype=np.float64)
+    session.positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    for label, layer_stacks in stacks.items():
+        recognizer = recognizers[label]
+        tic = time.perf_counter()
+        try:
+            recognizer.fit_stacks(layer_stacks, session.positions, min_index_gap=calibration_gap or 0)
+        except InputError:
+            pass  # no revisit (or too few places): the default layers stay
+        for stack in layer_stacks:
+            descriptor = recognizer.describe_stack(stack)
+            descriptors[label].append(descriptor)
+            keys[label].append(np.asarray(recognizer.retrieval_key(descriptor), dtype=np.float32))
+        seconds[label] += time.perf_counter() - tic
+    session.layers = {label: list(r.layers) for label, r in recognizers.items() if hasattr(r, "layer_stack")}
     session.descriptors = descriptors
-    session.keys = {label: np.stack(k) for label, k in keys.items()}
+    session.keys = {label: np.stack(k) if k else np.zeros((0, 0), dtype=np.float32) for label, k in keys.items()}
     session.describe_seconds = seconds
     return session
 
@@ -239,7 +275,8 @@ class Retrieval:
     query_seconds: float
 
 
-def sequence_keys(recognizer, descriptors: list[np.ndarray], keys: np.ndarray, direction: int) -> np.ndarray:
+def sequence_keys(recognizer, descriptors: list[np.ndarray], keys: np.ndarray, direction: int,
+                  opposite_offset: int = 0) -> np.ndarray:
     """(P, D') retrieval keys of every place's sequence (``slam.sequences``); a place
     whose sequence leaves the session uses its own key repeated, which keeps the dimension
     and the distance scale (``compare_sequences`` then compares the places alone)."""
@@ -249,17 +286,19 @@ def sequence_keys(recognizer, descriptors: list[np.ndarray], keys: np.ndarray, d
     if length == 0:
         return keys
     repeated = np.tile(keys, (1, length + 1)) / np.sqrt(length + 1)
-    rows = [sequence_key(recognizer, descriptors, index, direction) for index in range(len(descriptors))]
+    rows = [sequence_key(recognizer, descriptors, index, direction, opposite_offset) for index in range(len(descriptors))]
     return np.stack([row if row is not None else repeated[i] for i, row in enumerate(rows)]).astype(np.float32)
 
 
 def retrieve(recognizer, db: DescribedSession, query: DescribedSession, label: str, top_k: int,
-             excluded: np.ndarray | None) -> Retrieval:
+             excluded: np.ndarray | None, opposite_offset: int = 0) -> Retrieval:
     """faiss top-k over the database keys, then re-rank by ``recognizer.compare`` (by
     ``compare_sequences`` for a recognizer that matches sequences of places: the database
     then holds each place's sequence in both directions, for opposite-direction revisits).
 
-    ``excluded``: (Q, D) bool, database places a query must not retrieve (same session).
+    ``excluded``: (Q, D) bool, database places a query must not retrieve (same session);
+    ``opposite_offset``: the database side of an opposite-direction sequence starts that many
+    places further on (``slam.sequences``).
     """
     from slam.retrieval import KeyIndex
     from slam.sequences import BACKWARD, FORWARD, compare_sequences, sequence_settings
@@ -268,7 +307,7 @@ def retrieve(recognizer, db: DescribedSession, query: DescribedSession, label: s
     matches_sequences = sequence_settings(recognizer)[0] > 0
     query_keys = sequence_keys(recognizer, query_descriptors, query.keys[label], FORWARD)
     directions = (FORWARD, BACKWARD) if matches_sequences else (FORWARD,)
-    db_keys = [sequence_keys(recognizer, db_descriptors, db.keys[label], d) for d in directions]
+    db_keys = [sequence_keys(recognizer, db_descriptors, db.keys[label], d, opposite_offset) for d in directions]
     index = KeyIndex(db_keys[0].shape[1])
     for item in range(len(db)):
         for d, keys in enumerate(db_keys):
@@ -286,7 +325,8 @@ def retrieve(recognizer, db: DescribedSession, query: DescribedSession, label: s
                 found.append(item)
         found = found[:top_k]
         if matches_sequences:
-            scored = [(compare_sequences(recognizer, query_descriptors, q, db_descriptors, i)[0], i) for i in found]
+            scored = [(compare_sequences(recognizer, query_descriptors, q, db_descriptors, i, opposite_offset)[0], i)
+                      for i in found]
         else:
             scored = [(recognizer.compare(query_descriptors[q], db_descriptors[i])[0], i) for i in found]
         scored.sort(key=lambda item: item[0])
@@ -303,6 +343,9 @@ class EvaluationSettings:
     radius: float = 1.5
     exclude_window_s: float = 30.0
     topic: str | None = None
+    # Database side of opposite-direction sequences this many places on (slam.sequences);
+    # None: place_length / keyframe distance of the config.
+    opposite_offset: int | None = None
 
 
 def _same_session(db_bag: Path, query_bag: Path) -> bool:
@@ -319,6 +362,12 @@ def evaluate_recognition(
     from pipelines.output import check_output_dir
 
     settings = settings or EvaluationSettings()
+    if settings.opposite_offset is None:
+        from dataclasses import replace
+
+        from descriptors.layer_selection import calibration_gap
+
+        settings = replace(settings, opposite_offset=calibration_gap(config.keyframes))
     if settings.top_k < max(RECALL_AT):
         raise InputError(f"--top-k must be at least {max(RECALL_AT)} for Recall@{max(RECALL_AT)}")
     if not specs:
@@ -340,57 +389,9 @@ def evaluate_recognition(
     else:
         query = describe_session(query_bag, query_poses, config, recognizers, settings.topic, progress, "queries")
 
-    gap_s = np.abs(query.stamps_ns[:, None] - db.stamps_ns[None, :]) * 1e-9
-    excluded = gap_s < settings.exclude_window_s if same_session else None
-    separation = np.linalg.norm(query.positions[:, None, :] - db.positions[None, :, :], axis=2)
-    reachable = separation <= settings.radius
-    if excluded is not None:
-        reachable &= ~excluded
-    has_true_match = reachable.any(axis=1)
-
-    results: dict[str, dict[str, Any]] = {}
-    per_query_rows: list[list[Any]] = []
-    curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    pr_curves: dict[str, dict[str, list[float]]] = {}
-    for label, recognizer in recognizers.items():
-        retrieval = retrieve(recognizer, db, query, label, settings.top_k, excluded)
-        valid = retrieval.ranked_ids >= 0
-        errors = np.where(valid, separation[np.arange(len(query))[:, None], np.maximum(retrieval.ranked_ids, 0)], np.inf)
-        recalls = recall_at_n(errors, has_true_match, RECALL_AT, settings.radius)
-        top1_correct = errors[:, 0] <= settings.radius
-        precision, recall, thresholds = precision_recall_curve(
-            retrieval.ranked_distances[:, 0], top1_correct, int(has_true_match.sum())
-        )
-        curves[label] = (precision, recall)
-        described = len(db) + (0 if query is db else len(query))
-        describe_total = db.describe_seconds[label] + (0.0 if query is db else query.describe_seconds[label])
-        results[label] = {
-            "recognizer": recognizer.name,
-            "options": specs[labels.index(label)].options,
-            **{f"recall@{n}": _rounded(recalls[n]) for n in RECALL_AT},
-            "max_recall_at_precision_1": round(max_recall_at_full_precision(precision, recall), 4)
-            if has_true_match.any() else None,
-            "descriptor_ms": round(1000 * describe_total / max(described, 1), 3),
-            "query_ms": round(1000 * retrieval.query_seconds / max(len(query), 1), 3),
-            "db_places": len(db),
-            "query_places": len(query),
-            "queries_with_true_match": int(has_true_match.sum()),
-            "top1_correct": int(top1_correct[has_true_match].sum()),
-        }
-        pr_curves[label] = {
-            "precision": [round(float(v), 4) for v in precision],
-            "recall": [round(float(v), 4) for v in recall],
-            "threshold": [round(float(v), 6) for v in thresholds],
-        }
-        for q in range(len(query)):
-            top = int(retrieval.ranked_ids[q, 0])
-            per_query_rows.append([
-                label, q, _seconds(query.stamps_ns[q]), top, "" if top < 0 else _seconds(db.stamps_ns[top]),
-                "" if top < 0 else f"{retrieval.ranked_distances[q, 0]:.5f}",
-                "" if top < 0 else f"{errors[q, 0]:.3f}",
-                f"{np.min(np.where(excluded[q], np.inf, separation[q])) if excluded is not None else separation[q].min():.3f}",
-                int(has_true_match[q]), int(bool(top1_correct[q])),
-            ])
+    results, pr_curves, per_query_rows, curves, has_true_match = score_recognizers(
+        recognizers, {spec.label: spec.options for spec in specs}, db, query, same_session, settings
+    )
 
     protocol = {
         "db": str(db_bag), "db_poses": str(db_poses), "db_pose_frame": db.reference.frame,
@@ -411,6 +412,67 @@ def evaluate_recognition(
     }
     _write_outputs(out_dir, force, results, protocol, pr_curves, per_query_rows, curves)
     return results, protocol
+
+
+def score_recognizers(recognizers: dict[str, Any], options: dict[str, dict[str, Any]], db: DescribedSession,
+                      query: DescribedSession, same_session: bool, settings: EvaluationSettings):
+    """Retrieve every query place in the database with each recognizer and score it: returns
+    (per-label results, per-label precision-recall curves, ``queries.csv`` rows, per-label
+    (precision, recall) arrays, (Q,) has-a-true-match mask). ``query is db`` for one session."""
+    gap_s = np.abs(query.stamps_ns[:, None] - db.stamps_ns[None, :]) * 1e-9
+    excluded = gap_s < settings.exclude_window_s if same_session else None
+    separation = np.linalg.norm(query.positions[:, None, :] - db.positions[None, :, :], axis=2)
+    reachable = separation <= settings.radius
+    if excluded is not None:
+        reachable &= ~excluded
+    has_true_match = reachable.any(axis=1)
+
+    results: dict[str, dict[str, Any]] = {}
+    per_query_rows: list[list[Any]] = []
+    curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    pr_curves: dict[str, dict[str, list[float]]] = {}
+    for label, recognizer in recognizers.items():
+        retrieval = retrieve(recognizer, db, query, label, settings.top_k, excluded, settings.opposite_offset or 0)
+        valid = retrieval.ranked_ids >= 0
+        errors = np.where(valid, separation[np.arange(len(query))[:, None], np.maximum(retrieval.ranked_ids, 0)], np.inf)
+        recalls = recall_at_n(errors, has_true_match, RECALL_AT, settings.radius)
+        top1_correct = errors[:, 0] <= settings.radius
+        precision, recall, thresholds = precision_recall_curve(
+            retrieval.ranked_distances[:, 0], top1_correct, int(has_true_match.sum())
+        )
+        curves[label] = (precision, recall)
+        described = len(db) + (0 if query is db else len(query))
+        describe_total = db.describe_seconds[label] + (0.0 if query is db else query.describe_seconds[label])
+        results[label] = {
+            "recognizer": recognizer.name,
+            "options": options[label],
+            **{f"recall@{n}": _rounded(recalls[n]) for n in RECALL_AT},
+            "max_recall_at_precision_1": round(max_recall_at_full_precision(precision, recall), 4)
+            if has_true_match.any() else None,
+            "descriptor_ms": round(1000 * describe_total / max(described, 1), 3),
+            "query_ms": round(1000 * retrieval.query_seconds / max(len(query), 1), 3),
+            "db_places": len(db),
+            "query_places": len(query),
+            "queries_with_true_match": int(has_true_match.sum()),
+            "top1_correct": int(top1_correct[has_true_match].sum()),
+            "layers": db.layers.get(label),
+        }
+        pr_curves[label] = {
+            "precision": [round(float(v), 4) for v in precision],
+            "recall": [round(float(v), 4) for v in recall],
+            "threshold": [round(float(v), 6) for v in thresholds],
+        }
+        for q in range(len(query)):
+            top = int(retrieval.ranked_ids[q, 0])
+            per_query_rows.append([
+                label, q, _seconds(query.stamps_ns[q]), top, "" if top < 0 else _seconds(db.stamps_ns[top]),
+                "" if top < 0 else f"{retrieval.ranked_distances[q, 0]:.5f}",
+                "" if top < 0 else f"{errors[q, 0]:.3f}",
+                f"{np.min(np.where(excluded[q], np.inf, separation[q])) if excluded is not None else separation[q].min():.3f}",
+                int(has_true_match[q]), int(bool(top1_correct[q])),
+            ])
+
+    return results, pr_curves, per_query_rows, curves, has_true_match
 
 
 def _rounded(value: float | None) -> float | None:

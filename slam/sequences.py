@@ -11,6 +11,14 @@ per-place descriptors in traversal order, so they work for any recognizer, for o
 Members are listed in query order: ``[place t - k*s, ..., place t]``. For the database side
 of an opposite-direction traversal the candidate's *following* places take their turn:
 ``[place j + k*s, ..., place j]`` (the query's older places were seen later by the database).
+
+``opposite_offset`` (m places) shifts that database side by a place's length:
+``[place j + m + k*s, ..., place j + m]``. A place holds the travel *before* its keyframe, so
+a revisit driven the other way holds the stretch the database saw *after* keyframe j, which is
+what the database place m keyframes further on holds (m = place_length / keyframe distance).
+For a method whose image is centred on the cloud (cylindrical Gabor's centroid) that is the
+place to compare with; the match is still reported as j, the database place at the query's
+position.
 """
 
 from __future__ import annotations
@@ -29,11 +37,13 @@ def sequence_settings(recognizer: Recognizer) -> tuple[int, int]:
     return int(getattr(recognizer, "sequence_length", 0)), max(1, int(getattr(recognizer, "sequence_stride", 1)))
 
 
-def sequence_members(index: int, count: int, length: int, stride: int, direction: int = FORWARD) -> list[int] | None:
+def sequence_members(index: int, count: int, length: int, stride: int, direction: int = FORWARD,
+                     opposite_offset: int = 0) -> list[int] | None:
     """Indices of the sequence ending at ``index``, in query order; ``None`` when it would
     leave ``[0, count)``. ``direction=BACKWARD`` takes the following places (database side of
-    an opposite traversal)."""
-    members = [index - direction * step * stride for step in range(length, -1, -1)]
+    an opposite traversal), ``opposite_offset`` places further on (module docstring)."""
+    start = index + (opposite_offset if direction == BACKWARD else 0)
+    members = [start - direction * step * stride for step in range(length, -1, -1)]
     if min(members) < 0 or max(members) >= count:
         return None
     return members
@@ -45,13 +55,14 @@ def stack_sequence(descriptors: Sequence[np.ndarray], members: Sequence[int]) ->
 
 
 def sequence_key(
-    recognizer: Recognizer, descriptors: Sequence[np.ndarray], index: int, direction: int = FORWARD
+    recognizer: Recognizer, descriptors: Sequence[np.ndarray], index: int, direction: int = FORWARD,
+    opposite_offset: int = 0,
 ) -> np.ndarray | None:
     """Concatenated retrieval keys of the sequence ending at ``index`` (divided by the
     square root of its size, so distances stay on the single-place scale); ``None`` when the
     sequence leaves the list. With ``sequence_length == 0`` it is the place's own key."""
     length, stride = sequence_settings(recognizer)
-    members = sequence_members(index, len(descriptors), length, stride, direction)
+    members = sequence_members(index, len(descriptors), length, stride, direction, opposite_offset)
     if members is None:
         return None
     keys = [recognizer.retrieval_key(descriptors[i]) for i in members]
@@ -64,6 +75,7 @@ def compare_sequences(
     query_index: int,
     database: Sequence[np.ndarray],
     candidate_index: int,
+    opposite_offset: int = 0,
 ) -> tuple[float, float | None, int]:
     """(distance, yaw, direction) of the query's sequence against the candidate's, the better
     of the same-direction and the opposite-direction pairing. When no full sequence fits (at
@@ -80,7 +92,7 @@ def compare_sequences(
     query = stack_sequence(queries, query_members)
     best: tuple[float, float | None, int] | None = None
     for direction in (FORWARD, BACKWARD):
-        members = sequence_members(candidate_index, len(database), length, stride, direction)
+        members = sequence_members(candidate_index, len(database), length, stride, direction, opposite_offset)
         if members is None:
             continue
         candidate = stack_sequence(database, members)

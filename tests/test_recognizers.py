@@ -84,13 +84,14 @@ def test_column_shift_recovers_the_yaw_of_a_rotated_real_scan(kitti_scan: np.nda
     assert _yaw_error(estimated, yaw) <= 2 * np.pi / recognizer.sectors
 
 
-def test_cylindrical_gabor_pca_matches_an_opposite_viewpoint(kitti_scan: np.ndarray) -> None:
+def test_cylindrical_gabor_pca_matches_an_opposite_viewpoint(kitti_scan: np.ndarray, real_data: Path) -> None:
     """The same cloud turned by pi (a revisit driven the other way), 0.3 m aside: with PCA the
-    descriptors agree and the yaw comes out near pi; without PCA the image is half a turn off."""
+    descriptors agree and the yaw comes out near pi; without PCA the image is half a turn off.
+    An unrelated real place (KITTI frame 198, ~100 m away) gives the scale of "different"."""
     turned = transform_points(np.linalg.inv(yaw_rotation(np.pi)), kitti_scan) + [0.3, 0.2, 0.0]
     with_pca = make_recognizer("cylindrical-gabor")
     without = make_recognizer("cylindrical-gabor", {"pca": False})
-    other = _place(kitti_scan[kitti_scan[:, 0] > -5.0])  # a different cloud, for scale
+    other = _place(_kitti(real_data, "pairs/000198.bin"))
     d_pca, yaw = with_pca.compare(with_pca.describe(_place(turned)), with_pca.describe(_place(kitti_scan)))
     d_plain, _ = without.compare(without.describe(_place(turned)), without.describe(_place(kitti_scan)))
     d_other, _ = with_pca.compare(with_pca.describe(other), with_pca.describe(_place(kitti_scan)))

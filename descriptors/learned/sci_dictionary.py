@@ -245,8 +245,10 @@ class SCIDictionary(LearnedRecognizer):
 
         if not hasattr(self, "_scan_context"):
             h = self.hyper
+            # Unlevelled, as the models so far were trained (levelling is not a hyperparameter yet).
             self._scan_context = ScanContext(rings=int(h["rings"]), sectors=int(h["sectors"]),
-                                             max_radius=float(h["max_radius"]), height_offset=float(h["height_offset"]))
+                                             max_radius=float(h["max_radius"]), height_offset=float(h["height_offset"]),
+                                             level=False)
         return self._scan_context
 
     @property

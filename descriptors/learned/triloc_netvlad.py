@@ -176,8 +176,9 @@ class TriLocNetVLAD(LearnedRecognizer):
             from descriptors.mscd import MSCD
 
             h = self.hyper
+            # Unlevelled, as the models so far were trained (levelling is not a hyperparameter yet).
             self._context = MSCD(h["rings"], h["sectors"], h["max_radius"], h["variant"], h["n_layers"],
-                                 h["height_range"], layers=h["layers"], min_points=h["min_points"])
+                                 h["height_range"], layers=h["layers"], min_points=h["min_points"], level=False)
         return self._context
 
     @property

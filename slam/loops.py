@@ -134,7 +134,12 @@ class LoopDetector:
 
     def _accepted_neighbour(self, query_id: int, match_id: int) -> LoopEdge | None:
         spacing = self.config.min_loop_spacing
+        # Accepted in keyframe order, so newest last: the search stops at the first loop whose
+        # query is more than ``spacing`` back, and costs the few near ones, not every loop so far
+        # (which grew with the session: quadratic over an hour in one block).
         for accepted in reversed(self._accepted):
+            if accepted.query_id < query_id - spacing:
+                break
             if abs(accepted.query_id - query_id) <= spacing and abs(accepted.match_id - match_id) <= spacing:
                 return accepted
         return None

@@ -396,6 +396,16 @@ def test_every_drawn_value_lies_in_its_documented_range() -> None:
     assert not missing, f"docs/simulator.md does not list {missing}"
 
 
+def test_every_corpus_seed_builds_its_world_and_route() -> None:
+    """The randomized corpus's fixed seeds (benchmarks/bench_corpus.py, 1001-1040) and 20 more
+    each make a world and a drivable route (seed 1023's small office ring once left no room for
+    its courtyard planters and stopped the corpus)."""
+    from slam.simulator.scenario import random_scenario
+
+    for seed in [*range(1001, 1041), *range(20)]:
+        assert Simulation(random_scenario(seed).resolved()).n_scans >= 150, seed
+
+
 @pytest.mark.parametrize("seed", [1, 4, 22])  # a vineyard with a Livox at 20 Hz and no per-point
 def test_random_scenarios_build_and_cast(seed: int) -> None:  # time; a hand-held orchard; an office with people
     from slam.simulator.scenario import random_scenario

@@ -1012,7 +1012,9 @@ def build_indoor(layout: IndoorLayout, seed: int) -> World:
             mullions = np.arange(-atrium_half + 0.6, atrium_half - 0.3, 1.2)
             builder.add(mesh.boxes(np.column_stack([mullions, np.full(len(mullions), y_wall), np.full(len(mullions), H / 2)]),
                                    np.array([0.06, 0.08, H])), METAL)
-            for _ in range(4):
+            # Planters in the courtyard, where it has room for one (a small ring's has none).
+            room = core_depth > 2.0 and atrium_half > 1.5
+            for _ in range(4 if room else 0):
                 c = np.array([rng.uniform(-atrium_half + 1.5, atrium_half - 1.5), rng.uniform(core_back + 1.0, iy - 1.0)])
                 builder.add(mesh.cylinders(np.array([[*c, 0.0]]), np.array([[*c, 0.5]]), 0.35, sides=10), CONCRETE)
                 builder.add(mesh.cylinders(np.array([[*c, 0.5]]), np.array([[*c, rng.uniform(1.8, 2.4)]]), 0.05, sides=6), WOOD)

@@ -470,7 +470,14 @@ def main() -> None:
     }
     rows = []
     for bag in bags:
-        prepare(bag, map_cli)
+        try:
+            prepare(bag, map_cli)
+        except subprocess.CalledProcessError as error:
+            # A scenario the simulator cannot make is the simulator's bug, not a bag: named
+            # here and in corpus.json, and the corpus goes on.
+            print(f"[{bag.name}] not simulated: {error}", flush=True)
+            header.setdefault("not_simulated", []).append(bag.name)
+            continue
         records = {}
         for system in systems:
             run_dir = args.work / "runs" / bag.name / system

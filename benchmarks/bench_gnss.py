@@ -12,7 +12,7 @@ through the build's ENU frame and its true position (the simulator's world frame
 frame of world.json's origin).
 
 Indoor (indoor preset): two laps of a small office ring, built with ``graph.floor`` off and
-flat; z drift is the largest |z error| of a scan in the world frame (up), unaligned.
+flat; z drift is the |z error| (world up, unaligned) of the last scan and the largest.
 """
 
 from __future__ import annotations
@@ -79,14 +79,15 @@ def georeferenced_error(session: Path, out: Path, summary: dict) -> np.ndarray:
     return np.linalg.norm(estimated - truth, axis=1)
 
 
-def z_drift(session: Path, out: Path) -> float:
+def z_drift(session: Path, out: Path) -> tuple[float, float]:
+    """(|z error| of the last scan, largest |z error|) in the world frame (m), unaligned."""
     from slam.trajectory import read_tum
 
     stamps, poses = read_tum(out / "trajectory.tum")
     gt_stamps, gt_poses = read_tum(session / "ground_truth.tum")
     index = np.clip(np.searchsorted(gt_stamps, stamps), 0, len(gt_stamps) - 1)
     error = world_positions(session, poses)[:, 2] - world_positions(session, gt_poses[index])[:, 2]
-    return float(np.max(np.abs(error)))
+    return float(abs(error[-1])), float(np.max(np.abs(error)))
 
 
 def main() -> None:
@@ -96,7 +97,8 @@ def main() -> None:
     parser.add_argument("--rows", type=int, default=4)
     parser.add_argument("--row-length", type=float, default=40.0)
     parser.add_argument("--cruises", type=int, default=2)
-    parser.add_argument("--ring-length", type=float, default=20.0)
+    parser.add_argument("--ring-length", type=float, default=24.0)
+    parser.add_argument("--ring-width", type=float, default=14.0)
     parser.add_argument("--skip-orchard", action="store_true")
     parser.add_argument("--skip-indoor", action="store_true")
     parser.add_argument("--reuse", action="store_true", help="reuse builds already in --work (same code only)")
@@ -138,18 +140,19 @@ def main() -> None:
     if not args.skip_indoor:
         office = work / "indoor"
         simulate(office, "indoor", ["--seed", str(args.seed), "--cruises", "2", "--ring-length", str(args.ring_length),
-                                    "--ring-width", "10"])
+                                    "--ring-width", str(args.ring_width)])
         length = json.loads((office / "world.json").read_text())["driven_length_m"]
         for floor in ("off", "flat"):
             out = work / f"build_indoor_{floor}"
             summary = build(office, out, {"preset": "indoor", "graph": {"floor": floor}}, args.reuse)
             rows.append((
                 f"indoor 2 laps {length:.0f} m, floor {floor}", str(summary["scans"]), "-", "-",
-                f"{summary['ground_truth']['optimized_ate_rmse_m']:.3f}", "-", f"{z_drift(office, out):.3f}",
+                f"{summary['ground_truth']['optimized_ate_rmse_m']:.3f}", "-",
+                "{:.3f} / {:.3f}".format(*z_drift(office, out)),
             ))
             print(" | ".join(rows[-1]), flush=True)
     header = ("case", "scans", "epochs fixed/float/none/multipath", "outliers listed", "ATE RMSE (m)",
-              "georef error RMSE / max (m)", "max z error (m)")
+              "georef error RMSE / max (m)", "z error end / max (m)")
     print("\n| " + " | ".join(header) + " |")
     print("|" + "---|" * len(header))
     for row in rows:

@@ -15,3 +15,8 @@ loops:
   temporal_consistency: 3
   verification:
     drift_fraction: 0.02
+# One flat floor per map: a ground-plane factor per keyframe holds its height and tilt to the
+# floor it sees (z error after two laps of an office ring 0.091 -> 0.009 m, docs/benchmarks.md,
+# GNSS and flat floors); `graph: {floor: off}` for ramps, stairs or several storeys.
+graph:
+  floor: flat

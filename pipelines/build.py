@@ -234,7 +234,7 @@ class BuildPipeline:
             # GNSS fixes screened against the odometry, floor planes (none by default).
             self.priors = graph_priors(
                 self.config, self.gnss_fixes, self.scan_stamps, self.scan_poses, self.tracker.keyframes,
-                self.keyframe_odometry, self.odometry_shapes,
+                self.keyframe_odometry, self.odometry_shapes, self.tracker.segments,
             )
             self.graph = optimize(
                 self.keyframe_odometry, self.loops, self.config.graph, self.config.loops.verification,

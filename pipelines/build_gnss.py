@@ -29,15 +29,15 @@ class GraphPriors:
 
 
 def graph_priors(config: LoopmapConfig, fixes, scan_stamps, scan_poses, keyframes, keyframe_poses,
-                 odometry_shapes) -> GraphPriors:
+                 odometry_shapes, segments=()) -> GraphPriors:
     """The GNSS priors (screened for outliers against the odometry) and the floor planes."""
     priors = GraphPriors()
     if config.graph.floor == "flat":
         from slam.floor import floor_planes
 
-        priors.floor = floor_planes(keyframes, keyframe_poses)
+        priors.floor = floor_planes(keyframes, keyframe_poses, segments)
         if not priors.floor:
-            priors.warnings.append("graph.floor is flat but the first keyframe sees no floor: no floor factors")
+            priors.warnings.append("graph.floor is flat but none of the first keyframes sees a floor: no floor factors")
     if fixes is None:
         return priors
     from slam.gnss import gnss_priors, screen_outliers

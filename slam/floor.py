@@ -1,5 +1,7 @@
-"""The floor each keyframe sees: a plane fitted to its place's points below the sensor, for
-the pose graph's floor factors (``graph.floor: flat``, ``slam.graph.FloorPlane``)."""
+"""The floor each keyframe sees: a plane fitted to its own scans' points below the sensor (its
+segments: the metre of travel up to the next keyframe, not the place's many metres, whose
+odometry drift would tilt the floor), for the pose graph's floor factors (``graph.floor:
+flat``, ``slam.graph.FloorPlane``)."""
 
 from __future__ import annotations
 
@@ -8,10 +10,11 @@ from typing import Sequence
 import numpy as np
 
 from slam.graph import FloorPlane
+from slam.keyframes import Segment
 from slam.types import Keyframe
 
 FLOOR_RADIUS_M = 6.0  # the floor near the sensor: the least bent by odometry drift in the place
-MIN_FLOOR_POINTS = 100
+MIN_FLOOR_POINTS = 30  # a build keeps places at the verification voxel (0.4 m indoors): sparse floors
 MAX_TILT_DEG = 35.0  # from the expected up: a steeper plane is a wall or a ramp, not this floor
 
 
@@ -54,10 +57,17 @@ def fit_floor(points: np.ndarray, expected_up: np.ndarray, seed: int = 0) -> tup
     return (normal, sensor_height) if sensor_height > 0 else None
 
 
-def floor_planes(keyframes: Sequence[Keyframe], poses: np.ndarray) -> list[FloorPlane]:
-    """The floor of every keyframe whose place shows one, the first keyframe's first (without
-    it there is no reference: an empty list). The expected up is the first keyframe's sensor
-    z, carried to the others by their (odometry) ``poses``."""
+MAX_REFERENCE_KEYFRAME = 5  # the reference floor: one of the first keyframes, or none
+
+
+def floor_planes(keyframes: Sequence[Keyframe], poses: np.ndarray, segments: Sequence[Segment]) -> list[FloorPlane]:
+    """The floor of every keyframe whose place shows one; the first of them (the reference,
+    one of the first ``MAX_REFERENCE_KEYFRAME`` keyframes, or no planes at all) first. The
+    expected up is the first keyframe's sensor z, carried to the others by their (odometry)
+    ``poses``."""
+    own: dict[int, list[np.ndarray]] = {}
+    for segment in segments:
+        own.setdefault(segment.keyframe_id, []).append(np.asarray(segment.points, dtype=np.float64))
     planes: list[FloorPlane] = []
     reference_up = None
     for i, keyframe in enumerate(keyframes):
@@ -65,13 +75,14 @@ def floor_planes(keyframes: Sequence[Keyframe], poses: np.ndarray) -> list[Floor
             expected = np.array([0.0, 0.0, 1.0])
         else:
             expected = poses[i, :3, :3].T @ reference_up
-        fit = fit_floor(np.asarray(keyframe.place.points, dtype=np.float64), expected, seed=i)
+        points = own.get(keyframe.id)
+        fit = fit_floor(np.concatenate(points), expected, seed=i) if points else None
         if fit is None:
-            if i == 0:
+            if reference_up is None and i + 1 >= MAX_REFERENCE_KEYFRAME:
                 return []
             continue
         normal, height = fit
         if reference_up is None:
-            reference_up = poses[0, :3, :3] @ normal
+            reference_up = poses[i, :3, :3] @ normal
         planes.append(FloorPlane(i, normal, height))
     return planes

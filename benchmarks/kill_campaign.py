@@ -7,7 +7,8 @@ Inputs: 12 thinned real Ouster scans (``shared/data/real/balm_ouster``) for buil
 build's map.db twice, or the bag twice: built in merge's scratch folder) and relocalize (the
 bag against the build's map.db); a small simulated orchard with revisits for train. Each
 command first runs to the end once: its output is the reference and its wall time bounds the
-kill moment, drawn uniformly in [0, that time] (seeded). Half of the kills replace a
+kill moment, drawn uniformly in [0, 0.8 x that time] (seeded; runs are faster than the
+first, cold one). Half of the kills replace a
 previous output (``--force``), marked so that it can be told from a new one.
 
 After each kill (and once the cleanup watchers of ``slam.leftovers`` are done) the output is
@@ -46,8 +47,9 @@ EXPECTED = {
                "config.yaml", "summary.json"), ("trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "map.db")),
     "merge": (("map.db", "map.ply", "merge.json", "report.html"), ("map.db", "map.ply")),
     "merge-bags": (("map.db", "map.ply", "merge.json", "report.html"), ()),
+    # relocalization.csv has each query's time_ms: whole when it has the reference's rows.
     "relocalize": (("relocalized.tum", "relocalization.csv", "odometry.tum", "summary.json"),
-                   ("relocalized.tum", "relocalization.csv", "odometry.tum")),
+                   ("relocalized.tum", "odometry.tum")),
 }
 
 
@@ -113,6 +115,8 @@ def _outcome(kind: str, out: Path, previous: dict[str, bytes] | None, reference:
         return "partial"
     if any(now[name] != (reference / name).read_bytes() for name in same):
         return "partial"
+    if kind == "relocalize" and now["relocalization.csv"].count(b"\n") != (reference / "relocalization.csv").read_bytes().count(b"\n"):
+        return "partial"
     if "map.db" in now:
         from slam.database import open_database
 
@@ -136,6 +140,8 @@ def prepare(root: Path) -> dict[str, dict]:
     from slam.types import Scan
     from pipelines.simulate import run_simulate
 
+    shutil.rmtree(root, ignore_errors=True)
+    root.mkdir(parents=True)
     scans = [Scan(s.index, s.stamp_ns, s.points[::4], s.intensity[::4]) for s in itertools.islice(open_source(BALM_BAG), 12)]
     write_bag(root / "bag", scans)
     sim = root / "sim"
@@ -159,6 +165,7 @@ def prepare(root: Path) -> dict[str, dict]:
 
 
 def kill_once(kind: str, spec: dict, work: Path, rng: random.Random, force: bool) -> dict:
+    shutil.rmtree(work, ignore_errors=True)  # a resumed campaign's interrupted run
     work.mkdir(parents=True)
     out = work / ("m.safetensors" if kind == "train" else "out")
     previous = None
@@ -175,7 +182,7 @@ def kill_once(kind: str, spec: dict, work: Path, rng: random.Random, force: bool
             (out / "mark").write_text("previous")
         previous = _snapshot(out)
     shm = set(os.listdir("/dev/shm"))
-    delay = rng.uniform(0.0, spec["seconds"])
+    delay = rng.uniform(0.0, 0.8 * spec["seconds"])
     process = _map(*spec["args"], "--out", str(out), *(["--force"] if force else []))
     try:
         process.wait(timeout=delay)
@@ -197,22 +204,29 @@ def main() -> None:
     parser.add_argument("--kills", type=int, default=52)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "kill_campaign")
+    parser.add_argument("--resume", type=Path, help="the stderr of an interrupted campaign (same seed): its runs count")
     args = parser.parse_args()
-    shutil.rmtree(args.out, ignore_errors=True)
-    args.out.mkdir(parents=True)
+    if args.resume is None:
+        shutil.rmtree(args.out, ignore_errors=True)
+    args.out.mkdir(parents=True, exist_ok=True)
     plan = prepare(args.out / "inputs")
     rng = random.Random(args.seed)
+    results: list[dict] = []
+    if args.resume is not None:
+        results = [json.loads(line) for line in args.resume.read_text().splitlines() if line.startswith('{"command"')]
+        for _ in results:  # the draws those runs made: whether to --force, the moment
+            rng.random(), rng.random()
     # Train is the slowest: a sixth of the runs; build, whose moments are the most varied, a third.
     cycle = ["build", "merge", "relocalize", "merge-bags", "build", "train"]
-    results: list[dict] = []
-    for i in itertools.count():  # until --kills runs were killed (a run may end before its moment)
+    for i in itertools.count(len(results)):  # until --kills runs were killed (a run may end before its moment)
         if sum(r["outcome"] != "finished" for r in results) >= args.kills or i >= 2 * args.kills:
             break
         kind = cycle[i % len(cycle)]
         result = kill_once(kind, plan[kind], args.out / f"kill{i:03d}", rng, force=rng.random() < 0.5)
         results.append(result)
         print(json.dumps(result), file=sys.stderr)
-        shutil.rmtree(args.out / f"kill{i:03d}", ignore_errors=True)
+        if result["outcome"] not in ("partial", "lost"):  # kept to be looked at
+            shutil.rmtree(args.out / f"kill{i:03d}", ignore_errors=True)
     (args.out / "kills.json").write_text(json.dumps(results, indent=1) + "\n")
 
     outcomes = ["absent", "previous", "new", "finished", "partial", "lost", "failed"]

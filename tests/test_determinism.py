@@ -22,6 +22,8 @@ import pytest
 
 from conftest import run_map
 
+pytestmark = pytest.mark.slow  # three builds
+
 OUTPUTS = ("trajectory.tum", "loops.csv", "map.ply", "graph.g2o", "map.db")
 EPOCH = "1700000000"
 

@@ -26,6 +26,8 @@ import pytest
 
 from conftest import REPO
 
+pytestmark = pytest.mark.slow  # builds, merges and a training, each killed
+
 BALM_BAG = REPO.parent / "shared" / "data" / "real" / "balm_ouster" / "bag"
 BUILD_FILES = ("trajectory.tum", "odometry.tum", "keyframes.tum", "loops.csv", "graph.g2o", "map.ply", "map.db",
                "config.yaml", "summary.json")

@@ -15,8 +15,7 @@ loops:
   temporal_consistency: 3
   verification:
     drift_fraction: 0.02
-# One flat floor per map: a ground-plane factor per keyframe holds its height and tilt to the
-# floor it sees (z error after two laps of an office ring 0.091 -> 0.009 m, docs/benchmarks.md,
-# GNSS and flat floors); `graph: {floor: off}` for ramps, stairs or several storeys.
-graph:
-  floor: flat
+# The flat-floor factor (`graph: {floor: flat}`, docs/gnss.md) stays opt-in: on the
+# randomized corpus's office floors it made optimized maps worse than their own odometry
+# (seed 1031: 0.066 -> 1.38 m; 1029: 0.0064 -> 0.0095 m; 1023: 0.0238 -> 0.0272 m, 0.0237 m
+# without it), where the benchmark's one office ring gained (docs/benchmarks.md).

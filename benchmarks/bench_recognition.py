@@ -1,7 +1,7 @@
 """Place recognition across seasons and driving directions on worlds nobody tuned to
 (issue 24), for every recognizer with its default options.
 
-    .venv/bin/python benchmarks/bench_recognition.py --work DIR [--pairs 10] [--first-seed 1]
+    .venv/bin/python benchmarks/bench_recognition.py --work DIR [--pairs 10] [--first-seed 1] [--seeds S ...]
         [--recognizer NAME[:k=v,...] ...] [--no-real] [--no-indoor] [--json OUT]
 
 The corpus (all made here, cached in ``--work``; a rerun reuses sessions and sampled places):
@@ -232,6 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--work", type=Path, required=True, help="scratch folder (sessions and places are cached)")
     parser.add_argument("--pairs", type=int, default=10)
     parser.add_argument("--first-seed", type=int, default=1)
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="exactly these pair seeds (orchard or vineyard draws) instead of --pairs / --first-seed")
     parser.add_argument("--recognizer", "-r", action="append", default=None)
     parser.add_argument("--no-real", action="store_true", help="leave out hku_mb_livox")
     parser.add_argument("--no-indoor", action="store_true")
@@ -245,9 +247,14 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     pairs: dict[str, dict] = {}
     described: dict[str, dict] = {}
+    seeds = list(args.seeds or [])
     seed = args.first_seed
-    while len(pairs) < args.pairs:
-        if pair_scenarios(seed) is None:
+    while len(pairs) < (len(seeds) if args.seeds else args.pairs):
+        if args.seeds:
+            seed = seeds[len(pairs)]
+            if pair_scenarios(seed) is None:
+                parser.error(f"seed {seed} draws an indoor world, not a pair")
+        elif pair_scenarios(seed) is None:
             seed += 1
             continue
         db_dir, query_dir, db_scenario, query_scenario, shift = simulate_pair(seed, args.work)

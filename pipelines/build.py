@@ -283,6 +283,11 @@ class BuildPipeline:
             self.map_points, self.map_intensity = assemble_map(
                 self.tracker.segments, self.graph.poses, self.config.mapping.voxel_size
             )
+        if len(self.map_points) == 0:  # e.g. coordinates of a type that rounds them all to the sensor
+            raise InputError(
+                f"the map of {self.source.info.path} is empty: no point of its {len(self.scan_poses)} scans "
+                "is left at the map voxel"
+            )
         # The segments are in the map now; the outputs still to write (map.db, the report)
         # need the places only, and the segments are the largest thing the build holds.
         self.tracker.segments.clear()

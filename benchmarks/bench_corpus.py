@@ -164,6 +164,17 @@ def rejection_reasons(out: Path, top: int = 3) -> list[tuple[str, int]]:
     return reasons.most_common(top)
 
 
+def odometry_agreement(loop: dict, keyframe_poses: np.ndarray) -> dict:
+    """How far a loop's measured relative pose is from the odometry's own: a loop that
+    repeats the odometry carries its error, whatever the truth says of either."""
+    from slam.geometry import rotation_angle
+
+    odometry = np.linalg.inv(keyframe_poses[loop["match_id"]]) @ keyframe_poses[loop["query_id"]]
+    deviation = np.linalg.inv(odometry) @ loop["measured"]
+    return {"from_odometry_m": round(float(np.linalg.norm(deviation[:3, 3])), 3),
+            "from_odometry_deg": round(float(np.degrees(rotation_angle(deviation))), 2)}
+
+
 def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
     """Odometry against optimized, and every accepted loop against the truth."""
     from slam.evaluation import evaluate_trajectory, loop_errors
@@ -173,11 +184,13 @@ def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
     truth = read_tum(bag.truth)
     odometry = evaluate_trajectory(read_tum(out / "odometry.tum"), truth).as_dict()
     loops = accepted_loops(out)
+    _, keyframe_poses = read_tum(out / "keyframes.tum")
     errors = loop_errors([(loop["query_stamp_ns"], loop["match_stamp_ns"], loop["measured"]) for loop in loops], truth)
     checked = [
         {k: v for k, v in loop.items() if k != "measured"} | {
             "separation_m": round(e.separation_m, 3), "error_m": round(e.translation_error_m, 3),
             "error_deg": round(e.rotation_error_deg, 2), "wrong": e.wrong(), "false": e.separation_m > FALSE_LOOP_M,
+            **odometry_agreement(loop, keyframe_poses),
         }
         for loop, e in zip(loops, errors)
     ]
@@ -323,12 +336,13 @@ def target_table(checks: list[dict]) -> str:
 
 
 def wrong_loop_table(rows: list[dict]) -> str:
-    lines = ["| bag | query → match keyframe | places apart in truth m | error m | error deg | fitness | graph weight |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| bag | query → match keyframe | places apart in truth m | error m | error deg | from odometry m / deg | fitness | graph weight |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for c in r["runs"].get("loopmap", {}).get("wrong_loops", []):
             lines.append(f"| {r['bag']} | {c['query_id']} → {c['match_id']} | {c['separation_m']:.2f} | {c['error_m']:.2f} | "
-                         f"{c['error_deg']:.1f} | {c['fitness']:.3f} | {_f(c['graph_weight'], 3)} |")
+                         f"{c['error_deg']:.1f} | {c.get('from_odometry_m', float('nan')):.3f} / "
+                         f"{c.get('from_odometry_deg', float('nan')):.2f} | {c['fitness']:.3f} | {_f(c['graph_weight'], 3)} |")
     return "\n".join(lines) if len(lines) > 2 else "None."
 
 
@@ -382,18 +396,39 @@ def docs_section(rows: list[dict], checks: list[dict], header: dict, plot: Path 
         "",
         bag_table(rows),
         "",
-        "Loop candidates and odometry health per bag (loopmap):",
-        "",
-        diagnostics_table(rows),
-        "",
-        "Wrong loops (accepted, measured relative pose > 0.5 m or 2° off the truth's):",
-        "",
-        wrong_loop_table(rows),
+        "Per bag: loop candidates, rejections and odometry health, and every wrong loop, in "
+        "[corpus.md](corpus.md) (written by the same command).",
     ]
     if plot is not None:
         relative = plot.relative_to(ROOT / "docs") if plot.is_relative_to(ROOT / "docs") else plot
         text += ["", f"![loopmap / KISS-ICP ATE per bag]({relative.as_posix()})"]
     return "\n".join(text)
+
+
+def details_page(rows: list[dict], header: dict) -> str:
+    """docs/corpus.md: what docs/benchmarks.md's corpus table leaves out, per bag."""
+    wrong = [c for r in rows for c in r["runs"].get("loopmap", {}).get("wrong_loops", [])]
+    repeating = sum(1 for c in wrong if c.get("from_odometry_m", 1e9) < 0.15 and c.get("from_odometry_deg", 1e9) < 2.0)
+    return "\n".join([
+        "# Randomized corpus: per-bag details",
+        "",
+        f"Written by `{header['command']}` on {header['finished']} UTC, commit {header['commit']}, with the "
+        "table in [benchmarks.md](benchmarks.md#randomized-corpus-bench_corpuspy).",
+        "",
+        "## Loop candidates and odometry health (loopmap)",
+        "",
+        diagnostics_table(rows),
+        "",
+        "## Wrong loops",
+        "",
+        "Accepted loops whose measured relative pose misses the truth's by more than 0.5 m or 2°. "
+        "*From odometry*: how far the measurement is from the odometry's own relative pose of the "
+        f"two keyframes; {repeating} of {len(wrong)} are within 0.15 m and 2° of it, i.e. they repeat "
+        "the odometry (and its error) rather than contradict it.",
+        "",
+        wrong_loop_table(rows),
+        "",
+    ])
 
 
 def write_docs(path: Path, section: str) -> None:
@@ -454,6 +489,8 @@ def main() -> None:
     parser.add_argument("--checkout", type=Path, default=ROOT,
                         help="the loopmap source tree whose `map build` is measured (e.g. a git worktree of another commit)")
     parser.add_argument("--docs", default=str(DOCS), help="markdown file whose bench_corpus section is rewritten ('' for none)")
+    parser.add_argument("--details", default=str(ROOT / "docs" / "corpus.md"),
+                        help="markdown page of per-bag diagnostics and wrong loops ('' for none)")
     parser.add_argument("--plot", default=str(PLOT), help="the ATE-ratio plot ('' for none)")
     args = parser.parse_args()
 
@@ -518,6 +555,9 @@ def main() -> None:
     if args.docs:
         write_docs(Path(args.docs), docs_section(rows, checks, header, plot))
         print(f"rewrote the corpus section of {args.docs}")
+    if args.details:
+        Path(args.details).write_text(details_page(rows, header))
+        print(f"wrote {args.details}")
     print(f"wrote {args.work / 'corpus.json'}")
 
 

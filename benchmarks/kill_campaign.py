@@ -38,6 +38,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from slam.leftovers import watcher_pids  # noqa: E402  the checkout's, not an installed copy
+
 BALM_BAG = REPO.parent / "shared" / "data" / "real" / "balm_ouster" / "bag"
 ENV = {**os.environ, "SOURCE_DATE_EPOCH": "1700000000"}
 
@@ -67,21 +69,8 @@ def _run(*args: str) -> float:
     return time.perf_counter() - start
 
 
-def _watchers(*needles: str) -> list[int]:
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                argv = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"-S" in argv and b"-c" in argv and any(n.encode() in a for a in argv for n in needles):
-                pids.append(int(entry.name))
-    return pids
-
-
 def _wait_for_watchers(*needles: str) -> None:
-    for pid in _watchers(*needles):
+    for pid in watcher_pids(*needles):
         try:
             fd = os.pidfd_open(pid)
         except ProcessLookupError:

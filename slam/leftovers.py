@@ -56,6 +56,22 @@ def removed_when_done(
         watcher.wait()
 
 
+def watcher_pids(*needles: str) -> list[int]:
+    """Pids of the running watchers of ``removed_when_done`` whose plan names a path that
+    contains one of ``needles`` (read from /proc: for the kill tests and campaign, which must
+    wait for a killed command's watcher before they look for leftovers)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                argv = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if b"-S" in argv and b"-c" in argv and any(n.encode() in a for a in argv for n in needles):
+                pids.append(int(entry.name))
+    return pids
+
+
 _RENAME_EXCHANGE = 2
 _AT_FDCWD = -100
 

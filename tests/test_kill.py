@@ -26,6 +26,8 @@ import pytest
 
 from conftest import REPO
 
+from slam.leftovers import watcher_pids
+
 pytestmark = pytest.mark.slow  # builds, merges and a training, each killed
 
 BALM_BAG = REPO.parent / "shared" / "data" / "real" / "balm_ouster" / "bag"
@@ -91,24 +93,10 @@ def _kill(process: subprocess.Popen) -> None:
     assert process.returncode == -signal.SIGKILL, "it had finished before the kill"
 
 
-def _watchers_of(*needles: str) -> list[int]:
-    """Pids of the cleanup watchers (``slam.leftovers``) of paths that contain a needle."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                argv = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if b"-S" in argv and b"-c" in argv and any(n.encode() in a for a in argv for n in needles):
-                pids.append(int(entry.name))
-    return pids
-
-
 def assert_nothing_left(root: Path, shm_before: set[str], scratch_prefix: str | None = None) -> None:
     """Once the watchers are done: no hidden temporary under ``root``, no merge scratch of
     ``scratch_prefix`` in the temp folder, no new shared-memory segment."""
-    for pid in _watchers_of(str(root), *([scratch_prefix] if scratch_prefix else [])):
+    for pid in watcher_pids(str(root), *([scratch_prefix] if scratch_prefix else [])):
         try:
             fd = os.pidfd_open(pid)
         except ProcessLookupError:

@@ -42,7 +42,9 @@ def test_input_is_the_mscd_effective_layers_scaled(kitti_scan: np.ndarray, tmp_p
     recognizer = TriLocNetVLAD.untrained(seed=0, **TINY)
     image = recognizer.prepare(place)
     assert image.shape == (3, 20, 60) and image.dtype == np.float32
-    expected = MSCD(layers=[1, 2, 3]).describe(place) / 8.0
+    # The network's input is MSCD's image unlevelled (levelling is the handcrafted MSCD's
+    # default; the shipped and trained models learned the sensor-frame image).
+    expected = MSCD(layers=[1, 2, 3], level=False).describe(place) / 8.0
     np.testing.assert_allclose(image, expected, rtol=1e-6)
     assert 0 < image.max() <= 1 and (image > 0).mean() > 0.05
 

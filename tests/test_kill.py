@@ -253,6 +253,13 @@ def test_killed_training_leaves_a_model_that_loads(revisited: Path, tmp_path: Pa
         watch.wait_for(lambda folder, name, mask: name == "m.safetensors" and bool(mask & IN_MOVED_TO), process)
     _kill(process)
     watch.close()
-    loaded = load_model(model)
-    assert loaded.training.get("previous", False) == (moment == "temporary")
+    loaded = load_model(model)  # whatever the moment, a model that loads
+    new = bool(loaded.weights)  # the older training stood for has no weights
+    if moment == "weights":
+        assert new
+    # The kill lands a little after the event it waits for: at the temporary, the command may
+    # already have written its JSON's temporary and removed the old JSON, leaving the old
+    # weights alone; never old weights with a new record, or new weights with the old one.
+    assert not (new and loaded.training.get("previous"))
+    assert new or loaded.training in ({"previous": True}, {})
     assert_nothing_left(tmp_path, shm)

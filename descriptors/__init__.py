@@ -49,5 +49,11 @@ def make_recognizer(name: str, options: dict[str, Any] | None = None) -> Recogni
 
 
 def from_state(name: str, state: dict[str, Any]) -> Recognizer:
-    """Rebuild a recognizer from its ``state()`` (as stored in a map database)."""
+    """Rebuild a recognizer from its ``state()`` (as stored in a map database). A state
+    written before places were levelled (no ``level`` entry) describes unlevelled places, and
+    is rebuilt so: the constructor's default would describe new queries another way."""
+    import inspect
+
+    if "level" not in state and "level" in inspect.signature(recognizer_class(name)).parameters:
+        state = {**state, "level": False}
     return make_recognizer(name, state)

@@ -62,6 +62,18 @@ def test_state_round_trip_gives_identical_descriptors(name: str, kitti_scan: np.
     assert np.array_equal(rebuilt.describe(place), recognizer.describe(place))
 
 
+@pytest.mark.parametrize("name", ["scan-context", "mscd", "cylindrical-gabor"])
+def test_a_state_from_before_levelling_rebuilds_unlevelled(name: str, kitti_scan: np.ndarray) -> None:
+    """A map.db written before places were levelled stored no ``level``: its recognizer must
+    describe queries as it described the map's places, unlevelled."""
+    state = json.loads(json.dumps(make_recognizer(name).state()))
+    state.pop("level")
+    old = from_state(name, state)
+    assert old.level is False
+    place = _place(kitti_scan)
+    assert np.array_equal(old.describe(place), make_recognizer(name, {"level": False}).describe(place))
+
+
 def test_layers_file_round_trip(tmp_path: Path) -> None:
     (tmp_path / "bad.yaml").write_text("layers: [a]\n")
     with pytest.raises(InputError, match="layers"):

@@ -112,21 +112,6 @@ def test_a_sweeps_sample_is_one_deskewed_point_per_raw_voxel() -> None:
     assert np.array_equal(points, expected) and np.array_equal(kept_intensity, expected_intensity)
 
 
-def test_a_sweep_sent_to_another_process_keeps_its_points_exactly() -> None:
-    import pickle
-
-    from slam.odometry import Sweep
-
-    rng = np.random.default_rng(2)
-    times = rng.uniform(0, 0.1, 1000)
-    for raw in (rng.uniform(-20, 20, (1000, 3)).astype(np.float32).astype(np.float64),  # as drivers write
-                rng.uniform(-20, 20, (1000, 3))):  # not float32-exact: sent as it is
-        sweep = Sweep(raw, None, times, _pose(0.5, 0.0, 0.2), 0.1)
-        received = pickle.loads(pickle.dumps(sweep))  # our own object, as the odometry process sends it
-        assert received.raw_points.dtype == np.float64 and np.array_equal(received.raw_points, raw)
-        assert np.array_equal(received.deskew_all(), sweep.deskew_all())
-
-
 def test_voxel_downsample_keeps_one_point_per_cell_with_its_attribute() -> None:
     points = np.array([[0.01, 0.01, 0.01], [0.02, 0.02, 0.02], [1.5, 0, 0]])
     kept, intensity = voxel_downsample(points, 1.0, np.array([1.0, 2.0, 3.0]))

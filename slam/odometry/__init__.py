@@ -8,7 +8,9 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from slam.geometry import MotionModel, crop_range, deskew, scaled_motion, voxel_centroids, voxel_downsample
+from slam.geometry import (
+    MotionModel, crop_range, deskew, rotation_angle, scaled_motion, voxel_centroids, voxel_downsample,
+)
 from slam.types import Scan
 
 if TYPE_CHECKING:
@@ -41,10 +43,6 @@ class Sweep:
     def motion(self) -> np.ndarray | None:
         """The motion over ``period`` that deskews the sweep (None: not deskewed)."""
         return self._motion
-
-    @property
-    def period(self) -> float:
-        return self._period
 
     def with_motion(self, motion: np.ndarray) -> Sweep:
         """The same sweep deskewed with another motion over the same period."""
@@ -107,8 +105,6 @@ def guess_deviation(guess: np.ndarray, pose: np.ndarray, max_range: float) -> fl
     puts it, at most (KISS-ICP's measure of its constant-velocity prediction's error, which
     its adaptive threshold is the spread of): the disagreement of the two estimates a scan
     has, the one before registration and the one after."""
-    from slam.geometry import rotation_angle
-
     deviation = np.linalg.inv(guess) @ pose
     return float(2.0 * max_range * np.sin(rotation_angle(deviation) / 2.0) + np.linalg.norm(deviation[:3, 3]))
 

@@ -86,7 +86,7 @@ class GicpOdometry:
 
     def _deskewed_from_continuity(self, sweep: Sweep, best: tuple[float, object]) -> tuple[Sweep, tuple[float, object]]:
         """The sweep deskewed again, with a motion estimated from the scan itself, and its
-        registration, when that matches more of the scan's points than ``best`` did.
+        registration, unless that matches clearly fewer of the scan's points than ``best``.
 
         A sweep starts where the last one ended (``_end_pose``): that is a second estimate
         of the pose at this stamp, besides the registration's. The motion that deskewed the

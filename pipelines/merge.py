@@ -22,7 +22,14 @@
 5. **One pose graph** (``slam.graph.optimize_sessions``): every session's odometry chain and
    its own loops, the consistent inter-session loops, one prior per connected component (its
    first session keeps its frame), graduated non-convexity over all loop factors.
-6. **Outputs**: the main component's (most sessions; ties: the earliest) map.db and map.ply
+6. **The components, checked** (``join_components``, ``pipelines.place_votes``): a component
+   says which places of any two of its sessions coincide, and the verification has tried many
+   of them. Every two sessions of a component, joined pair or not, vote with those tries; when
+   more refute the merged map than confirm it, the join is undone (the pair's own, else the
+   weakest ones connecting the pair) and the graph optimized again. Consensus alone cannot
+   tell a revisit from another block of the same design driven the same way: its loops agree
+   on one transform too, and a chain of such pairs joined four orchards into one.
+7. **Outputs**: the main component's (most sessions; ties: the earliest) map.db and map.ply
    (the places of map.db moved by their merged poses), every session's trajectory, merge.json
    and report.html. ``--out FILE.db`` writes that database only (the two-session form).
 """
@@ -76,6 +83,7 @@ class VerifyResult:
     loops: list  # slam.types.LoopEdge, accepted
     rejected: dict[str, int] = field(default_factory=dict)  # by the gate that rejected
     cpu_seconds: float = 0.0  # the job's process CPU time
+    tried: list = field(default_factory=list)  # (query row, match row, gate; "" accepted), in order
 
 
 @dataclass
@@ -90,6 +98,10 @@ class PairResult:
     cpu_seconds: float = 0.0
     joined: bool = False
     transform: np.ndarray | None = None  # query session frame -> match session frame
+    loops: list = field(default_factory=list)  # LoopEdge, every accepted one
+    tried: list = field(default_factory=list)  # VerifyResult.tried of all its jobs
+    votes: object | None = None  # pipelines.place_votes.Votes in the last component holding both
+    undone: str | None = None  # why a join with enough agreeing loops was undone (step 6)
 
 
 Verifier = Callable[[list[VerifyJob], dict], list[VerifyResult]]
@@ -204,8 +216,10 @@ def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
             if edge.accepted:
                 edge.reason = "inter-session"
                 result.loops.append(edge)
+                result.tried.append((query_row, match_row, ""))
                 break
             rejected[_gate(edge.reason)] += 1
+            result.tried.append((query_row, match_row, _gate(edge.reason)))
     result.rejected = dict(rejected)
     result.cpu_seconds = time.process_time() - cpu_start
     return result
@@ -277,11 +291,13 @@ def find_inter_session_loops(
         pair.verified += result.verified
         pair.cpu_seconds += result.cpu_seconds
         pair.consistent.extend(result.loops)
+        pair.tried.extend(result.tried)
         for gate, count in result.rejected.items():
             pair.rejected[gate] = pair.rejected.get(gate, 0) + count
     for (m, q), pair in pairs.items():
         pair.accepted = len(pair.consistent)
         pair.consistent.sort(key=lambda edge: edge.query_id)
+        pair.loops = list(pair.consistent)
         pair.consistent = consistent_loops(databases[m], databases[q], pair.consistent, loops_config.verification)
         pair.joined = len(pair.consistent) >= loops_config.temporal_consistency
         if pair.joined:
@@ -301,6 +317,8 @@ def _pair_reason(pair: PairResult, minimum: int) -> str:
         return "different recognizer parameters"
     if not pair.candidates:
         return "no place within the descriptor distance"
+    if pair.undone:
+        return pair.undone
     if not pair.accepted:
         gates = ", ".join(f"{gate} ({count})" for gate, count in sorted(pair.rejected.items(), key=lambda kv: -kv[1]))
         return f"{pair.verified} candidates verified, none passed ICP's gates: {gates}"
@@ -376,6 +394,50 @@ def optimize_merged(databases: Sequence, pairs: Sequence[PairResult], frames: Se
     for key, weight in zip(inter_keys, inter_weights):
         weights.setdefault(key, []).append(float(weight))
     return poses, weights, result
+
+
+def join_components(databases: Sequence, pairs: Sequence[PairResult], config, names: Sequence[str]):
+    """Steps 5 and 6: the pose graph of the joined pairs, then every two sessions of one
+    component voted on by the places of theirs the merged poses put together
+    (``pipelines.place_votes``). While some pair is contradicted, a join it contradicts is
+    undone and the graph optimized again: first the contradicted pairs' own joins, else the
+    weakest joins connecting the most contradicted pair. Every round undoes a join, so it
+    ends. Returns (components, poses, graph weights by pair, graph result, optimizations)."""
+    from pipelines.place_votes import place_votes, weakest_cut
+
+    separation = config.loops.verification.max_separation
+    optimizations = 0
+    while True:
+        optimizations += 1
+        components, frames = _frames(len(databases), pairs)
+        poses, weights, graph = optimize_merged(databases, pairs, frames, config)
+        component_of = {u: k for k, component in enumerate(components) for u in component}
+        contradicted = []
+        for p in pairs:
+            if component_of[p.match] == component_of[p.query]:
+                loops = {(edge.query_id, edge.match_id): edge for edge in p.loops}
+                p.votes = place_votes(poses[p.match], poses[p.query], p.tried, loops, separation)
+                contradicted += [p] if p.votes.contradicted else []
+        if not contradicted:
+            return components, poses, weights, graph, optimizations
+        own = [p for p in contradicted if p.joined]
+        for p in own:
+            p.joined = False
+            p.undone = (f"{len(p.consistent)} agreeing loops, contradicted by the places they put together: "
+                        f"of {p.votes.confirmed + p.votes.refuted} tried, {p.votes.describe()}")
+        if own:
+            continue
+        worst = max(contradicted, key=lambda p: p.votes.refuted - p.votes.confirmed)
+        links = [p for p in pairs if p.joined]
+        cut = weakest_cut(len(databases), [(p.match, p.query) for p in links], [p.votes.confirmed for p in links],
+                          worst.match, worst.query)
+        for i in cut:
+            links[i].joined = False
+            links[i].undone = (
+                f"{len(links[i].consistent)} agreeing loops, undone: they made {names[worst.match]} and "
+                f"{names[worst.query]} one place, where of {worst.votes.confirmed + worst.votes.refuted} places "
+                f"of theirs tried, {worst.votes.describe()}"
+            )
 
 
 def merge_databases(databases: Sequence, poses: Sequence[np.ndarray], inter: Sequence[tuple[int, int, object]]):
@@ -541,7 +603,7 @@ def merge_sessions(
     force: bool = False, verify: Verifier | None = None, database_only: bool = False,
     batch: dict | None = None,
 ) -> dict:
-    """Steps 2-6 on sessions that are map databases already (``map batch`` calls this, with
+    """Steps 2-7 on sessions that are map databases already (``map batch`` calls this, with
     ``batch``: its bags, failures included, for merge.json and the report)."""
     from slam.database import open_database, write_database
 
@@ -558,8 +620,8 @@ def merge_sessions(
     pairs = find_inter_session_loops(databases, name, config.loops, [s.database_path for s in sessions], verify)
     seconds["loops"] = time.perf_counter() - start
     start = time.perf_counter()
-    components, frames = _frames(len(databases), pairs)
-    poses, weights, graph = optimize_merged(databases, pairs, frames, config)
+    components, poses, weights, graph, optimizations = join_components(
+        databases, pairs, config, [s.name for s in sessions])
     seconds["optimization"] = time.perf_counter() - start
     main = max(components, key=len)  # the earliest of the largest: max keeps the first
     inter = [
@@ -573,13 +635,15 @@ def merge_sessions(
         [(position[m], position[q], edge) for m, q, edge in inter],
     )
     summary = _summary(sessions, databases, pairs, components, main, weights, graph, config)
+    summary["graph"]["optimizations"] = optimizations
     if batch is not None:
         summary["batch"] = batch
     if database_only:
         if len(main) < 2:
+            first = pairs[0]  # the two-session form: (0, 1)
             raise InputError(
-                f"no place of {sessions[1].source} was recognized in {sessions[0].source}: "
-                "the sessions do not overlap, nothing merged"
+                f"{sessions[1].source} did not join {sessions[0].source} "
+                f"({_pair_reason(first, config.loops.temporal_consistency)}): nothing merged"
             )
         summary["sha256"] = write_database(out, merged)
         summary["output"] = str(out.absolute())
@@ -630,6 +694,12 @@ def _summary(sessions, databases, pairs, components, main, weights, graph, confi
                 entry["reason"] = f"best pair, with {other}: {_pair_reason(best, minimum)}"
         else:
             entry["apart"] = False
+            if u not in main:  # a component of its own: why it did not join the merged map's
+                own = [p for p in pairs if (p.match in main) != (p.query in main) and u in (p.match, p.query)]
+                best = max(own, key=lambda p: (len(p.consistent), p.accepted, p.candidates), default=None)
+                if best is not None:
+                    other = sessions[best.match if best.query == u else best.query].name
+                    entry["reason"] = f"best pair with the merged map, with {other}: {_pair_reason(best, minimum)}"
         entries.append(entry)
     pair_rows = []
     for p in pairs:
@@ -640,6 +710,9 @@ def _summary(sessions, databases, pairs, components, main, weights, graph, confi
             "consistent": len(p.consistent), "joined": p.joined,
             "kept_by_graph": int(sum(w > 0.5 for w in kept)) if p.joined else 0,
             "rejected": p.rejected, "reason": "joined" if p.joined else _pair_reason(p, minimum),
+            "places": None if p.votes is None else {
+                "confirmed": p.votes.confirmed, "refuted": p.votes.refuted, "refuted_by": p.votes.gates,
+            },
             "cpu_seconds": round(p.cpu_seconds, 3),
         })
     return {

@@ -2,8 +2,10 @@
 
 Bags (simulated once per module, 200 scans each, 2 rows x 16 m): an orchard in summer, the
 same orchard in spring driven 0.3 m / 0.2 m aside, an orchard of another layout seed (same
-design, other trees), and a file that is no bag. The first batch builds them all; the tests
-read its outputs, resume it and kill a worker.
+design, other trees, terrain and headland: driven the same way, its loops with the first
+agree on one transform, and about a third of its places pass ICP's gates there), and a file
+that is no bag. The first batch builds them all; the tests read its outputs, resume it and
+kill a worker.
 """
 
 from __future__ import annotations
@@ -47,7 +49,7 @@ def bags(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {
         "summer": _simulate(root / "summer", season="summer", seed=7),
         "spring": _simulate(root / "spring", season="spring", seed=7, route_offset=(0.3, 0.2)),
-        "other": _simulate(root / "other", season="summer", seed=11),
+        "other": _simulate(root / "other", season="summer", seed=9),
         "broken": broken,
     }
 
@@ -113,6 +115,13 @@ def test_the_two_seasons_join_and_the_other_orchard_stays_apart(first_batch, bag
     assert pair["joined"] and pair["consistent"] >= summary["min_loops_to_join"]
     other = next(s for s in summary["sessions"] if s["name"] == "other")
     assert other["apart"] and other["reason"]
+    # The other orchard's pairs held enough agreeing loops to join, and were undone: most of
+    # the places they put together fail ICP's gates there.
+    for first in ("summer", "spring"):
+        (cross,) = [p for p in summary["pairs"] if p["sessions"] == [first, "other"]]
+        assert not cross["joined"] and cross["consistent"] >= summary["min_loops_to_join"], cross
+        assert cross["places"]["refuted"] > cross["places"]["confirmed"] and "contradicted" in cross["reason"]
+    assert pair["places"]["refuted"] == 0 and pair["places"]["confirmed"] >= summary["min_loops_to_join"]
     assert summary["batch"]["failed"][0]["name"] == "broken"
     report = (merged / "report.html").read_text()
     assert "Stayed apart" in report and "other" in report and "broken" in report

@@ -72,3 +72,39 @@ def test_sessions_join_only_through_loops() -> None:
 def test_components_of_sessions() -> None:
     assert session_components(5, [(3, 1), (4, 0)]) == [[0, 4], [1, 3], [2]]
     assert session_components(2, []) == [[0], [1]]
+
+
+def _row(count: int) -> np.ndarray:
+    """Keyframes 1 m apart along x."""
+    return np.stack([_pose(float(i), 0.0, 0.0) for i in range(count)])
+
+
+def test_places_vote_once_each_with_their_first_try_the_map_puts_together() -> None:
+    from pipelines.place_votes import place_votes
+
+    match, query = _row(6), _row(6)  # the merged map puts query keyframe i on match keyframe i
+    here, elsewhere = _loop(0, 0, np.eye(4)), _loop(0, 0, _pose(5.0, 0.0, 0.0))
+    tried = [
+        (0, 0, "rmse"), (0, 1, ""),  # fails, then fits at the next candidate: one vote, against
+        (1, 1, ""),  # fits where the map puts it: for
+        (2, 5, "rmse"), (2, 2, ""),  # a place 3 m off is not one the map puts together: for
+        (3, 3, "places"), (3, 3, "fitness"),  # ICP moved the places apart: no vote; then against
+        (4, 4, ""),  # accepted, but its loop puts the query 5 m away: no vote
+        (5, 5, "ambiguous: a fit"),  # a competing fit: against
+    ]
+    loops = {(0, 1): here, (1, 1): here, (2, 2): here, (4, 4): elsewhere}
+    votes = place_votes(match, query, tried, loops, max_separation=2.8)
+    assert (votes.confirmed, votes.refuted) == (2, 3) and votes.contradicted
+    assert votes.gates == {"rmse": 1, "fitness": 1, "ambiguous: a fit": 1}
+
+
+def test_the_weakest_joins_that_part_two_sessions_are_cut() -> None:
+    from pipelines.place_votes import weakest_cut
+
+    # Two places, each in two seasons (0-1, 2-3), joined across by two weaker pairs.
+    links, weights = [(0, 1), (2, 3), (0, 2), (1, 3)], [21, 21, 8, 11]
+    assert weakest_cut(4, links, weights, 0, 3) == [2, 3]
+    # A chain: the one weakest link parts its ends; the weak link elsewhere stays.
+    links, weights = [(0, 1), (1, 2), (2, 3), (3, 4)], [5, 9, 2, 1]
+    assert weakest_cut(5, links, weights, 0, 2) == [0]
+    assert weakest_cut(5, [(0, 1)], [3], 2, 3) == []  # already apart

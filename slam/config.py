@@ -20,8 +20,9 @@ from slam.errors import LoopmapError
 
 
 class _Section(BaseModel):
-    # Unknown keys are typos in a user's YAML: reject them with the key named.
-    model_config = ConfigDict(extra="forbid")
+    # Unknown keys are typos in a user's YAML: reject them with the key named. No setting is
+    # infinite or NaN (YAML's .inf/.nan): a bound such as gt=0 lets .inf through otherwise.
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class InputConfig(_Section):

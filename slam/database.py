@@ -468,10 +468,7 @@ def open_database(path: str | Path, check_version: bool = True) -> MapDatabase:
                     f"{path} was made by loopmap {made_by}; this is loopmap {_software_version()}: "
                     "rebuild the map with `map build` (descriptors may differ between versions)"
                 )
-            arrays = {
-                name: np.lib.format.read_array(io.BytesIO(archive.read(name)), allow_pickle=False)
-                for name in manifest["members"]
-            }
+            arrays = {name: _member_array(archive, name) for name in manifest["members"]}
         try:
             check_consistency(manifest, arrays)
         except InputError as exc:
@@ -482,6 +479,34 @@ def open_database(path: str | Path, check_version: bool = True) -> MapDatabase:
     except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, TypeError, AttributeError,
             IndexError, EOFError, zlib.error) as exc:
         raise InputError(f"{path} is not a readable map database: {exc}".replace("\n", " ")) from None
+
+
+# Deflate expands at most ~1032 times: a member claiming more than that of its stored bytes lies.
+_MAX_DEFLATE_RATIO = 1032
+
+
+def _member_array(archive: zipfile.ZipFile, name: str) -> np.ndarray:
+    """An ``.npy`` member, its sizes checked before anything of their size is allocated: the
+    member's uncompressed size against its stored bytes, and the shape and type its header
+    claims against the bytes it holds (numpy allocates the claimed shape, terabytes or not)."""
+    info = archive.getinfo(name)
+    if info.file_size > max(info.compress_size * _MAX_DEFLATE_RATIO, 1 << 20):
+        raise ValueError(f"member {name} claims {info.file_size} bytes, more than its {info.compress_size} stored bytes expand to")
+    data = archive.read(name)
+    stream = io.BytesIO(data)
+    version = np.lib.format.read_magic(stream)
+    if version not in ((1, 0), (2, 0)):
+        raise ValueError(f"member {name} is .npy version {version[0]}.{version[1]}, not one this format writes")
+    read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    shape, _, dtype = read_header(stream)
+    claimed = dtype.itemsize
+    for extent in shape:
+        claimed *= int(extent)  # Python integers: a claim of 2**62 rows does not wrap around
+    if dtype.hasobject or claimed != len(data) - stream.tell():
+        raise ValueError(
+            f"member {name} claims a {dtype.str}{list(shape)} array ({claimed} bytes) but holds {len(data) - stream.tell()} bytes"
+        )
+    return np.lib.format.read_array(io.BytesIO(data), allow_pickle=False)
 
 
 _KEYFRAME_SHAPES = {  # member -> (shape after the K rows, dtype kind)

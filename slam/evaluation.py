@@ -102,7 +102,9 @@ def umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = False) ->
     scale = 1.0
     if with_scale:
         variance = ((source - mu_s) ** 2).sum() / len(source)
-        scale = float(np.trace(np.diag(d) @ sign) / variance)
+        scale = float(np.trace(np.diag(d) @ sign) / variance) if variance > 0 else 0.0
+        if not scale > 0:  # a trajectory standing still (either one) has no scale to find
+            raise ValueError("a sim3 alignment needs both trajectories to move; one stands still")
     transform = np.eye(4)
     transform[:3, :3] = scale * rotation
     transform[:3, 3] = mu_t - scale * rotation @ mu_s

@@ -69,6 +69,9 @@ def tum_rows_to_poses(rows: np.ndarray) -> np.ndarray:
     return poses
 
 
+KITTI_ROTATION_TOLERANCE = 1e-2  # largest |R^T R - I| entry of a rotation printed to a few digits
+
+
 def read_kitti(path: str | Path, times: str | Path | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Read a KITTI pose file (12 numbers a line: the 3x4 pose row by row) -> (stamps_ns, poses).
 
@@ -80,6 +83,12 @@ def read_kitti(path: str | Path, times: str | Path | None = None) -> tuple[np.nd
     rows = _numeric_rows(path, 12, "a KITTI pose file (12 numbers a line)")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    # Printed rotations are orthonormal to their digits; a block far from it is not a pose.
+    rotations = poses[:, :3, :3]
+    deviation = np.abs(np.swapaxes(rotations, 1, 2) @ rotations - np.eye(3)).max(axis=(1, 2))
+    bad = np.flatnonzero((deviation > KITTI_ROTATION_TOLERANCE) | (np.linalg.det(rotations) <= 0))
+    if len(bad):
+        raise InputError(f"{path}: {len(bad)} of its {len(poses)} poses have a 3x3 block that is not a rotation (the first is pose {bad[0]})")
     times_path = Path(times) if times is not None else path.with_name("times.txt")
     if times is not None or times_path.is_file():
         try:

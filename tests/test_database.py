@@ -135,12 +135,14 @@ def test_other_files_are_not_databases(tmp_path: Path) -> None:
     assert "not found" in _info_error(tmp_path / "missing.db")
 
 
-def _rewrite(source: Path, target: Path, manifest_update: dict, trailer_version: int = 1) -> None:
-    """Rewrite a database with a changed manifest and a valid digest, following docs/database.md."""
+def _rewrite(source: Path, target: Path, manifest_update: dict, trailer_version: int = 1,
+             members: dict[str, bytes] | None = None) -> None:
+    """Rewrite a database with a changed manifest (and ``members`` replaced) and a valid digest,
+    following docs/database.md."""
     buffer = io.BytesIO()
     with zipfile.ZipFile(source) as old, zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as new:
         for item in old.infolist():
-            content = old.read(item.filename)
+            content = (members or {}).get(item.filename) or old.read(item.filename)
             if item.filename == "manifest.json":
                 content = json.dumps({**json.loads(content), **manifest_update}).encode()
             new.writestr(item.filename, content)
@@ -164,6 +166,23 @@ def test_database_of_another_version_is_refused_clearly(database_file: Path, tmp
     same = tmp_path / "same.db"
     _rewrite(database_file, same, {})
     assert len(open_database(same)) == 4
+
+
+def test_an_array_whose_header_claims_terabytes_is_refused_before_it_is_allocated(
+    database_file: Path, tmp_path: Path
+) -> None:
+    """A re-signed file whose .npy headers claim huge shapes (numpy allocates what a header
+    claims) was a MemoryError traceback in the fuzz campaign; now one line naming the member."""
+    claims = [("places/offsets.npy", "<i8", (2**40,)), ("keyframes/poses.npy", "<f8", (10**7, 10**7, 4)),
+              ("keyframes/travel.npy", "<f8", (2**62, 2**62)), ("keyframes/stamps_ns.npy", "|O", (4,))]
+    for number, (name, descr, shape) in enumerate(claims):
+        member = io.BytesIO()
+        np.lib.format.write_array_header_1_0(member, {"descr": descr, "fortran_order": False, "shape": shape})
+        target = tmp_path / f"claims-{number}.db"
+        _rewrite(database_file, target, {}, members={name: member.getvalue() + bytes(32)})
+        with pytest.raises(InputError, match=f"member {name} claims"):
+            open_database(target)
+    assert "is not a readable map database: member keyframes/stamps_ns.npy claims" in _info_error(target)
 
 
 @pytest.mark.slow

@@ -107,12 +107,108 @@ def test_broken_trajectories_and_config_files_are_one_line_errors(fuzz, tmp_path
             truth.write_text("\n".join(fuzz._tum_lines(rng)) + "\n")
             attempt(evaluate_files, estimate, truth, align="se3", tolerance_s=0.02)
             attempt(evaluate_files, truth, estimate, align="sim3", tolerance_s=0.02)
-    config = tmp_path / "config.yaml"
     for mutation in fuzz.OTHER_MUTATIONS["config"]:
-        config.unlink(missing_ok=True)
-        if mutation != "missing-file":
-            config.write_text(fuzz._broken_yaml(random.Random(1), mutation), encoding="latin-1")
+        config = tmp_path / mutation / "config.yaml"
+        config.parent.mkdir()
+        fuzz.write_broken_config(config, random.Random(1), mutation)
         attempt(load_config, str(config), {})
-    config.write_text(f"preset: {config}\n")  # a preset chain that loops
-    attempt(load_config, str(config), {})
     assert outcomes["error"] >= 40 and outcomes["ok"] >= 10
+
+
+# -- regressions of what the campaign found ----------------------------------------------------
+
+def test_a_message_count_no_file_could_hold_is_not_used(fuzz, bases, tmp_path: Path) -> None:
+    """metadata.yaml claiming 2**64 messages made len() raise OverflowError mid-build."""
+    import shutil
+
+    import yaml
+
+    from slam.io import open_source
+
+    bag = tmp_path / "bag"
+    shutil.copytree(bases.inputs["rosbag2-mcap"], bag)
+    document = yaml.safe_load((bag / "metadata.yaml").read_text())
+    information = document["rosbag2_bagfile_information"]
+    information["message_count"] = 2**64
+    for entry in information["topics_with_message_count"]:
+        entry["message_count"] = 2**64
+    (bag / "metadata.yaml").write_text(yaml.safe_dump(document))
+    source = open_source(bag)
+    assert len(source) == 0  # unknown until read
+    assert len(list(source)) == fuzz.BASE_SCANS and len(source) == fuzz.BASE_SCANS
+    (warning,) = [w for w in source.info.warnings if "messages on /points" in w]
+    assert f"lists {2**64} messages" in warning and "not used" in warning
+
+
+def _cloud_cases(fuzz, scan) -> dict[str, tuple[str, bytes]]:
+    """name -> (suffix, file) that Open3D crashed on or filled with whatever memory held."""
+    ply = fuzz.cloud_file_bytes(".ply", fuzz.scan_columns(scan))
+    pcd = fuzz.cloud_file_bytes(".pcd", fuzz.scan_columns(scan))
+    ascii_pcd = fuzz._as_ascii(pcd, fuzz.scan_columns(scan))
+    ascii_ply = fuzz._as_ascii(ply, fuzz.scan_columns(scan))
+    return {
+        "bare property line (segfault)": (".ply", ply.replace(b"end_header\n", b"property\nend_header\n")),
+        "list without its types (segfault)": (".ply", ply.replace(b"end_header\n", b"property list uchar\nend_header\n")),
+        "no x (garbage x)": (".ply", ply.replace(b"property float x\n", b"")),
+        "int16 coordinates (skipped by Open3D)": (".ply", ply.replace(b"property float", b"property short", 3)),
+        "ascii cut short (garbage points)": (".pcd", ascii_pcd[: len(ascii_pcd) * 2 // 3]),
+        "ascii non-number (garbage points)": (".ply", ascii_ply.replace(b"\n", b"\n0x1F ", 40)),
+        "fields and sizes disagree": (".pcd", pcd.replace(b"SIZE 4 4 4 4", b"SIZE 4 4 4")),
+    }
+
+
+@pytest.mark.parametrize("case", ["bare property line (segfault)", "list without its types (segfault)",
+                                  "no x (garbage x)", "int16 coordinates (skipped by Open3D)",
+                                  "ascii cut short (garbage points)", "ascii non-number (garbage points)",
+                                  "fields and sizes disagree"])
+def test_cloud_files_open3d_would_misread_are_skipped_with_their_reason(fuzz, bases, tmp_path: Path, case: str) -> None:
+    """A damaged file among good ones is skipped with a warning naming it and why; a folder of
+    only such files is one error line that says why (was: "no scan has any valid point")."""
+    from slam.errors import InputError
+    from slam.io import open_source
+
+    suffix, damaged = _cloud_cases(fuzz, bases.scans[0])[case]
+    good = [fuzz.cloud_file_bytes(suffix, fuzz.scan_columns(s)) for s in bases.scans[1:3]]
+    mixed = fuzz.write_cloud_folder(tmp_path / "mixed", suffix, [damaged, *good])
+    source = open_source(mixed)
+    assert len(list(source)) == 2
+    (warning,) = [w for w in source.info.warnings if w.startswith(f"skipped scan_0{suffix}")]
+    assert "not a readable" in warning
+    only = fuzz.write_cloud_folder(tmp_path / "only", suffix, [damaged, damaged])
+    with pytest.raises(InputError) as caught:
+        list(open_source(only))
+    assert "skipped 2 of 2; the first, scan_0" in str(caught.value) and warning.split(": ", 1)[1] in str(caught.value)
+
+
+
+def test_trajectories_with_no_rotation_or_no_motion_are_refused_not_scored(fuzz, tmp_path: Path) -> None:
+    """KITTI poses of all zeros scored ATE 0.000 m under sim3 (a zero scale), with a numpy
+    warning; a reference that stands still did the same."""
+    from pipelines.eval_trajectory import evaluate_files
+    from slam.errors import InputError
+
+    moving = tmp_path / "moving.txt"
+    moving.write_text("\n".join(fuzz._tum_lines(random.Random(0))) + "\n")
+    zeros = tmp_path / "zeros.txt"
+    zeros.write_text(fuzz._broken_trajectory(random.Random(0), "kitti-singular"))
+    still = tmp_path / "still.txt"
+    still.write_text("".join(f"{0.1 * k:.1f} 1 2 3 0 0 0 1\n" for k in range(30)))
+    with pytest.raises(InputError, match="not a rotation"):
+        evaluate_files(moving, zeros, align="se3")
+    for estimate, truth in ((moving, still), (still, moving)):
+        with pytest.raises(InputError, match="stands still"):
+            evaluate_files(estimate, truth, align="sim3")
+    assert evaluate_files(still, moving, align="se3")["matched"] == 30  # rigid alignment is defined
+
+
+@pytest.mark.parametrize("text", ["odometry:\n  voxel_size: .inf\n", "keyframes:\n  distance: .inf\n",
+                                  "odometry:\n  voxel_size: .nan\n"])
+def test_infinite_or_nan_settings_are_refused(tmp_path: Path, text: str) -> None:
+    """`voxel_size: .inf` passed gt=0 and a build ran to exit 0 on it."""
+    from slam.config import load_config
+    from slam.errors import LoopmapError
+
+    config = tmp_path / "config.yaml"
+    config.write_text(text)
+    with pytest.raises(LoopmapError, match="finite number|greater than 0"):
+        load_config(str(config), {})

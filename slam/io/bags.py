@@ -146,9 +146,18 @@ class BagSource(ScanSource):
         topics = backend.topics()
         chosen = choose_pointcloud_topic(label, topics, topic)
         message_count = topics[chosen][1]
+        # The count is a claim of the bag's index or metadata.yaml: one that no file of this
+        # size can hold is not used (len() is then 0, unknown, until an iteration counts).
+        capacity = _stored_bytes(path)
+        trusted = isinstance(message_count, int) and 0 <= message_count <= capacity
         super().__init__(
-            SourceInfo(path=label, kind=kind, topic=chosen, message_count=message_count)
+            SourceInfo(path=label, kind=kind, topic=chosen, message_count=message_count if trusted else None)
         )
+        if not trusted:
+            self.warn(
+                f"the bag lists {message_count} messages on {chosen}, more than its {capacity} "
+                "bytes can hold: the count is not used"
+            )
         self._backend = backend
         for problem in backend.problems:
             self.warn(problem)
@@ -220,6 +229,8 @@ class BagSource(ScanSource):
             if time_reading:
                 self.warn(time_reading)
             yield label, scan
+        if self.info.message_count is None:
+            self.info.message_count = position + 1
         listed = len(self)
         if position + 1 < listed:
             # rosbags may end a damaged bag's iteration early without an error.
@@ -227,6 +238,16 @@ class BagSource(ScanSource):
                 f"only {position + 1} of the {listed} messages the bag lists on "
                 f"{self.info.topic} could be read (the bag is damaged)"
             )
+
+
+def _stored_bytes(path: Path) -> int:
+    """Bytes of a bag file, or of the files in a bag folder."""
+    try:
+        if path.is_dir():
+            return sum(p.stat().st_size for p in path.iterdir() if p.is_file())
+        return path.stat().st_size
+    except OSError:
+        return 0
 
 
 def open_bag(path: Path, kind: str, topic: str | None) -> BagSource:

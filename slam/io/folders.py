@@ -170,66 +170,158 @@ def _int_values(words: list[str]) -> list[int]:
     return [int(word) for word in words]
 
 
+_PLY_FORMATS = ("ascii", "binary_little_endian", "binary_big_endian")
+_PLY_COORDINATE_TYPES = ("float", "float32", "double", "float64", "int", "int32", "uchar", "uint8", "uint16")
+_PCD_SIZES = {"F": (4, 8), "I": (1, 2, 4, 8), "U": (1, 2, 4, 8)}  # TYPE -> the SIZEs PCD defines
+_PCD_ENCODINGS = ("ascii", "binary", "binary_compressed")
+
+
 def cloud_file_problem(path: Path) -> str | None:
-    """Why Open3D must not read ``path``: a PCD/PLY header whose point counts claim more data
-    than the file holds (Open3D allocates what the header says before reading), or a header
-    it cannot be; None when the sizes fit."""
+    """Why Open3D must not read ``path``, or None.
+
+    Open3D trusts a header: it allocates the points it promises before reading, crashes on
+    some malformed PLY property lines, and fills the points it cannot read (data cut short,
+    a value that is not a number) with whatever memory held, reporting that only in a log
+    line.  So a header must be well formed, binary data must be as long as the header says,
+    and ASCII data must hold every promised point as a line of numbers.
+    """
     size = path.stat().st_size
     with path.open("rb") as stream:
         head = stream.read(1 << 16)
     try:
         if path.suffix.lower() == ".pcd":
-            parsed = _header_lines(head, "DATA")
-            if parsed is None:
-                return "no PCD header (DATA line missing)"
-            lines, start = parsed
-            fields = {words[0].upper(): words[1:] for words in lines}
-            sizes = _int_values(fields.get("SIZE", []))
-            counts = _int_values(fields.get("COUNT", ["1"] * len(sizes)))
-            points = int(fields.get("POINTS", [0])[0]) if "POINTS" in fields else (
-                int(fields.get("WIDTH", [0])[0]) * int(fields.get("HEIGHT", [1])[0])
-            )
-            if points < 0 or not sizes or len(counts) != len(sizes) or min(sizes + counts) < 0:
-                return "a PCD header with negative or missing sizes"
-            point_bytes = sum(a * b for a, b in zip(sizes, counts))
-            data = (fields.get("DATA") or ["ascii"])[0].lower()
-            remaining = size - start
-            if data == "binary":
-                needed = points * point_bytes
-            elif data == "binary_compressed":
-                compressed, uncompressed = struct.unpack_from("<II", head, start) if len(head) >= start + 8 else (0, 0)
-                if compressed > remaining - 8 or uncompressed > max(compressed, 1) * _MAX_LZF_RATIO:
-                    return "compressed PCD data larger than the file or than LZF can expand"
-                needed = points * point_bytes if points * point_bytes <= uncompressed else uncompressed + 1
-                remaining = uncompressed
-            else:
-                needed = points * sum(counts) * _MIN_ASCII_VALUE_BYTES - 1
-            if needed > remaining:
-                return f"its header promises {points} points, more than its {size} bytes can hold"
-            return None
+            return _pcd_problem(path, head, size)
         if path.suffix.lower() == ".ply":
-            parsed = _header_lines(head, "end_header")
-            if parsed is None or not head.startswith(b"ply"):
-                return "no PLY header (end_header missing)"
-            lines, start = parsed
-            binary = any(w[0] == "format" and len(w) > 1 and w[1].startswith("binary") for w in lines)
-            needed, element = 0, 0
-            for words in lines:
-                if words[0] == "element":
-                    element = int(words[2])
-                    if element < 0:
-                        return "a PLY element with a negative count"
-                elif words[0] == "property" and len(words) >= 3:
-                    if words[1] == "list":
-                        # At least the count of each list, whatever its entries.
-                        needed += element * (_PLY_TYPE_BYTES.get(words[2], 1) if binary else _MIN_ASCII_VALUE_BYTES)
-                    else:
-                        needed += element * (_PLY_TYPE_BYTES.get(words[1], 1) if binary else _MIN_ASCII_VALUE_BYTES)
-            if needed - (0 if binary else 1) > size - start:
-                return f"its header promises more data than its {size} bytes hold"
-            return None
-    except (ValueError, IndexError, struct.error):
+            return _ply_problem(path, head, size)
+    except (ValueError, IndexError, OverflowError, struct.error):
         return "a malformed header"
+    return None
+
+
+def _pcd_problem(path: Path, head: bytes, size: int) -> str | None:
+    parsed = _header_lines(head, "DATA")
+    if parsed is None:
+        return "no PCD header (DATA line missing)"
+    lines, start = parsed
+    fields = {words[0].upper(): words[1:] for words in lines}
+    names = fields.get("FIELDS", [])
+    sizes = _int_values(fields.get("SIZE", []))
+    types = [word.upper() for word in fields.get("TYPE", [])]
+    counts = _int_values(fields.get("COUNT", ["1"] * len(sizes)))
+    if not names or not len(names) == len(sizes) == len(types) == len(counts):
+        return "a PCD header whose FIELDS, SIZE, TYPE and COUNT lines do not match"
+    missing = [axis for axis in "xyz" if axis not in names]
+    if missing:
+        return f"its FIELDS ({' '.join(names)[:60]}) have no {'/'.join(missing)}"
+    for name, kind, width, count in zip(names, types, sizes, counts):
+        if width not in _PCD_SIZES.get(kind, ()) or count < 1:
+            return f"a PCD field {name!r} of TYPE {kind} SIZE {width} COUNT {count}, which PCD does not define"
+    points = int(fields["POINTS"][0]) if "POINTS" in fields else (
+        int(fields.get("WIDTH", [0])[0]) * int(fields.get("HEIGHT", [1])[0])
+    )
+    if points < 0:
+        return "a PCD header with a negative point count"
+    point_bytes = sum(a * b for a, b in zip(sizes, counts))
+    encoding = (fields.get("DATA") or ["ascii"])[0].lower()
+    if encoding not in _PCD_ENCODINGS:
+        return f"an unknown PCD data encoding {encoding[:40]!r}"
+    remaining = size - start
+    if encoding == "ascii":
+        return _ascii_rows_problem(path, start, 0, points, sum(counts))
+    if encoding == "binary":
+        needed = points * point_bytes
+    else:
+        compressed, uncompressed = struct.unpack_from("<II", head, start) if len(head) >= start + 8 else (0, 0)
+        if compressed > remaining - 8 or uncompressed > max(compressed, 1) * _MAX_LZF_RATIO:
+            return "compressed PCD data larger than the file or than LZF can expand"
+        needed = points * point_bytes if points * point_bytes <= uncompressed else uncompressed + 1
+        remaining = uncompressed
+    if needed > remaining:
+        return f"its header promises {points} points, more than its {size} bytes can hold"
+    return None
+
+
+def _ply_problem(path: Path, head: bytes, size: int) -> str | None:
+    parsed = _header_lines(head, "end_header")
+    if parsed is None or not head.startswith(b"ply"):
+        return "no PLY header (end_header missing)"
+    lines, start = parsed
+    encoding = None
+    elements: list[tuple[str, int, list[list[str]]]] = []  # name, count, property lines
+    for words in lines[1:-1]:
+        key = words[0]
+        if key in ("comment", "obj_info"):
+            continue
+        if key == "format":
+            if len(words) != 3 or words[1] not in _PLY_FORMATS:
+                return f"an unknown PLY format ({' '.join(words[1:])[:60]})"
+            encoding = words[1]
+        elif key == "element":
+            if len(words) != 3:
+                return "a malformed PLY element line"
+            if int(words[2]) < 0:
+                return "a PLY element with a negative count"
+            elements.append((words[1], int(words[2]), []))
+        elif key == "property":
+            scalar = len(words) == 3 and words[1] in _PLY_TYPE_BYTES
+            listed = (len(words) == 5 and words[1] == "list" and words[2] in _PLY_TYPE_BYTES
+                      and words[3] in _PLY_TYPE_BYTES)
+            if not elements or not (scalar or listed):
+                return f"a PLY property line it cannot be ({' '.join(words)[:60]})"
+            elements[-1][2].append(words)
+        else:
+            return f"an unknown PLY header line ({' '.join(words)[:60]})"
+    if lines[0] != ["ply"] or encoding is None:
+        return "a PLY header without its ply and format lines"
+    names = [name for name, _, _ in elements]
+    if "vertex" not in names:
+        return None  # no points: an empty scan
+    through_vertex = elements[: names.index("vertex") + 1]
+    if any(words[1] == "list" for _, _, properties in through_vertex for words in properties):
+        # Rows of varying length before the points end: their extent is unknown until read.
+        return "list properties in or before the PLY vertex element"
+    # Open3D's tensor reader skips coordinates of other types, and fills a skipped or missing
+    # one with whatever memory held.
+    types = {words[2]: words[1] for words in through_vertex[-1][2]}
+    missing = [axis for axis in "xyz" if axis not in types]
+    if missing:
+        return f"its vertex element has no {'/'.join(missing)} property"
+    unread = sorted({types[axis] for axis in "xyz"} - set(_PLY_COORDINATE_TYPES))
+    if unread:
+        return f"its coordinates are {'/'.join(unread)}, which Open3D does not read (it reads {', '.join(_PLY_COORDINATE_TYPES)})"
+    if encoding == "ascii":
+        earlier = sum(count for _, count, _ in through_vertex[:-1])
+        _, count, properties = through_vertex[-1]
+        return _ascii_rows_problem(path, start, earlier, count, len(properties))
+    needed = sum(count * sum(_PLY_TYPE_BYTES[w[1]] for w in properties) for _, count, properties in through_vertex)
+    for _, count, properties in elements[len(through_vertex) :]:
+        # At least the count of each list, whatever its entries.
+        needed += count * sum(_PLY_TYPE_BYTES[w[2] if w[1] == "list" else w[1]] for w in properties)
+    if needed > size - start:
+        return f"its header promises more data than its {size} bytes hold"
+    return None
+
+
+def _ascii_rows_problem(path: Path, start: int, skip: int, rows: int, values: int) -> str | None:
+    """Why the ASCII data from byte ``start`` do not hold, after ``skip`` lines, ``rows`` lines
+    of ``values`` numbers each; None when they do."""
+    if rows * values * _MIN_ASCII_VALUE_BYTES - 1 > path.stat().st_size - start:
+        return f"its header promises {rows} points, more than its {path.stat().st_size} bytes can hold"
+    with path.open("rb") as stream:
+        stream.seek(start)
+        lines = stream.read().splitlines()[skip : skip + rows]
+    if len(lines) < rows:
+        return f"its data end after {len(lines)} of the {rows} points its header promises"
+    words = []
+    for number, line in enumerate(lines):
+        row = line.split()
+        if len(row) != values:
+            return f"point {number + 1} of its data has {len(row)} values, not {values}"
+        words += row
+    try:
+        np.array(words, dtype=np.float64)
+    except ValueError as error:
+        return f"its data hold a value that is not a number ({' '.join(str(error).split())[:80]})"
     return None
 
 

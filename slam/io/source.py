@@ -28,6 +28,7 @@ class ScanSource(ABC):
     def __init__(self, info: SourceInfo) -> None:
         self.info = info
         self._skipped_scans = 0
+        self._first_skipped: str | None = None  # the first skipped scan and why, for errors
 
     @abstractmethod
     def __len__(self) -> int:
@@ -47,11 +48,14 @@ class ScanSource(ABC):
 
     def _warn_skipped(self, label: str, reason: str) -> None:
         self._skipped_scans += 1
+        if self._first_skipped is None:
+            self._first_skipped = f"{label}: {reason}"
         if self._skipped_scans <= MAX_LISTED_SCAN_WARNINGS:
             self.warn(f"skipped {label}: {reason}")
 
     def __iter__(self) -> Iterator[Scan]:
         self._skipped_scans = 0
+        self._first_skipped = None
         yielded = 0
         stamps = _StampFilter()
         for label, scan in stamps.ordered(self._decoded_scans()):
@@ -67,7 +71,11 @@ class ScanSource(ABC):
             self.warn(stamps.summary(len(self)))
         if yielded == 0:
             where = f" on topic {self.info.topic}" if self.info.topic else ""
-            raise InputError(f"{self.info.path}: no scan{where} has any valid point")
+            # The first scan's reason names the problem (often the same for all of them).
+            first = "" if self._first_skipped is None else (
+                f" (skipped {self._skipped_scans} of {len(self)}; the first, {self._first_skipped})"
+            )
+            raise InputError(f"{self.info.path}: no scan{where} has any valid point{first}")
 
     def _decoded_scans(self) -> Iterator[tuple[str, Scan]]:
         for label, scan in self._raw_scans():

@@ -368,7 +368,14 @@ def _kitti_like(kind: str, path: Path, scans: list, rng: random.Random, mutation
                 "stamps-zero": [0.0] * len(scans),
                 "stamps-far-future": base[:2] + [1e10] + base[3:],
                 "stamps-all-far-future": [1e12 + b for b in base],
+                "times-negative": [b - 1e3 for b in base],
             }.get(mutation, [float("nan")] * len(scans))
+        if mutation == "velodyne-layout":  # sequences/00/{velodyne/*.bin, times.txt}
+            times = rng.choice([None, [k * 0.1 for k in range(len(scans))], [0.0] * 2])
+            write_kitti(path / "velodyne", scans)
+            if times is not None:
+                (path / "times.txt").write_text("".join(f"{t!r}\n" for t in times))
+            return path, expect
         folder = write_kitti(path, scans, times)
         if mutation == "times-garbage":
             (folder / "times.txt").write_bytes(rng.randbytes(rng.randrange(1, 200)))
@@ -377,7 +384,24 @@ def _kitti_like(kind: str, path: Path, scans: list, rng: random.Random, mutation
         elif mutation == "bin-odd-size":
             target = folder / "000001.bin"
             target.write_bytes(target.read_bytes()[:-rng.randrange(1, 16)])
+        elif mutation == "all-odd-size":
+            for target in folder.glob("*.bin"):
+                target.write_bytes(target.read_bytes()[: -rng.randrange(1, 16)])
+        elif mutation == "zero-byte-file":
+            (folder / f"{rng.randrange(len(scans)):06d}.bin").write_bytes(b"")
+        elif mutation == "extra-files":
+            (folder / "README.txt").write_text("not a scan\n")
+            (folder / "calib.bin.txt").write_text("P0: 1 0 0\n")
+            (folder / "000099.bin").mkdir()  # a folder named like a scan
+        elif mutation == "intensity-nan":
+            for target in folder.glob("*.bin"):
+                values = np.fromfile(target, "<f4").reshape(-1, 4)
+                values[::2, 3] = rng.choice([np.nan, np.inf, -1e38])
+                values.tofile(target)
         return folder, expect
+    suffix = "." + kind
+    if mutation in CLOUD_ONLY_MUTATIONS:
+        return _cloud_folder_mutation(suffix, path, scans, rng, mutation), expect
     files = []
     for scan in scans:
         columns = scan_columns(scan)
@@ -400,13 +424,153 @@ def _kitti_like(kind: str, path: Path, scans: list, rng: random.Random, mutation
     return write_cloud_folder(path, "." + kind, files), expect
 
 
-FOLDER_MUTATIONS = (
+COMMON_FOLDER_MUTATIONS = (
     "nan-points", "inf-points", "huge-points", "all-nan", "empty-some", "empty-all", "tiny-scans",
-    "one-scan", "stamps-duplicated", "stamps-equal", "stamps-decreasing", "stamps-shuffled",
-    "stamps-zero", "stamps-far-future", "stamps-all-far-future", "times-garbage", "times-count",
-    "times-nan", "bin-odd-size", "x-float64", "xyz-int16", "intensity-uint8", "missing-x",
-    "time-units", "data-short", "width-huge",
+    "one-scan",
 )
+KITTI_MUTATIONS = COMMON_FOLDER_MUTATIONS + (
+    "stamps-duplicated", "stamps-equal", "stamps-decreasing", "stamps-shuffled",
+    "stamps-zero", "stamps-far-future", "stamps-all-far-future", "times-garbage", "times-count",
+    "times-nan", "times-negative", "bin-odd-size", "all-odd-size", "zero-byte-file", "extra-files",
+    "intensity-nan", "velodyne-layout",
+)
+# PCD/PLY files carry no stamps (scan i is i x 0.1 s): their mutations are of the files.
+CLOUD_ONLY_MUTATIONS = (
+    "ascii", "ascii-garbage", "ascii-short", "compressed", "compressed-lengths", "header-mismatch",
+    "count-2", "organised", "unknown-type", "zero-byte-file", "text-file", "mixed-suffixes",
+    "folder-named-cloud", "big-endian", "mesh", "list-property",
+)
+CLOUD_MUTATIONS = COMMON_FOLDER_MUTATIONS + (
+    "x-float64", "xyz-int16", "intensity-uint8", "missing-x", "time-units", "data-short", "width-huge",
+) + CLOUD_ONLY_MUTATIONS
+
+
+def _ascii_body(columns: list[tuple[str, np.ndarray]]) -> bytes:
+    rows = np.column_stack([values.astype(np.float64) for _, values in columns])
+    return "".join(" ".join(f"{v:.7g}" for v in row) + "\n" for row in rows).encode()
+
+
+def _as_ascii(binary: bytes, columns: list[tuple[str, np.ndarray]]) -> bytes:
+    """The binary file ``cloud_file_bytes`` wrote, as its ASCII variant."""
+    marker = b"DATA binary\n" if binary.startswith(b"#") else b"end_header\n"
+    header = binary[: binary.index(marker) + len(marker)]
+    header = header.replace(b"DATA binary", b"DATA ascii").replace(b"binary_little_endian", b"ascii")
+    return header + _ascii_body(columns)
+
+
+def _compressed_pcd(scan) -> bytes:
+    """A ``DATA binary_compressed`` PCD of ``scan`` (LZF), written by Open3D."""
+    import tempfile
+
+    import open3d as o3d
+
+    cloud = o3d.t.geometry.PointCloud()
+    cloud.point["positions"] = o3d.core.Tensor(scan.points.astype(np.float32))
+    cloud.point["intensity"] = o3d.core.Tensor(scan.intensity.astype(np.float32).reshape(-1, 1))
+    with tempfile.TemporaryDirectory() as folder:
+        target = Path(folder) / "c.pcd"
+        o3d.t.io.write_point_cloud(str(target), cloud, write_ascii=False, compressed=True)
+        return target.read_bytes()
+
+
+def _cloud_folder_mutation(suffix: str, path: Path, scans: list, rng: random.Random, mutation: str) -> Path:
+    """Folders of .pcd/.ply files damaged as files: encodings, headers, folder contents."""
+    pcd = suffix == ".pcd"
+    other = ".ply" if pcd else ".pcd"
+    files: list[bytes] = []
+    for number, scan in enumerate(scans):
+        columns = scan_columns(scan)
+        data = cloud_file_bytes(suffix, columns)
+        if mutation in ("ascii", "ascii-garbage", "ascii-short"):
+            data = _as_ascii(data, columns)
+            if mutation == "ascii-garbage":
+                lines = data.split(b"\n")
+                first = next(k for k, line in enumerate(lines) if line in (b"DATA ascii", b"end_header")) + 1
+                for _ in range(rng.choice([1, 5, 50])):
+                    k = rng.randrange(first, len(lines) - 1)
+                    words = lines[k].split()
+                    if words:
+                        words[rng.randrange(len(words))] = rng.choice([b"nan", b"abc", b"1e999", b"--", b"0x1F", b""])
+                    lines[k] = b" ".join(words) if rng.random() < 0.8 else b" ".join(words[:-1])
+                data = b"\n".join(lines)
+            elif mutation == "ascii-short":
+                data = data[: len(data) - rng.randrange(1, len(data) // 2)]
+        elif mutation in ("compressed", "compressed-lengths"):
+            if pcd:
+                data = _compressed_pcd(scan)
+                if mutation == "compressed-lengths":
+                    at = data.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n")
+                    compressed, uncompressed = struct.unpack_from("<II", data, at)
+                    claimed = rng.choice([(2**32 - 1, 2**32 - 1), (compressed, 2**32 - 1), (compressed, 0),
+                                          (0, 0), (1, uncompressed), (compressed // 2, uncompressed)])
+                    data = data[:at] + struct.pack("<II", *claimed) + data[at + 8 :]
+            else:  # PLY has no compression: its counts claim other sizes instead
+                data = cloud_file_bytes(suffix, columns, rng.choice([0, 1, len(scan.points) // 2, 2**40]))
+        elif mutation == "header-mismatch":
+            if pcd:
+                header, body = data.split(b"DATA binary\n", 1)
+                line = rng.choice([b"SIZE 4 4 4 4", b"TYPE F F F F", b"COUNT 1 1 1 1", b"FIELDS x y z intensity"])
+                shorter = b" ".join(line.split()[:-1])
+                header = header.replace(line, shorter if rng.random() < 0.7 else line + b" 4")
+                data = header + b"DATA binary\n" + body
+            else:
+                extra = rng.choice([b"property float extra\n", b"property\n", b"property float\n", b"element face\n"])
+                data = data.replace(b"end_header\n", extra + b"end_header\n")
+        elif mutation == "count-2":
+            if pcd:  # intensity counted twice and written twice: a valid file
+                doubled = columns + [("intensity2", columns[3][1])]
+                data = cloud_file_bytes(suffix, doubled).replace(b"FIELDS x y z intensity intensity2", b"FIELDS x y z intensity")
+                data = data.replace(b"SIZE 4 4 4 4 4", b"SIZE 4 4 4 4").replace(b"TYPE F F F F F", b"TYPE F F F F")
+                data = data.replace(b"COUNT 1 1 1 1 1", b"COUNT 1 1 1 2")
+            else:  # a property declared twice, both written
+                doubled = columns + [("intensity2", columns[3][1])]
+                data = cloud_file_bytes(suffix, doubled).replace(b"property float intensity2", b"property float intensity")
+        elif mutation == "organised":
+            n = len(scan.points) // 2 * 2
+            half = [(name, values[:n]) for name, values in columns]
+            data = cloud_file_bytes(suffix, half)
+            if pcd:
+                height = rng.choice([2, 3, 0])
+                data = data.replace(f"WIDTH {n}\nHEIGHT 1".encode(), f"WIDTH {n // 2}\nHEIGHT {height}".encode())
+        elif mutation == "unknown-type":
+            if pcd:
+                data = data.replace(b"TYPE F F F F", rng.choice([b"TYPE F F F X", b"TYPE F F F U", b"TYPE I I I F"]))
+                data = data.replace(b"SIZE 4 4 4 4", rng.choice([b"SIZE 4 4 4 4", b"SIZE 4 4 4 3", b"SIZE 4 4 4 16"]))
+            else:
+                data = data.replace(b"property float intensity", rng.choice([b"property float128 intensity", b"property int24 intensity"]))
+        elif mutation == "big-endian":
+            if pcd:  # PCD is little-endian only; a header claiming otherwise
+                data = data.replace(b"VERSION 0.7", rng.choice([b"VERSION 0.5", b"VERSION 9.9", b"VERSION"]))
+            else:
+                record = np.frombuffer(data[data.index(b"end_header\n") + 11 :], ">f4" if rng.random() < 0.5 else "<f4")
+                header = data[: data.index(b"end_header\n") + 11].replace(b"binary_little_endian", b"binary_big_endian")
+                data = header + record.astype("<f4").byteswap().tobytes()
+        elif mutation in ("mesh", "list-property"):
+            if pcd:  # PCD has neither: a viewpoint and a field name that are nonsense instead
+                data = data.replace(b"VIEWPOINT 0 0 0 1 0 0 0", rng.choice([b"VIEWPOINT nan", b"VIEWPOINT 0 0 0 0 0 0 0", b""]))
+            elif mutation == "mesh":
+                faces = np.zeros(3, np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+                faces["n"] = 3
+                faces["v"] = [[0, 1, 2], [1, 2, 3], [rng.choice([2**31 - 1, -1]), 0, 1]]
+                data = data.replace(b"end_header\n", b"element face 3\nproperty list uchar int vertex_indices\nend_header\n")
+                data += faces.tobytes()
+            else:  # a list property in the vertex element itself
+                data = data.replace(b"end_header\n", b"property list uchar float extra\nend_header\n")
+        files.append(data)
+    folder = write_cloud_folder(path, suffix, files)
+    victim = folder / f"scan_{rng.randrange(len(scans))}{suffix}"
+    if mutation == "zero-byte-file":
+        victim.write_bytes(b"")
+    elif mutation == "text-file":
+        victim.write_bytes(rng.choice([b"hello\n", b"ply\n", b"# .PCD v0.7\nVERSION 0.7\n", b"\x00" * 64]))
+    elif mutation == "mixed-suffixes":
+        for number in rng.sample(range(len(scans)), len(scans) // 2):
+            (folder / f"scan_{number}{suffix}").unlink()
+            (folder / f"scan_{number}{other}").write_bytes(cloud_file_bytes(other, scan_columns(scans[number])))
+    elif mutation == "folder-named-cloud":
+        (folder / f"scan_{len(scans) // 2}b{suffix}").mkdir()
+        (folder / f"scan_99{suffix}").symlink_to(folder / "missing")
+    return folder
 
 
 # -- byte-level mutations -------------------------------------------------------------------
@@ -474,9 +638,13 @@ def byte_mutation(data: bytes, rng: random.Random, name: str, file_kind: str) ->
         out[a:b] = rng.randbytes(b - a)
         return bytes(out)
     if name == "wrong-crc" and file_kind == "mcap":
-        chunks = [r for r in _mcap_records(data) if r[1] == 0x06]
-        if chunks:
-            offset = rng.choice(chunks)[0] + 9 + 24  # start, end, uncompressed size, then crc
+        # A chunk's CRC (after start, end, uncompressed size), the data end's or the footer's.
+        places = [offset + 9 + 24 for offset, opcode, _ in _mcap_records(data) if opcode == 0x06]
+        places += [offset + 9 for offset, opcode, _ in _mcap_records(data) if opcode == 0x0F]
+        places += [offset + 9 + 16 for offset, opcode, _ in _mcap_records(data) if opcode == 0x02]
+        places = [p for p in places if p + 4 <= n]
+        if places:
+            offset = rng.choice(places)
             out[offset : offset + 4] = rng.randbytes(4)
             return bytes(out)
     if name == "huge-length":
@@ -520,6 +688,110 @@ BYTE_MUTATIONS = (
     "truncate", "bitflip", "zero-block", "repeat-block", "splice-block", "garbage-insert",
     "garbage-overwrite", "wrong-crc", "huge-length", "sqlite-page",
 )
+GENERIC_BYTE_MUTATIONS = BYTE_MUTATIONS[:7]
+# The format-specific ones, where the input kind has what they damage (others: not planned).
+BYTE_MUTATIONS_OF = {
+    "rosbag2-mcap": GENERIC_BYTE_MUTATIONS + ("wrong-crc", "huge-length"),
+    "mcap-ros2": GENERIC_BYTE_MUTATIONS + ("wrong-crc", "huge-length"),
+    "mcap-ros1": GENERIC_BYTE_MUTATIONS + ("wrong-crc", "huge-length"),
+    "rosbag2-sqlite3": GENERIC_BYTE_MUTATIONS + ("huge-length", "sqlite-page"),
+    "ros1-bag": GENERIC_BYTE_MUTATIONS + ("huge-length",),
+    "kitti": GENERIC_BYTE_MUTATIONS,
+    "pcd": GENERIC_BYTE_MUTATIONS + ("huge-length",),
+    "ply": GENERIC_BYTE_MUTATIONS + ("huge-length",),
+}
+
+
+# -- a bag's files and folder ------------------------------------------------------------------
+
+ROSBAG2_STRUCTURE = (
+    "metadata-counts", "metadata-missing-file", "metadata-extra-file", "metadata-storage",
+    "metadata-topic-type", "metadata-no-topics", "metadata-garbage", "metadata-empty",
+    "metadata-version", "bag-file-missing", "bag-file-duplicated", "bag-file-foreign",
+)
+FILE_STRUCTURE = (
+    "renamed-suffix", "empty-file", "magic-only", "first-record-only", "in-folder-alone",
+    "in-folder-with-another", "folder-metadata-garbage",
+)
+STRUCTURE_MUTATIONS_OF = {
+    "rosbag2-mcap": ROSBAG2_STRUCTURE, "rosbag2-sqlite3": ROSBAG2_STRUCTURE,
+    "mcap-ros2": FILE_STRUCTURE, "mcap-ros1": FILE_STRUCTURE, "ros1-bag": FILE_STRUCTURE,
+}
+
+
+def _structure_input(kind: str, mutation: str, bases: Bases, directory: Path, rng: random.Random) -> tuple[Path, dict]:
+    """A bag whose messages are intact but whose files or folder are not: a rosbag2 folder's
+    metadata.yaml and data files, a bare file's name, length and neighbours."""
+    import yaml
+
+    path = _copy_input(bases.inputs[kind], directory / "in")
+    expect: dict = {}
+    if kind in ("rosbag2-mcap", "rosbag2-sqlite3"):
+        metadata = path / "metadata.yaml"
+        document = yaml.safe_load(metadata.read_text())
+        info = document["rosbag2_bagfile_information"]
+        data_file = path / info["relative_file_paths"][0]
+        if mutation == "metadata-counts":
+            count = rng.choice([0, -1, 10**12, 2**64, "many"])
+            info["message_count"] = count
+            for entry in info["topics_with_message_count"]:
+                entry["message_count"] = count
+        elif mutation == "metadata-missing-file":
+            info["relative_file_paths"] = [rng.choice(["nope" + data_file.suffix, "../" + data_file.name, "/dev/null", ""])]
+        elif mutation == "metadata-extra-file":
+            info["relative_file_paths"].append("bag_1" + data_file.suffix)
+        elif mutation == "metadata-storage":
+            info["storage_identifier"] = rng.choice(["sqlite3" if kind == "rosbag2-mcap" else "mcap", "foo", "", None])
+        elif mutation == "metadata-topic-type":
+            for entry in info["topics_with_message_count"]:
+                entry["topic_metadata"]["type"] = rng.choice(["std_msgs/msg/String", "nonsense", "", "sensor_msgs/msg/PointCloud3"])
+                entry["topic_metadata"]["serialization_format"] = rng.choice(["cdr", "ros1", "json"])
+        elif mutation == "metadata-no-topics":
+            info["topics_with_message_count"] = rng.choice([[], None, "none"])
+        elif mutation == "metadata-version":
+            info["version"] = rng.choice([999, 0, "nine", None])
+        elif mutation == "bag-file-missing":
+            data_file.unlink()
+        elif mutation == "bag-file-duplicated":  # every message twice, in a second file
+            shutil.copy(data_file, path / ("bag_1" + data_file.suffix))
+            info["relative_file_paths"].append("bag_1" + data_file.suffix)
+            expect["messages"] = 2 * BASE_SCANS
+        elif mutation == "bag-file-foreign":  # the other storage's file under this one's name
+            other = "rosbag2-sqlite3" if kind == "rosbag2-mcap" else "rosbag2-mcap"
+            (foreign,) = [p for p in bases.inputs[other].iterdir() if p.suffix in (".mcap", ".db3")]
+            shutil.copy(foreign, data_file)
+        if mutation == "metadata-garbage":
+            metadata.write_bytes(rng.choice([rng.randbytes(rng.randrange(1, 400)), b"rosbag2_bagfile_information: 5\n", b"[1, 2\n"]))
+        elif mutation == "metadata-empty":
+            metadata.write_bytes(b"")
+        else:
+            metadata.write_text(yaml.safe_dump(document))
+        return path, expect
+    data = path.read_bytes()
+    if mutation == "renamed-suffix":
+        renamed = path.with_name("in" + rng.choice([".bag", ".mcap", ".db3", ".txt", ""]))
+        if renamed == path:
+            renamed = path.with_name("in.data")
+        path.rename(renamed)
+        return renamed, expect
+    if mutation == "empty-file":
+        path.write_bytes(b"")
+    elif mutation == "magic-only":
+        path.write_bytes(data[: 8 if kind.startswith("mcap") else 13])
+    elif mutation == "first-record-only":
+        records = _mcap_records(data) if kind.startswith("mcap") else _ros1_records(data)
+        offset, _, length = records[0]
+        end = offset + 9 + length if kind.startswith("mcap") else offset + 8 + records[0][1] + length
+        path.write_bytes(data[:end])
+    elif mutation == "in-folder-alone":
+        return path.parent, expect
+    elif mutation == "in-folder-with-another":
+        shutil.copy(path, path.with_name("copy" + path.suffix))
+        return path.parent, expect
+    elif mutation == "folder-metadata-garbage":  # a stray metadata.yaml beside a bare file
+        (path.parent / "metadata.yaml").write_bytes(rng.choice([b"", b"rosbag2_bagfile_information: {}\n", rng.randbytes(50)]))
+        return (path.parent if rng.random() < 0.5 else path), expect
+    return path, expect
 
 
 # -- cases ----------------------------------------------------------------------------------
@@ -537,8 +809,9 @@ class Case:
 
 
 def plan_cases(count: int, seed: int, kinds: tuple[str, ...] = INPUT_KINDS + OTHER_KINDS) -> list[Case]:
-    """``count`` cases, the input kinds ~85 % of them (byte and message mutations alternating),
-    the other commands the rest; the same seed gives the same cases."""
+    """``count`` cases, the input kinds ~85 % of them in turn (45 % byte mutations, 10 % of a
+    bag's files and folder where it has them, the rest message / file mutations), the other
+    commands the rest; the same seed gives the same cases."""
     rng = random.Random(seed)
     messages = tuple(message_mutations())
     input_kinds = [k for k in kinds if k in INPUT_KINDS]
@@ -550,10 +823,13 @@ def plan_cases(count: int, seed: int, kinds: tuple[str, ...] = INPUT_KINDS + OTH
             mutation = rng.choice(OTHER_MUTATIONS[kind])
         else:
             kind = input_kinds[number % len(input_kinds)]
-            if rng.random() < 0.5:
-                mutation = "bytes:" + rng.choice(BYTE_MUTATIONS)
+            draw = rng.random()
+            if draw < 0.45:
+                mutation = "bytes:" + rng.choice(BYTE_MUTATIONS_OF[kind])
+            elif draw < 0.55 and kind in STRUCTURE_MUTATIONS_OF:
+                mutation = rng.choice(STRUCTURE_MUTATIONS_OF[kind])
             else:
-                mutation = rng.choice(FOLDER_MUTATIONS if kind in FOLDER_KINDS else messages)
+                mutation = rng.choice({"kitti": KITTI_MUTATIONS, "pcd": CLOUD_MUTATIONS, "ply": CLOUD_MUTATIONS}.get(kind, messages))
         cases.append(Case(number, kind, mutation, rng.randrange(1 << 31)))
     return cases
 
@@ -576,25 +852,29 @@ class Bases:
         self._maps: dict[str, Path] = {}
 
     def map_db(self, name: str = "map") -> Path:
-        """A map.db of the base mcap bag (built the first time it is asked for)."""
+        """A map.db of the base mcap bag (``other``: of the KITTI folder, the same scans with
+        other stamps: a second map to take parts from), built the first time it is asked for."""
         if name not in self._maps:
             out = self.root / f"{name}_build"
-            command = [sys.executable, "-m", "pipelines.cli", "build", str(self.inputs["rosbag2-mcap"]),
+            source = self.inputs["kitti" if name == "other" else "rosbag2-mcap"]
+            command = [sys.executable, "-m", "pipelines.cli", "build", str(source),
                        "--out", str(out), "--no-report", "--quiet", "--force"]
             subprocess.run(command, check=True, cwd=REPO, capture_output=True)
             self._maps[name] = out / "map.db"
         return self._maps[name]
 
 
-def _main_file(path: Path, rng: random.Random) -> Path:
-    """The file of an input that byte mutations damage."""
+def _main_file(path: Path, rng: random.Random, mutation: str) -> Path:
+    """The file of an input that byte mutations damage (a generic mutation sometimes hits a
+    rosbag2 folder's metadata.yaml or a KITTI folder's times.txt)."""
     if path.is_file():
         return path
     candidates = [p for p in sorted(path.iterdir()) if p.suffix in (".mcap", ".db3", ".bag", ".bin", ".pcd", ".ply")]
-    if (path / "metadata.yaml").is_file() and rng.random() < 0.1:
-        return path / "metadata.yaml"
-    if (path / "times.txt").is_file() and rng.random() < 0.2:
-        return path / "times.txt"
+    if mutation in GENERIC_BYTE_MUTATIONS:
+        if (path / "metadata.yaml").is_file() and rng.random() < 0.1:
+            return path / "metadata.yaml"
+        if (path / "times.txt").is_file() and rng.random() < 0.2:
+            return path / "times.txt"
     return rng.choice(candidates)
 
 
@@ -618,9 +898,11 @@ def make_input(case: Case, bases: Bases, directory: Path) -> tuple[Path, dict]:
     rng = random.Random(case.seed)
     if case.mutation.startswith("bytes:"):
         path = _copy_input(bases.inputs[case.kind], directory)
-        target = _main_file(path, rng)
+        target = _main_file(path, rng, case.mutation[6:])
         target.write_bytes(byte_mutation(target.read_bytes(), rng, case.mutation[6:], _file_kind(target)))
         return path, {}
+    if case.mutation in STRUCTURE_MUTATIONS_OF.get(case.kind, ()):
+        return _structure_input(case.kind, case.mutation, bases, directory, rng)
     if case.kind in FOLDER_KINDS:
         return _kitti_like(case.kind, directory / "in", list(bases.scans), rng, case.mutation)
     entries, expect = message_mutations()[case.mutation](list(bases.scans), rng)
@@ -669,7 +951,31 @@ def _broken_trajectory(rng: random.Random, mutation: str) -> str:
         return "\n".join(" ".join(["0"] * 12) for _ in range(20)) + "\n"
     elif mutation == "disjoint-stamps":
         lines = [" ".join([str(1000 + float(line.split()[0]))] + line.split()[1:]) for line in lines]
+    elif mutation == "crlf":
+        return "\r\n".join(lines) + "\r\n"
+    elif mutation == "commas":
+        lines = [",".join(line.split()) for line in lines]
+    elif mutation == "bom":
+        return "\xef\xbb\xbf" + "\n".join(lines) + "\n"  # UTF-8 BOM bytes, written as latin-1
+    elif mutation == "negative-stamps":
+        lines = [" ".join([str(float(line.split()[0]) - 1e6)] + line.split()[1:]) for line in lines]
+    elif mutation == "far-stamps":
+        lines = [" ".join([str(float(line.split()[0]) * 1e300 + 1e20)] + line.split()[1:]) for line in lines]
+    elif mutation == "unnormalised-quaternion":
+        lines = [" ".join(line.split()[:4] + [str(float(v) * 1e6) for v in line.split()[4:]]) for line in lines]
+    elif mutation == "kitti-times-broken":
+        return "".join(" ".join(["1", "0", "0", str(k), "0", "1", "0", "0", "0", "0", "1", "0"]) + "\n" for k in range(20))
     return "\n".join(lines) + "\n"
+
+
+def write_broken_config(path: Path, rng: random.Random, mutation: str) -> None:
+    """The ``--config`` file of a config case at ``path`` (a folder, or nothing, for some)."""
+    if mutation == "folder":
+        path.mkdir()
+    elif mutation in ("preset-loop", "preset-unknown"):
+        path.write_text(f"preset: {path}\n" if mutation == "preset-loop" else "preset: no_such_preset\n")
+    elif mutation != "missing-file":
+        path.write_text(_broken_yaml(rng, mutation), encoding="latin-1")
 
 
 def _broken_yaml(rng: random.Random, mutation: str) -> str:
@@ -687,41 +993,138 @@ def _broken_yaml(rng: random.Random, mutation: str) -> str:
         "huge-int": "odometry:\n  max_points: 99999999999999999999999999\n",
         "python-tag": "odometry: !!python/object/apply:os.system ['true']\n",
         "missing-file": "",
+        "nested-unknown": rng.choice(["odometry:\n  no_such_option: 1\n", "loops:\n  verification:\n    bogus: 2\n"]),
+        "duplicate-keys": "odometry:\n  voxel_size: 0.5\nodometry:\n  voxel_size: 1.0\n",
+        "tabs": "odometry:\n\tvoxel_size: 0.5\n",
+        "bom": "\xef\xbb\xbfodometry:\n  voxel_size: 0.5\n",  # UTF-8 BOM bytes, written as latin-1
+        "null-section": rng.choice(["odometry: null\n", "odometry: ~\nloops: ~\n", "~\n"]),
     }[mutation]
 
 
-def _tamper_db(data: bytes, rng: random.Random, mutation: str) -> bytes:
+def _npy_with_header(data: bytes, rng: random.Random, what: str) -> bytes:
+    """An .npy member whose header claims another shape or type (its data unchanged)."""
+    import ast
+
+    size_bytes = 2 if data[6] == 1 else 4
+    length = int.from_bytes(data[8 : 8 + size_bytes], "little")
+    header = ast.literal_eval(data[8 + size_bytes : 8 + size_bytes + length].decode("latin-1"))
+    body = data[8 + size_bytes + length :]
+    if what == "shape":  # a length field claiming terabytes, or shapes that do not fit
+        header["shape"] = rng.choice([(2**40,), (10**7, 10**7), (2**62, 4, 4), (), (0,), (3, 0, 7)])
+    else:
+        header["descr"] = rng.choice(["|O", "<U8", ">f8", "|V16", "<c16", "<M8[ns]", "|b1"])
+        header["fortran_order"] = rng.random() < 0.3
+    text = repr(header)
+    text += " " * ((-(10 + len(text) + 1)) % 64) + "\n"
+    return b"\x93NUMPY\x01\x00" + len(text).to_bytes(2, "little") + text.encode("latin-1") + body
+
+
+def _manifest_edited(content: bytes, rng: random.Random) -> bytes:
+    """manifest.json with one field (at any depth) replaced by a value of another kind."""
+    manifest = json.loads(content)
+    paths: list[tuple] = []
+
+    def walk(node: Any, where: tuple) -> None:
+        paths.append(where)
+        if isinstance(node, dict):
+            for key, value in node.items():
+                walk(value, (*where, key))
+        elif isinstance(node, list):
+            for index, value in enumerate(node[:3]):
+                walk(value, (*where, index))
+
+    walk(manifest, ())
+    where = rng.choice(paths[1:])
+    node = manifest
+    for key in where[:-1]:
+        node = node[key]
+    replacement = rng.choice([None, -1, 0, 10**18, 1e308, "x", [], {}, True, [1, 2], {"a": 1}])
+    if rng.random() < 0.15 and isinstance(node, dict):
+        del node[where[-1]]
+    else:
+        node[where[-1]] = replacement
+    return json.dumps(manifest).encode()
+
+
+def _signed(archive: bytes) -> bytes:
+    """The archive with a valid loopmap trailer: what someone rewriting a map.db on purpose
+    (or a buggy tool) makes, so that the checks behind the content hash are what answers."""
+    import hashlib
+
+    from slam.database import FORMAT, FORMAT_VERSION
+
+    prefix = f"{FORMAT}/{FORMAT_VERSION} sha256:".encode()
+    assert archive.endswith(prefix + b"0" * 64)
+    return archive[:-64] + hashlib.sha256(archive[:-64]).hexdigest().encode()
+
+
+def _tamper_db(data: bytes, rng: random.Random, mutation: str, other: bytes) -> bytes:
+    """``data`` (a map.db) damaged: bytes, or members (``signed:``: with a new valid content
+    hash); ``other`` is another map's database, to take members from."""
     if mutation.startswith("bytes:"):
         return byte_mutation(data, rng, mutation[6:], "db")
-    # Zip-level: one member replaced by garbage or dropped, the archive rewritten (unsigned).
     import io
 
+    signed = mutation.startswith("signed:")
+    mutation = mutation.removeprefix("signed:")
+    if mutation == "not-zip":
+        return rng.choice([b"", b"PK\x03\x04", rng.randbytes(300), b"loopmap-map-db/1 sha256:" + b"0" * 64])
     source = zipfile.ZipFile(io.BytesIO(data))
-    buffer = io.BytesIO()
+    donor = zipfile.ZipFile(io.BytesIO(other))
     names = source.namelist()
-    victim = rng.choice(names)
-    with zipfile.ZipFile(buffer, "w") as target:
+    npy = [n for n in names if n.endswith(".npy")]
+    victim = {"manifest-edited": "manifest.json", "manifest-garbage": "manifest.json"}.get(mutation)
+    victim = victim or rng.choice(npy if mutation.startswith("npy-") else names)
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as target:
         for name in names:
             content = source.read(name)
             if name == victim:
                 if mutation == "member-dropped":
                     continue
-                content = rng.randbytes(rng.randrange(1, 200)) if mutation == "member-garbage" else content[: len(content) // 2]
+                content = {
+                    "member-garbage": lambda: rng.randbytes(rng.randrange(1, 200)),
+                    "member-truncated": lambda: content[: rng.randrange(len(content))],
+                    "member-swapped": lambda: donor.read(name) if name in donor.namelist() else donor.read(rng.choice(npy)),
+                    "npy-shape": lambda: _npy_with_header(content, rng, "shape"),
+                    "npy-dtype": lambda: _npy_with_header(content, rng, "dtype"),
+                    "manifest-edited": lambda: _manifest_edited(content, rng),
+                    "manifest-garbage": lambda: rng.choice([b"{", b"[]", b"null", b'{"format": "loopmap-map-db"}', rng.randbytes(40)]),
+                    "member-renamed": lambda: content,
+                    "member-added": lambda: content,
+                }[mutation]()
+                if mutation == "member-renamed":
+                    name = name + rng.choice(["x", ".bak"])
             target.writestr(name, content)
-        target.comment = source.comment
-    return buffer.getvalue()
+        if mutation == "member-added":
+            target.writestr(rng.choice(["extra.npy", "../escape.npy", "keyframes/extra.npy"]), rng.randbytes(64))
+        target.comment = source.comment[:-64] + b"0" * 64 if signed else source.comment
+    archive = buffer.getvalue()
+    return _signed(archive) if signed else archive
+
+
+DB_MUTATIONS = tuple("bytes:" + m for m in GENERIC_BYTE_MUTATIONS + ("huge-length",)) + (
+    "not-zip", "member-dropped", "member-garbage", "member-truncated",
+) + tuple("signed:" + m for m in (
+    "member-dropped", "member-garbage", "member-truncated", "member-swapped", "member-renamed",
+    "member-added", "npy-shape", "npy-dtype", "manifest-edited", "manifest-garbage",
+))
 
 
 OTHER_MUTATIONS: dict[str, tuple[str, ...]] = {
-    "db-info": tuple("bytes:" + m for m in BYTE_MUTATIONS[:8]) + ("member-dropped", "member-garbage", "member-truncated"),
-    "relocalize-db": ("bytes:truncate", "bytes:bitflip", "bytes:zero-block", "member-garbage"),
-    "merge-db": ("bytes:truncate", "bytes:bitflip", "bytes:repeat-block", "member-dropped"),
-    "relocalize-query": tuple("bytes:" + m for m in BYTE_MUTATIONS[:7]) + ("empty-all", "stamps-equal", "nan-points", "data-short"),
+    "db-info": DB_MUTATIONS,
+    "relocalize-db": DB_MUTATIONS,
+    "merge-db": DB_MUTATIONS,
+    "relocalize-query": tuple("bytes:" + m for m in GENERIC_BYTE_MUTATIONS) + (
+        "empty-all", "empty-some", "stamps-equal", "stamps-decreasing", "nan-points", "data-short",
+        "one-scan", "tiny-scans", "time-garbage", "xyz-int16", "several-cloud-topics", "other-types-only"),
     "eval-trajectory": ("empty", "comments-only", "nan", "zero-quaternion", "wrong-columns", "text", "binary",
                         "duplicate-stamps", "decreasing-stamps", "huge-values", "one-pose", "kitti-broken",
-                        "kitti-singular", "disjoint-stamps"),
+                        "kitti-singular", "disjoint-stamps", "crlf", "commas", "bom", "negative-stamps",
+                        "far-stamps", "unnormalised-quaternion", "kitti-times-broken", "options"),
     "config": ("syntax", "wrong-type", "unknown-key", "negative", "nan", "binary", "empty", "list-top", "deep",
-               "anchors", "huge-int", "python-tag", "missing-file"),
+               "anchors", "huge-int", "python-tag", "missing-file", "preset-loop", "preset-unknown",
+               "nested-unknown", "duplicate-keys", "tabs", "bom", "null-section", "folder"),
 }
 
 
@@ -741,7 +1144,7 @@ def case_command(case: Case, bases: Bases, directory: Path) -> tuple[list[str], 
     if case.kind in ("db-info", "relocalize-db", "merge-db"):
         db = directory / "map.db"
         db.parent.mkdir(parents=True, exist_ok=True)
-        db.write_bytes(_tamper_db(bases.map_db().read_bytes(), rng, case.mutation))
+        db.write_bytes(_tamper_db(bases.map_db().read_bytes(), rng, case.mutation, bases.map_db("other").read_bytes()))
         if case.kind == "db-info":
             return ["db", "info", str(db)], {}, _size(db)
         if case.kind == "relocalize-db":
@@ -753,14 +1156,19 @@ def case_command(case: Case, bases: Bases, directory: Path) -> tuple[list[str], 
         estimate, truth = directory / "estimate.txt", directory / "truth.txt"
         estimate.write_text(_broken_trajectory(rng, case.mutation), encoding="latin-1")
         truth.write_text("\n".join(_tum_lines(rng)) + "\n")
+        if case.mutation == "kitti-times-broken":  # KITTI poses take their stamps from times.txt beside them
+            (directory / "times.txt").write_bytes(rng.choice([b"", b"0.0\n0.1\n", b"nan\n" * 20, rng.randbytes(60)]))
         if rng.random() < 0.5:
             estimate, truth = truth, estimate
-        return ["eval-trajectory", str(estimate), str(truth)], {}, _size(directory)
+        options: list[str] = []
+        if case.mutation == "options":
+            options = rng.choice([["--tolerance", "-1"], ["--tolerance", "nan"], ["--tolerance", "1e308"],
+                                  ["--tolerance", "0"], ["--align", "sim3"], ["--align", "none"], ["--align", "bogus"]])
+        return ["eval-trajectory", str(estimate), str(truth), *options], {}, _size(directory)
     if case.kind == "config":
         directory.mkdir(parents=True, exist_ok=True)
         config = directory / "config.yaml"
-        if case.mutation != "missing-file":
-            config.write_text(_broken_yaml(rng, case.mutation), encoding="latin-1")
+        write_broken_config(config, rng, case.mutation)
         return ["build", str(bases.inputs["rosbag2-mcap"]), "--config", str(config), "--out", str(out), *cheap], {}, _size(directory)
     raise ValueError(case.kind)
 
@@ -799,7 +1207,74 @@ def classify(returncode: int | None, stderr: str, summary: dict | None, messages
     return "other"
 
 
-def run_case(case: Case, bases: Bases, root: Path, memory_gib: float, keep: bool) -> dict:
+# What `map` commands import on their way (most of them lazily), imported once by a campaign
+# that forks its cases: ~2.4 of a build's ~3.5 CPU seconds are these imports.
+PRELOAD = (
+    "pipelines.cli", "pipelines.build", "pipelines.relocalize", "pipelines.merge",
+    "pipelines.eval_trajectory", "slam.database", "slam.io.bags", "slam.io.folders",
+    "rosbags.highlevel", "rosbags.typesys", "open3d", "scipy.interpolate", "scipy.spatial.transform",
+    "gtsam", "kiss_icp", "small_gicp", "faiss", "yaml",
+)
+
+
+def preload() -> None:
+    import importlib
+
+    for name in PRELOAD:
+        try:
+            importlib.import_module(name)
+        except ImportError:  # an optional one: the case imports what it needs itself
+            pass
+
+
+def _forked_cli(arguments: list[str], stderr_path: Path, memory_bytes: int, timeout: float) -> int | None:
+    """``map ARGUMENTS`` in a forked child of this (single-threaded, preloaded) process, as the
+    `map` program runs it: its exit status (negative: the signal), None after ``timeout``."""
+    pid = os.fork()
+    if pid == 0:  # the child: never returns
+        code = 1
+        try:
+            os.setpgrp()
+            os.chdir(REPO)
+            resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
+            errors = os.open(stderr_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+            os.dup2(errors, 2)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+            from pipelines.cli import app
+
+            try:
+                app(arguments, prog_name="map")
+                code = 0
+            except SystemExit as exit:
+                code = exit.code if isinstance(exit.code, int) else (0 if exit.code is None else 1)
+            except BaseException:  # what the interpreter would print for the `map` program
+                import traceback
+
+                traceback.print_exc()
+                code = 1
+        finally:
+            try:
+                sys.stdout.flush()
+                sys.stderr.flush()
+            finally:
+                os._exit(code)
+    deadline = time.monotonic() + timeout
+    pause = 0.02
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status)
+        if time.monotonic() > deadline:
+            os.killpg(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            return None
+        time.sleep(pause)
+        pause = min(pause * 1.5, 0.5)
+
+
+def run_case(case: Case, bases: Bases, root: Path, memory_gib: float, keep: bool, fork: bool = False) -> dict:
+    """One case in a `map` subprocess (``fork``: a forked child of this preloaded process,
+    which must be single-threaded)."""
     directory = root / case.name
     shutil.rmtree(directory, ignore_errors=True)
     started = time.monotonic()
@@ -811,17 +1286,23 @@ def run_case(case: Case, bases: Bases, root: Path, memory_gib: float, keep: bool
                 "detail": f"{type(error).__name__}: {error}"[:300]}
     # Generous: a healthy case takes 2-8 s on an idle 2-core machine, 35 s at a load of 20.
     timeout = 180 + 60 * size / 1e6
-    process = subprocess.Popen(
-        [sys.executable, "-m", "pipelines.cli", *arguments], cwd=REPO, stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE, text=True, errors="replace", preexec_fn=_limit_memory(int(memory_gib * 2**30)),
-    )
-    try:
-        _, stderr = process.communicate(timeout=timeout)
-        returncode: int | None = process.returncode
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, signal.SIGKILL)
-        _, stderr = process.communicate()
-        returncode = None
+    if fork:
+        directory.mkdir(parents=True, exist_ok=True)
+        stderr_path = directory / "stderr.txt"
+        returncode = _forked_cli(arguments, stderr_path, int(memory_gib * 2**30), timeout)
+        stderr = stderr_path.read_text(errors="replace")
+    else:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "pipelines.cli", *arguments], cwd=REPO, stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True, errors="replace", preexec_fn=_limit_memory(int(memory_gib * 2**30)),
+        )
+        try:
+            _, stderr = process.communicate(timeout=timeout)
+            returncode = process.returncode
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            _, stderr = process.communicate()
+            returncode = None
     summary = None
     summary_path = directory / "out" / "summary.json"
     if returncode == 0 and summary_path.is_file():
@@ -915,6 +1396,8 @@ def main() -> None:
     parser.add_argument("--numbers", default="", help="comma-separated case numbers to run (again) only")
     parser.add_argument("--memory-gib", type=float, default=4.0)
     parser.add_argument("--keep", action="store_true", help="keep the inputs of failing cases")
+    parser.add_argument("--runner", choices=("fork", "subprocess"), default="fork",
+                        help="each cli case a forked child of a preloaded worker (cheaper), or a new `map` process")
     args = parser.parse_args()
     kinds = tuple(args.kinds.split(","))
     if args.mode == "reader":
@@ -929,27 +1412,49 @@ def main() -> None:
         limit = int(args.memory_gib * 2**30)
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
     if args.mode == "cli" and any(c.kind in ("db-info", "relocalize-db", "merge-db", "relocalize-query") for c in cases):
-        bases.map_db()
+        bases.map_db()  # made before the cases run in parallel
+        bases.map_db("other")
     results_path = args.out / f"results-{args.mode}-seed{args.seed}.jsonl"
     started = time.monotonic()
 
-    def one(case: Case) -> dict:
-        if args.mode == "reader":
-            return run_reader_case(case, bases, args.out / "cases")
-        return run_case(case, bases, args.out / "cases", args.memory_gib, args.keep)
-
+    fork = args.mode == "cli" and args.runner == "fork"
+    global _CAMPAIGN
+    _CAMPAIGN = (args.mode, bases, args.out / "cases", args.memory_gib, args.keep, fork)
     results = []
     # The reader mode's alarm works in the main thread only: its cases run one after another.
     jobs = 1 if args.mode == "reader" else max(1, args.jobs)
-    with results_path.open("a") as log, ThreadPoolExecutor(jobs) as pool:
-        for result in (map(one, cases) if jobs == 1 else pool.map(one, cases)):
+    if fork:
+        # Forked cases need single-threaded parents: worker processes (forked before any
+        # thread exists), each forking its cases; the imports are made once, here.
+        import multiprocessing
+
+        preload()
+        pool = multiprocessing.get_context("fork").Pool(jobs) if jobs > 1 else None
+        outcomes = pool.imap(_campaign_case, cases) if pool else map(_campaign_case, cases)
+    else:
+        pool = ThreadPoolExecutor(jobs) if jobs > 1 else None
+        outcomes = pool.map(_campaign_case, cases) if pool else map(_campaign_case, cases)
+    with results_path.open("a") as log:
+        for result in outcomes:
             results.append(result)
             log.write(json.dumps(result) + "\n")
             log.flush()
             if result["outcome"] in FAILURES:
                 print(f"{result['case']}: {result['outcome']}: {(result.get('stderr') or result.get('detail') or '')[-400:]}", flush=True)
+    if pool is not None:
+        (pool.close() if fork else pool.shutdown())
     print(results_table(results))
     print(f"{len(results)} cases in {time.monotonic() - started:.0f} s; results in {results_path}")
+
+
+_CAMPAIGN: tuple = ()  # (mode, bases, cases folder, memory GiB, keep, fork), set by main
+
+
+def _campaign_case(case: Case) -> dict:
+    mode, bases, root, memory_gib, keep, fork = _CAMPAIGN
+    if mode == "reader":
+        return run_reader_case(case, bases, root)
+    return run_case(case, bases, root, memory_gib, keep, fork)
 
 
 if __name__ == "__main__":

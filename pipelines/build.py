@@ -90,6 +90,7 @@ class BuildPipeline:
         self.scan_indices: list[int] = []
         self.scan_poses: list[np.ndarray] = []
         self.skipped_scans = 0
+        self.too_few_points_note: str | None = None  # the warning for the skipped scans
         self.loops = []
         self.scan_constraints = []  # per scan: slam.odometry.degeneracy.ScanConstraint or None
         self.scan_fits: list[tuple[float | None, float | None]] = []  # per scan: inlier share, guess deviation
@@ -179,6 +180,7 @@ class BuildPipeline:
                     break
         with self.timer("keyframes"):
             self.tracker.finish()
+        self.too_few_points_note = odometry.too_few_points_note()
         if not self.scan_poses:
             raise InputError(
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
@@ -405,6 +407,8 @@ class BuildPipeline:
             "version": slam.__version__,
         }
         summary.update(self.gnss_summary)
+        if self.too_few_points_note:
+            summary["warnings"].append(self.too_few_points_note)
         summary["warnings"] += self.priors.warnings  # GNSS outliers, unused fixes, no floor seen
         if self.ground_truth is not None:
             from slam.evaluation import build_errors

@@ -198,6 +198,9 @@ class RelocalizePipeline:
             "wall_seconds": round(self.wall_time, 3),
             "warnings": list(self.source.info.warnings),
         }
+        too_few = self.relocalizer.odometry.too_few_points_note()
+        if too_few:
+            summary["warnings"].append(too_few)
         if self.errors is not None:
             translation, rotation = self.errors
             known = np.isfinite(translation)

@@ -212,3 +212,15 @@ def test_infinite_or_nan_settings_are_refused(tmp_path: Path, text: str) -> None
     config.write_text(text)
     with pytest.raises(LoopmapError, match="finite number|greater than 0"):
         load_config(str(config), {})
+
+
+def test_scans_too_small_to_register_are_told(fuzz, bases, tmp_path: Path) -> None:
+    """Scans under input.min_points were left out of a build with exit 0 and no warning."""
+    scans = [fuzz._first_points(s, 5) if k in (1, 3) else s for k, s in enumerate(bases.scans)]
+    bag = fuzz.write_messages(tmp_path / "in", "rosbag2-sqlite3", fuzz.cloud_entries(scans))
+    out = tmp_path / "out"
+    result = run_map("build", str(bag), "--out", str(out), "--no-report", "--quiet")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scans"] == fuzz.BASE_SCANS - 2
+    assert f"2 of {fuzz.BASE_SCANS} scans have fewer than input.min_points = 50 valid points (the first is scan 1): skipped" in summary["warnings"]

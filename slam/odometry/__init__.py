@@ -202,11 +202,27 @@ class OdometryStream:
         self.min_points = min_points
         self._last: tuple[int, np.ndarray] | None = None  # stamp and pose of the last registered scan
         self._waiting: list[tuple[Scan, Sweep | None]] = []  # sweep None: too few points
+        self.scans = 0  # scans added
+        self.too_few = 0  # scans with fewer than min_points points
+        self.first_too_few: int | None = None  # the index of the first of them
+
+    def too_few_points_note(self) -> str | None:
+        """The warning a run gives for the scans that got no step, or None when all did."""
+        if not self.too_few:
+            return None
+        return (
+            f"{self.too_few} of {self.scans} scans have fewer than input.min_points = "
+            f"{self.min_points} valid points (the first is scan {self.first_too_few}): skipped"
+        )
 
     def add(self, scan: Scan) -> list[tuple[Scan, OdometryStep | None]]:
         """The scans whose steps are known now: this one, or none (it waits), or those that
         waited for it and then it."""
+        self.scans += 1
         if len(scan.points) < self.min_points:
+            self.too_few += 1
+            if self.first_too_few is None:
+                self.first_too_few = scan.index
             if self._waiting:
                 self._waiting.append((scan, None))
                 return []

@@ -224,3 +224,33 @@ def test_scans_too_small_to_register_are_told(fuzz, bases, tmp_path: Path) -> No
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scans"] == fuzz.BASE_SCANS - 2
     assert f"2 of {fuzz.BASE_SCANS} scans have fewer than input.min_points = 50 valid points (the first is scan 1): skipped" in summary["warnings"]
+
+
+def test_an_mcap_chunk_that_fails_its_crc_is_not_read_as_points(fuzz, bases, tmp_path: Path) -> None:
+    """rosbags does not check chunk CRCs: a flipped bit in a chunk's points came out as a
+    changed point, exit 0 and no warning. A chunk whose CRC is right still reads as before."""
+    import shutil
+    import struct
+    import zlib
+
+    from slam.errors import InputError
+    from slam.io import open_source
+    from slam.io.linear_readers import mcap_chunk_records
+
+    for right in (True, False):
+        bag = tmp_path / f"bag-{right}"
+        shutil.copytree(bases.inputs["rosbag2-mcap"], bag)
+        (mcap,) = bag.glob("*.mcap")
+        data = bytearray(mcap.read_bytes())
+        chunks = [offset for offset, opcode, _ in fuzz._mcap_records(bytes(data)) if opcode == 0x06]
+        for offset in chunks:  # rosbags writes no CRC (0): the one a recorder would write, or not
+            length = struct.unpack_from("<Q", data, offset + 1)[0]
+            crc = zlib.crc32(mcap_chunk_records(bytes(data[offset + 9 : offset + 9 + length])))
+            struct.pack_into("<I", data, offset + 9 + 24, crc if right else crc ^ 1)
+        mcap.write_bytes(bytes(data))
+        if right:
+            source = open_source(bag)
+            assert len(list(source)) == fuzz.BASE_SCANS and not source.info.warnings
+        else:
+            with pytest.raises(InputError, match=r"no messages \(skipped a corrupt chunk at byte \d+ \(size or CRC mismatch\)\)"):
+                list(open_source(bag))

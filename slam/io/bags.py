@@ -163,7 +163,9 @@ class BagSource(ScanSource):
             self.warn(problem)
         first = self._first_message()
         if first is None:
-            raise InputError(f"{label}: topic {chosen} has no messages")
+            # A damaged bag's index may list messages that its skipped chunks held.
+            why = f" ({'; '.join(self.info.warnings)})" if self.info.warnings else ""
+            raise InputError(f"{label}: topic {chosen} has no messages{why}")
         try:
             self.info.fields = list(cloud_layout(first).all_fields)
         except InputError as error:

@@ -439,37 +439,50 @@ class LinearMcapReader(LinearBagReader):
     def _chunk_messages(
         self, body: bytes, offset: int, wanted: frozenset[int]
     ) -> Iterator[tuple[int, int, bytes | None]]:
-        cursor = _Cursor(body)
         try:
-            _, _, uncompressed_size, crc = _MCAP_CHUNK_PREFIX.unpack(
-                cursor.take(_MCAP_CHUNK_PREFIX.size)
-            )
-            compression = cursor.string()
-            compressed = cursor.take(cursor.u64())
-        except DAMAGED_RECORD:
-            self._problem(f"skipped a chunk with a malformed header at byte {offset}")
-            return iter(())
-        try:
-            decompress = DECOMPRESSORS[compression]
-        except KeyError:
-            self._problem(f"skipped chunks with unsupported compression {compression!r}")
-            return iter(())
-        try:
-            records = decompress(bytes(compressed), _bounded_size(uncompressed_size, len(compressed)) + 1)
-        except TruncatedRecord:
-            self._problem(f"skipped a corrupt chunk at byte {offset} (it claims {uncompressed_size} bytes)")
-            return iter(())
-        except Exception as error:  # any codec failure means this chunk is lost, not the file
-            self._problem(f"skipped a corrupt chunk at byte {offset}: {error}")
-            return iter(())
-        if len(records) != uncompressed_size or (crc and zlib.crc32(records) != crc):
-            self._problem(f"skipped a corrupt chunk at byte {offset} (size or CRC mismatch)")
+            records = mcap_chunk_records(body)
+        except ChunkDamage as damage:
+            self._problem(f"skipped {damage.chunk} at byte {offset}{damage.reason}")
             return iter(())
         try:
             return self._messages_in(self._records(records), wanted)
         except DAMAGED_RECORD:
             self._problem(f"skipped a malformed chunk at byte {offset}")
             return iter(())
+
+
+class ChunkDamage(Exception):
+    """Why an MCAP chunk's records cannot be had: ``chunk`` names it ("a corrupt chunk"...),
+    ``reason`` follows its byte offset in a warning."""
+
+    def __init__(self, chunk: str, reason: str = "") -> None:
+        super().__init__(f"{chunk}{reason}")
+        self.chunk, self.reason = chunk, reason
+
+
+def mcap_chunk_records(body: bytes | memoryview) -> bytes:
+    """The records of an MCAP chunk record's body: decompressed (never past its recorded
+    size) and checked against that size and its CRC; :class:`ChunkDamage` otherwise."""
+    cursor = _Cursor(body)
+    try:
+        _, _, uncompressed_size, crc = _MCAP_CHUNK_PREFIX.unpack(cursor.take(_MCAP_CHUNK_PREFIX.size))
+        compression = cursor.string()
+        compressed = cursor.take(cursor.u64())
+    except DAMAGED_RECORD:
+        raise ChunkDamage("a chunk with a malformed header") from None
+    try:
+        decompress = DECOMPRESSORS[compression]
+    except KeyError:
+        raise ChunkDamage(f"a chunk with unsupported compression {compression!r}") from None
+    try:
+        records = decompress(bytes(compressed), _bounded_size(uncompressed_size, len(compressed)) + 1)
+    except TruncatedRecord:
+        raise ChunkDamage("a corrupt chunk", f" (it claims {uncompressed_size} bytes)") from None
+    except Exception as error:  # any codec failure means this chunk is lost, not the file
+        raise ChunkDamage("a corrupt chunk", f": {error}") from None
+    if len(records) != uncompressed_size or (crc and zlib.crc32(records) != crc):
+        raise ChunkDamage("a corrupt chunk", " (size or CRC mismatch)")
+    return records
 
 
 class LinearRos1BagReader(LinearBagReader):
@@ -658,7 +671,14 @@ _MCAP_CHUNK_INDEX_HEAD = struct.Struct("<QQQQ")  # start/end time, chunk offset,
 
 def mcap_framing_problem(path: Path) -> str | None:
     """Why rosbags' MCAP reader must not read ``path`` (lengths or summary offsets that do
-    not fit the file), or None when its framing is consistent."""
+    not fit the file, a chunk whose records do not match its CRC), or None when its framing is
+    consistent.
+
+    rosbags trusts chunks: a flipped bit in an uncompressed (or stored-raw zstd) chunk would
+    come out as a changed point. Checking the CRC of every chunk that has one costs a
+    decompression more (~4 ms of CPU per MB of zstd chunks); the record walker then skips the
+    damaged chunks and says so.
+    """
     file_size = Path(path).stat().st_size
     records: dict[int, tuple[int, int]] = {}  # offset -> (opcode, body length)
     with Path(path).open("rb") as stream:
@@ -676,6 +696,14 @@ def mcap_framing_problem(path: Path) -> str | None:
             if opcode == 0x02:
                 footer = position
                 break
+            if opcode == 0x06 and length >= _MCAP_CHUNK_PREFIX.size:
+                crc = _MCAP_CHUNK_PREFIX.unpack(stream.read(_MCAP_CHUNK_PREFIX.size))[3]
+                stream.seek(position + 9)
+                try:
+                    if crc:  # 0: no CRC was written (rosbags' writer, some converters)
+                        mcap_chunk_records(stream.read(length))
+                except ChunkDamage as damage:
+                    return f"{damage.chunk} at byte {position}{damage.reason}"
             position += 9 + length
         if footer is None:
             return "no MCAP footer"

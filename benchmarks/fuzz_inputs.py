@@ -852,11 +852,16 @@ class Bases:
         self._maps: dict[str, Path] = {}
 
     def map_db(self, name: str = "map") -> Path:
-        """A map.db of the base mcap bag (``other``: of the KITTI folder, the same scans with
-        other stamps: a second map to take parts from), built the first time it is asked for."""
+        """A map.db of the base mcap bag (``other``: a second map to take parts from), built
+        the first time it is asked for."""
         if name not in self._maps:
             out = self.root / f"{name}_build"
-            source = self.inputs["kitti" if name == "other" else "rosbag2-mcap"]
+            source = self.inputs["rosbag2-mcap"]
+            if name == "other":  # the scans a quarter turn round and thinned: no member alike
+                turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+                source = write_kitti(self.root / "other_kitti", [
+                    dataclasses.replace(s, points=s.points[::2] @ turn.T, intensity=s.intensity[::2]) for s in self.scans
+                ])
             command = [sys.executable, "-m", "pipelines.cli", "build", str(source),
                        "--out", str(out), "--no-report", "--quiet", "--force"]
             subprocess.run(command, check=True, cwd=REPO, capture_output=True)

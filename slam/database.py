@@ -468,6 +468,10 @@ def open_database(path: str | Path, check_version: bool = True) -> MapDatabase:
                     f"{path} was made by loopmap {made_by}; this is loopmap {_software_version()}: "
                     "rebuild the map with `map build` (descriptors may differ between versions)"
                 )
+            # Every member is listed: one the manifest does not name was put there afterwards.
+            unlisted = sorted(set(archive.namelist()) - set(manifest["members"]) - {"manifest.json"})
+            if unlisted:
+                raise ValueError(f"it holds members its manifest does not list ({', '.join(unlisted[:3])})")
             arrays = {name: _member_array(archive, name) for name in manifest["members"]}
         try:
             check_consistency(manifest, arrays)

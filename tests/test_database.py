@@ -146,6 +146,8 @@ def _rewrite(source: Path, target: Path, manifest_update: dict, trailer_version:
             if item.filename == "manifest.json":
                 content = json.dumps({**json.loads(content), **manifest_update}).encode()
             new.writestr(item.filename, content)
+        for name in set(members or {}) - set(old.namelist()):
+            new.writestr(name, members[name])
         new.comment = f"loopmap-map-db/{trailer_version} sha256:".encode() + b"0" * 64
     data = buffer.getvalue()
     digest = hashlib.sha256(data[:-64]).hexdigest().encode()
@@ -183,6 +185,14 @@ def test_an_array_whose_header_claims_terabytes_is_refused_before_it_is_allocate
         with pytest.raises(InputError, match=f"member {name} claims"):
             open_database(target)
     assert "is not a readable map database: member keyframes/stamps_ns.npy claims" in _info_error(target)
+
+
+def test_a_member_the_manifest_does_not_list_is_refused(database_file: Path, tmp_path: Path) -> None:
+    """A re-signed file with a member added afterwards opened as if it were not there."""
+    target = tmp_path / "added.db"
+    _rewrite(database_file, target, {}, members={"keyframes/extra.npy": b"\x93NUMPY"})
+    with pytest.raises(InputError, match=r"holds members its manifest does not list \(keyframes/extra.npy\)"):
+        open_database(target)
 
 
 @pytest.mark.slow

@@ -254,3 +254,15 @@ def test_an_mcap_chunk_that_fails_its_crc_is_not_read_as_points(fuzz, bases, tmp
         else:
             with pytest.raises(InputError, match=r"no messages \(skipped a corrupt chunk at byte \d+ \(size or CRC mismatch\)\)"):
                 list(open_source(bag))
+
+
+def test_a_config_key_given_twice_is_refused(tmp_path: Path) -> None:
+    """PyYAML keeps the last of two `odometry:` sections: the first was dropped without a word."""
+    from slam.config import load_config
+    from slam.errors import LoopmapError
+
+    config = tmp_path / "config.yaml"
+    config.write_text("odometry:\n  voxel_size: 0.5\nloops: {}\nodometry:\n  max_range: 40\n")
+    with pytest.raises(LoopmapError, match="key 'odometry' given twice") as caught:
+        load_config(str(config), {})
+    assert "line 4" in str(caught.value)

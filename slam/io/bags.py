@@ -231,8 +231,8 @@ class BagSource(ScanSource):
             if time_reading:
                 self.warn(time_reading)
             yield label, scan
-        if self.info.message_count is None:
-            self.info.message_count = position + 1
+        if self.info.message_count is None or position + 1 > self.info.message_count:
+            self.info.message_count = position + 1  # no count, or one the bag's index undercounts
         listed = len(self)
         if position + 1 < listed:
             # rosbags may end a damaged bag's iteration early without an error.

@@ -86,8 +86,8 @@ def _open_mcap(path: Path, topic: str | None) -> ScanSource:
     from slam.io.bags import UnreadableBag, open_bag, open_linear_bag
 
     profile = read_mcap_profile(path)
-    if profile != "ros2":
-        # rosbags' MCAP reader only accepts the ros2 profile.
+    if profile != "ros2" or path.suffix != ".mcap":
+        # rosbags' MCAP reader only accepts the ros2 profile, and tells formats by the suffix.
         return open_linear_bag(path, f"mcap-{profile or 'unknown-profile'}", topic)
     try:
         return open_bag(path, "mcap-ros2", topic)

@@ -266,3 +266,20 @@ def test_a_config_key_given_twice_is_refused(tmp_path: Path) -> None:
     with pytest.raises(LoopmapError, match="key 'odometry' given twice") as caught:
         load_config(str(config), {})
     assert "line 4" in str(caught.value)
+
+
+def test_counts_and_names_that_are_off_are_not_called_damage(fuzz, bases, tmp_path: Path) -> None:
+    """Two copies of a bag file listed in metadata.yaml were '6 of 6 messages' duplicated (of
+    12 read); an MCAP named .bag was 'damaged or truncated'."""
+    import shutil
+
+    from slam.io import open_source
+
+    path, _ = fuzz._structure_input("rosbag2-mcap", "bag-file-duplicated", bases, tmp_path / "twice", random.Random(0))
+    source = open_source(path)
+    assert len(list(source)) == fuzz.BASE_SCANS
+    assert any(w.startswith(f"{fuzz.BASE_SCANS} of {2 * fuzz.BASE_SCANS} messages have duplicated") for w in source.info.warnings)
+    renamed = tmp_path / "in.bag"
+    shutil.copy(bases.inputs["mcap-ros2"], renamed)
+    source = open_source(renamed)
+    assert len(list(source)) == fuzz.BASE_SCANS and not source.info.warnings

@@ -126,32 +126,66 @@ def _best_column_shift(query: np.ndarray, candidate: np.ndarray) -> int:
     return int(np.argmax(correlation))
 
 
+def _mean_ssim(first: np.ndarray, second: np.ndarray, data_range: float, win_size: int) -> np.ndarray:
+    """(N,) mean SSIM of each image pair ``first[i]``, ``second[i]`` (N, rows, cols): scikit-image's
+    ``structural_similarity`` with its defaults (uniform window, sample covariance, K1 0.01,
+    K2 0.03, the border of half a window left out of the mean), the same operations on a
+    stack of images at once instead of a call per image."""
+    from scipy.ndimage import uniform_filter
+
+    if np.any(np.asarray(first.shape[1:]) < win_size):
+        raise ValueError(f"SSIM window {win_size} exceeds the image extent {first.shape[1:]}")
+    if win_size % 2 != 1:
+        raise ValueError("SSIM window size must be odd")
+    float_type = np.result_type(first.dtype, second.dtype, np.float32)
+    im1, im2 = first.astype(float_type, copy=False), second.astype(float_type, copy=False)
+    size = (1, win_size, win_size)  # one image at a time: nothing is filtered across the stack
+
+    def mean_filter(image: np.ndarray) -> np.ndarray:
+        return uniform_filter(image, size=size)
+
+    points = win_size**2
+    cov_norm = points / (points - 1)
+    ux, uy = mean_filter(im1), mean_filter(im2)
+    uxx, uyy, uxy = mean_filter(im1 * im1), mean_filter(im2 * im2), mean_filter(im1 * im2)
+    vx = cov_norm * (uxx - ux * ux)
+    vy = cov_norm * (uyy - uy * uy)
+    vxy = cov_norm * (uxy - ux * uy)
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    a1, a2, b1, b2 = 2 * ux * uy + c1, 2 * vxy + c2, ux**2 + uy**2 + c1, vx + vy + c2
+    ssim = (a1 * a2) / (b1 * b2)
+    pad = (win_size - 1) // 2
+    inner = ssim[:, pad:ssim.shape[1] - pad, pad:ssim.shape[2] - pad]
+    return np.array([image.mean(dtype=np.float64) for image in inner])
+
+
 def layer_ssim_differences(
     stacks: Sequence[np.ndarray], triplets: np.ndarray, align_yaw: bool = True, win_size: int = 7
 ) -> np.ndarray:
     """(T, L) SSIM(query, positive) - SSIM(query, negative) per layer of each triplet.
 
-    SSIM (scikit-image) runs on each layer as an image (rings x sectors) with one data range
-    for all stacks, so that layers of different height are judged alike. With ``align_yaw``
-    the positive and negative are first turned (circular sector shift) onto the query, as a
-    revisit rarely has the same heading.
+    SSIM (scikit-image's, see ``_mean_ssim``) runs on each layer as an image (rings x sectors)
+    with one data range for all stacks, so that layers of different height are judged alike.
+    With ``align_yaw`` the positive and negative are first turned (circular sector shift) onto
+    the query, as a revisit rarely has the same heading.
     """
-    from skimage.metrics import structural_similarity
-
     data_range = max(float(np.max(s)) - min(float(np.min(s)), 0.0) for s in stacks) or 1.0
-    differences = np.zeros((len(triplets), stacks[0].shape[0]))
-    for row, (q, p, n) in enumerate(triplets):
-        query = stacks[q]
-        scores = []
-        for other_index in (p, n):
-            other = stacks[other_index]
-            if align_yaw:
-                other = np.roll(other, _best_column_shift(query, other), axis=-1)
-            scores.append([
-                structural_similarity(query[layer], other[layer], data_range=data_range, win_size=win_size)
-                for layer in range(query.shape[0])
-            ])
-        differences[row] = np.subtract(*scores)
+    layers = stacks[0].shape[0]
+    differences = np.zeros((len(triplets), layers))
+    chunk = 64  # triplets a batch: (2 * chunk * layers) images in memory at once
+    for begin in range(0, len(triplets), chunk):
+        queries, others = [], []
+        for q, p, n in triplets[begin:begin + chunk]:
+            query = stacks[q]
+            for other_index in (p, n):
+                other = stacks[other_index]
+                if align_yaw:
+                    other = np.roll(other, _best_column_shift(query, other), axis=-1)
+                queries.append(query)
+                others.append(other)
+        scores = _mean_ssim(np.concatenate(queries), np.concatenate(others), data_range, win_size)
+        scores = scores.reshape(-1, 2, layers)  # (triplet, positive | negative, layer)
+        differences[begin:begin + len(scores)] = scores[:, 0] - scores[:, 1]
     return differences
 
 

@@ -232,6 +232,29 @@ def test_layer_selection_keeps_the_layers_that_tell_places_apart() -> None:
     assert selection.histogram.sum(axis=1).tolist() == [selection.triplets] * 8
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_layer_ssim_is_scikit_image_s_ssim_of_each_layer(dtype) -> None:
+    """The stacked SSIM of the layer selection gives scikit-image's `structural_similarity`
+    of each layer pair, to the bit, empty layers included."""
+    from skimage.metrics import structural_similarity
+
+    from descriptors.layer_selection import _best_column_shift, layer_ssim_differences
+
+    rng = np.random.default_rng(4)
+    stacks = [np.where(rng.random((5, 9, 16)) < 0.3, 0, rng.uniform(0, 6, (5, 9, 16))).astype(dtype) for _ in range(7)]
+    stacks[2][3:] = 0
+    triplets = rng.integers(0, 7, (70, 3))  # more than one batch
+    data_range = max(float(s.max()) for s in stacks)
+    expected = np.zeros((len(triplets), 5))
+    for row, (q, p, n) in enumerate(triplets):
+        ssim = [[structural_similarity(stacks[q][layer], np.roll(stacks[o], _best_column_shift(stacks[q], stacks[o]), -1)[layer],
+                                       data_range=data_range) for layer in range(5)] for o in (p, n)]
+        expected[row] = np.subtract(*ssim)
+    assert np.array_equal(layer_ssim_differences(stacks, triplets), expected)
+    with pytest.raises(ValueError, match="window"):
+        layer_ssim_differences([s[:, :5] for s in stacks], triplets)
+
+
 def test_layer_selection_writes_a_file_mscd_reads(tmp_path: Path) -> None:
     rng = np.random.default_rng(2)
     stacks = [rng.random((4, 8, 12)) for _ in range(6)]

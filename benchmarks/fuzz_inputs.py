@@ -1232,9 +1232,10 @@ def preload() -> None:
             pass
 
 
-def _forked_cli(arguments: list[str], stderr_path: Path, memory_bytes: int, timeout: float) -> int | None:
+def _forked_cli(arguments: list[str], stderr_path: Path, memory_bytes: int, timeout: float) -> tuple[int | None, int]:
     """``map ARGUMENTS`` in a forked child of this (single-threaded, preloaded) process, as the
-    `map` program runs it: its exit status (negative: the signal), None after ``timeout``."""
+    `map` program runs it: its exit status (negative: the signal; None after ``timeout``) and
+    its peak resident memory in bytes (the preloaded modules' pages included)."""
     pid = os.fork()
     if pid == 0:  # the child: never returns
         code = 1
@@ -1266,13 +1267,13 @@ def _forked_cli(arguments: list[str], stderr_path: Path, memory_bytes: int, time
     deadline = time.monotonic() + timeout
     pause = 0.02
     while True:
-        done, status = os.waitpid(pid, os.WNOHANG)
+        done, status, usage = os.wait4(pid, os.WNOHANG)
         if done:
-            return os.waitstatus_to_exitcode(status)
+            return os.waitstatus_to_exitcode(status), usage.ru_maxrss * 1024
         if time.monotonic() > deadline:
             os.killpg(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-            return None
+            _, _, usage = os.wait4(pid, 0)
+            return None, usage.ru_maxrss * 1024
         time.sleep(pause)
         pause = min(pause * 1.5, 0.5)
 
@@ -1294,9 +1295,10 @@ def run_case(case: Case, bases: Bases, root: Path, memory_gib: float, keep: bool
     if fork:
         directory.mkdir(parents=True, exist_ok=True)
         stderr_path = directory / "stderr.txt"
-        returncode = _forked_cli(arguments, stderr_path, int(memory_gib * 2**30), timeout)
+        returncode, peak_bytes = _forked_cli(arguments, stderr_path, int(memory_gib * 2**30), timeout)
         stderr = stderr_path.read_text(errors="replace")
     else:
+        peak_bytes = None
         process = subprocess.Popen(
             [sys.executable, "-m", "pipelines.cli", *arguments], cwd=REPO, stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True, errors="replace", preexec_fn=_limit_memory(int(memory_gib * 2**30)),
@@ -1317,6 +1319,7 @@ def run_case(case: Case, bases: Bases, root: Path, memory_gib: float, keep: bool
     record = {
         "case": case.name, "kind": case.kind, "mutation": case.mutation, "outcome": outcome,
         "returncode": returncode, "seconds": round(time.monotonic() - started, 2), "bytes": size,
+        "peak_mib": None if peak_bytes is None else round(peak_bytes / 2**20, 1), "timeout_s": round(timeout),
         "stderr": stderr[-1500:] if outcome in FAILURES or outcome == "error" else "",
         "warnings": (summary or {}).get("warnings", [])[:3],
     }
@@ -1386,7 +1389,43 @@ def results_table(results: list[dict]) -> str:
         cases = sum(v for k, v in row.items() if k != "skipped")
         lines.append(f"| {kind} | {cases} | " + " | ".join(str(row[o]) for o in outcomes) + " |")
     lines.append(f"| **all** | {sum(v for k, v in total.items() if k != 'skipped')} | " + " | ".join(f"**{total[o]}**" for o in outcomes) + " |")
+    by_family: dict[str, Counter] = defaultdict(Counter)
+    for result in results:
+        by_family[mutation_family(result["kind"], result["mutation"])][result["outcome"]] += 1
+    lines += ["", "| mutation family | cases | " + " | ".join(outcomes) + " |", "|---|---:|" + "---:|" * len(outcomes)]
+    for family in FAMILIES:
+        if family in by_family:
+            row = by_family[family]
+            cases = sum(v for k, v in row.items() if k != "skipped")
+            lines.append(f"| {family} | {cases} | " + " | ".join(str(row[o]) for o in outcomes) + " |")
+    timed = [r for r in results if r.get("seconds") is not None and r["outcome"] != "skipped"]
+    if timed:
+        slowest = max(timed, key=lambda r: r["seconds"])
+        closest = max(timed, key=lambda r: r["seconds"] / max(r.get("timeout_s") or 1, 1))
+        peaks = [r["peak_mib"] for r in timed if r.get("peak_mib") is not None]
+        lines += ["", f"Slowest case {slowest['seconds']:.1f} s ({slowest['case']}, bound {slowest.get('timeout_s')} s); "
+                  f"closest to its bound {closest['seconds'] / max(closest.get('timeout_s') or 1, 1):.1%}"
+                  + (f"; peak RSS {max(peaks):.0f} MiB (median {sorted(peaks)[len(peaks) // 2]:.0f})" if peaks else "")
+                  + f"; {sum(1 for r in results if r['outcome'] == 'skipped')} skipped (mutations the writer refuses)."]
     return "\n".join(lines)
+
+
+FAMILIES = ("byte-level", "bag files and folder", "message-level", "scan files", "map.db members",
+            "trajectory text", "YAML")
+
+
+def mutation_family(kind: str, mutation: str) -> str:
+    if mutation.startswith("bytes:"):
+        return "byte-level"
+    if kind in ("db-info", "relocalize-db", "merge-db"):
+        return "map.db members"
+    if kind == "eval-trajectory":
+        return "trajectory text"
+    if kind == "config":
+        return "YAML"
+    if mutation in STRUCTURE_MUTATIONS_OF.get(kind, ()):
+        return "bag files and folder"
+    return "scan files" if kind in FOLDER_KINDS else "message-level"
 
 
 def main() -> None:

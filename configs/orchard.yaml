@@ -5,11 +5,18 @@
 # less time (docs/benchmarks.md); the places and the map keep the finer voxels.
 # Every scan registered: every second one interpolated cost 2.4x ATE on an orchard made
 # outside this repository (issue 22); `odometry.register_every: 2` stays an option.
+# The voxel map at the registration voxel too: 0.5 m Gaussians average posts, wires and
+# thin canopy into blobs that the 0.35 m voxel means fit loosely. On the 13 orchards and
+# vineyards of the fixed corpus, 9 drifted less (a spring vineyard 0.82 -> 0.15 m), 3 the same
+# and one Livox orchard more (0.040 -> 0.051 m); on office floors 0.2 m maps drifted more, so
+# the code default stays 0.5 m (docs/odometry.md).
 odometry:
   backend: gicp
   max_range: 60.0
   voxel_size: 0.35
   register_every: 1
+  gicp:
+    map_voxel_size: 0.35
 keyframes:
   distance: 1.0
   place_length: 20.0

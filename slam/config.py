@@ -162,7 +162,8 @@ class VerificationConfig(_Section):
 
 class LoopConfig(_Section):
     exclude_recent: float | None = Field(
-        None, ge=0, description="travel (m) before a keyframe can be matched; default: place length / 2"
+        None, ge=0, description="travel (m) before a keyframe can be matched; default: the place length, so "
+        "that a loop's two places share no scans"
     )
     top_k: int = Field(10, ge=1)
     max_descriptor_distance: float = Field(0.35, gt=0)
@@ -368,7 +369,11 @@ class LoopmapConfig(_Section):
         if kf.place_max_range is None:
             kf.place_max_range = odo.max_range
         if self.loops.exclude_recent is None:
-            self.loops.exclude_recent = kf.place_length / 2.0
+            # A place holds the last place_length of travel: two places closer than that share
+            # scans, and ICP between them locks onto the shared ones and measures the
+            # odometry's own relative pose, drift included. Such a "loop" is no independent
+            # evidence, yet as a stiff factor it holds the drift in place against real loops.
+            self.loops.exclude_recent = kf.place_length
         ver = self.loops.verification
         if ver.voxel_size is None:
             ver.voxel_size = max(2.0 * kf.place_voxel_size, 0.3)

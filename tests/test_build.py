@@ -162,7 +162,7 @@ def test_dump_config_resolves_derived_values() -> None:
 
     config = yaml.safe_load(result.stdout)
     assert config["odometry"]["voxel_size"] > 0
-    assert config["loops"]["exclude_recent"] == config["keyframes"]["place_length"] / 2
+    assert config["loops"]["exclude_recent"] == config["keyframes"]["place_length"]
 
 
 def test_the_build_maps_the_scans_make_odometry_registers(real_data: Path, tmp_path: Path) -> None:

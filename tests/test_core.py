@@ -30,7 +30,7 @@ def test_presets_resolve_and_derive_defaults() -> None:
         config = load_config(name)
         assert config.odometry.voxel_size > 0
         assert config.loops.verification.inlier_distance == config.loops.verification.voxel_size
-        assert config.loops.exclude_recent == config.keyframes.place_length / 2
+        assert config.loops.exclude_recent == config.keyframes.place_length
 
 
 def test_user_file_starts_from_a_preset_and_errors_name_the_key(tmp_path: Path) -> None:

@@ -13,7 +13,9 @@ Measured, in this order (all wall seconds on the machine it runs on):
    empty session folders, merge off; the overhead is (1 CPU batch) / sequential - 1, the
    scaling is (1 CPU batch) / (2 CPU batch);
 3. the merge (``merge_sessions`` with Ray verification tasks, 2 CPUs) of the first 2, 4, ...
-   sessions;
+   sessions, and what it joined: each orchard's two seasons, and no two orchards (the seeds
+   share one block design and route, so the cross-orchard pairs find agreeing loops; the
+   merge's component check undoes them, ``undone_pairs``);
 4. memory: each build worker's peak RSS (``ru_maxrss``, over the worker's life) as the tasks
    report it; CPU time per scan of the builds and per verification of the merges (the
    tasks' process CPU time: less sensitive than wall time to a shared machine's load).
@@ -35,13 +37,16 @@ sys.path.insert(0, str(REPO))
 
 
 def simulate_bags(root: Path, count: int, scans: int) -> list[Path]:
+    import yaml
+
     from pipelines.simulate import run_simulate
 
     bags = []
     for k in range(count):
         seed, spring = 7 + k // 2, k % 2 == 1
         folder = root / f"orchard{seed}-{'spring' if spring else 'summer'}"
-        if not (folder / "bag").exists():
+        scenario = folder / "scenario.yaml"  # a bag of an earlier run is reused at the same length
+        if not (folder / "bag").exists() or not scenario.is_file() or yaml.safe_load(scenario.read_text())["scans"] != scans:
             run_simulate(
                 "orchard", folder, rows=2, row_length=16.0, cruises=1, scans=scans, seed=seed,
                 season="spring" if spring else "summer", route_offset=(0.3, 0.2) if spring else (0.0, 0.0),
@@ -100,7 +105,11 @@ def merges(out: Path, names: list[str], config, counts: list[int]) -> list[dict]
             verified = sum(p["verified"] for p in summary["pairs"])
             rows.append({
                 "sessions": count, "wall_s": round(time.perf_counter() - start, 2),
-                "pairs": len(summary["pairs"]), "components": len(summary["components"]),
+                "pairs": len(summary["pairs"]), "components": summary["components"],
+                "joined_pairs": [p["sessions"] for p in summary["pairs"] if p["joined"]],
+                "undone_pairs": [p["sessions"] for p in summary["pairs"]
+                                 if not p["joined"] and p["consistent"] >= summary["min_loops_to_join"]],
+                "optimizations": summary["graph"]["optimizations"],
                 "inter_session_loops": summary["inter_session_loops"], "stage_s": summary["seconds"],
                 "verifications": verified,
                 "cpu_s_per_verification": round(sum(p["cpu_seconds"] for p in summary["pairs"]) / max(verified, 1), 3),

@@ -47,19 +47,47 @@ def balm_build(real_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
 
 
 @pytest.fixture(scope="session")
-def orchard_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A small simulated orchard (2 rows of 16 m, 2 cruises) and its `map build --gt`: (sim, out)."""
+def orchard_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small simulated orchard, 2 rows of 16 m driven twice (the second cruise revisits
+    every aisle 0.3 m aside): 626 scans with exact ground truth, simulated once per session.
+    Shared: tests read it and write elsewhere. A scan window of it (``--stop N``) is the
+    session of ``scans=N`` (the simulator's scans are a prefix of the full run)."""
     from pipelines.simulate import run_simulate
 
-    root = tmp_path_factory.mktemp("orchard")
-    run_simulate("orchard", root / "sim", seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0, progress=False)
-    out = root / "build"
+    sim = tmp_path_factory.mktemp("orchard_sim") / "sim"
+    run_simulate("orchard", sim, seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0, progress=False)
+    return sim
+
+
+@pytest.fixture(scope="session")
+def orchard_build(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """`map build --gt` of ``orchard_sim`` (orchard config, report included): (sim, out)."""
+    out = tmp_path_factory.mktemp("orchard") / "build"
     result = run_map(
-        "build", str(root / "sim" / "bag"), "--config", "orchard", "--gt",
-        str(root / "sim" / "ground_truth.tum"), "--out", str(out), "--quiet",
+        "build", str(orchard_sim / "bag"), "--config", "orchard", "--gt",
+        str(orchard_sim / "ground_truth.tum"), "--out", str(out), "--quiet",
     )
     assert result.returncode == 0, result.stderr
-    return root / "sim", out
+    return orchard_sim, out
+
+
+# The first cruise through both aisles and 20 m of the second, which revisits the first aisle
+# 0.3 m aside: loops to find with any recognizer (3 accepted with MSCD and cylindrical Gabor).
+REVISIT_SCANS = 420
+
+
+@pytest.fixture(scope="session")
+def mscd_orchard_build(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`map build --recognizer mscd --gt` of the first ``REVISIT_SCANS`` of ``orchard_sim``
+    (orchard config): the build that calibrates MSCD's layers on its own session, shared by
+    the recognizer tests and the recognition-defaults tests."""
+    out = tmp_path_factory.mktemp("mscd_build") / "out"
+    result = run_map(
+        "build", str(orchard_sim / "bag"), "--config", "orchard", "--recognizer", "mscd", "--stop", str(REVISIT_SCANS),
+        "--gt", str(orchard_sim / "ground_truth.tum"), "--out", str(out), "--quiet",
+    )
+    assert result.returncode == 0, result.stderr
+    return out
 
 
 # As `map` does (pipelines/cli.py), before any test imports a library that loads OpenMP:

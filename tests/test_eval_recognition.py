@@ -63,18 +63,15 @@ def test_recognizer_specs() -> None:
 
 # -- end to end ---------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def small_orchard(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Two cruises over two rows of 16 m: every aisle is revisited 0.3 m aside."""
-    from pipelines.simulate import run_simulate
-
-    root = tmp_path_factory.mktemp("recognition") / "sim"
-    run_simulate("orchard", root, seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0, progress=False)
-    return root
+def small_orchard(orchard_sim: Path) -> Path:
+    """Two cruises over two rows of 16 m: every aisle is revisited 0.3 m aside (the
+    session-wide simulation, conftest.py)."""
+    return orchard_sim
 
 
 @pytest.fixture(scope="module")
-def layers_file(small_orchard: Path) -> Path:
-    out = small_orchard.parent / "layers.yaml"
+def layers_file(small_orchard: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("recognition") / "layers.yaml"
     result = run_map(
         "calibrate-layers", str(small_orchard / "bag"), "--poses", str(small_orchard / "ground_truth.tum"),
         "--out", str(out), "--config", "orchard", "--triplets", "400", "--quiet",
@@ -86,7 +83,7 @@ def layers_file(small_orchard: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def evaluation(small_orchard: Path, layers_file: Path) -> Path:
-    out = small_orchard.parent / "eval"
+    out = layers_file.parent / "eval"
     bag, poses = str(small_orchard / "bag"), str(small_orchard / "ground_truth.tum")
     result = run_map(
         "eval-recognition", "--db", bag, "--db-poses", poses, "--query", bag, "--query-poses", poses,

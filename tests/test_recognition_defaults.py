@@ -1,6 +1,7 @@
 """Issue 24 on a small simulated cross-season pair: the recognizers' defaults find a revisit
 driven the other way in another season, cylindrical Gabor matches the opposite direction, and
-`map build` chooses MSCD's effective layers on its own session and keeps them in map.db.
+`map build` chooses MSCD's effective layers on its own session (the shared orchard build
+with MSCD, conftest.py) and keeps them in map.db.
 
 The pair (as in benchmarks/bench_recognition.py, smaller): an orchard block of two 16 m rows
 with the sensor pitched 10 deg down, mapped twice the same way in summer; the queries drive
@@ -17,8 +18,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from conftest import run_map
 
 from pipelines.eval_recognition import (
     EvaluationSettings, describe_session, make_spec_recognizer, parse_recognizer_spec, score_recognizers,
@@ -98,13 +97,13 @@ def test_cylindrical_gabor_matches_the_opposite_direction(described) -> None:
 
 
 @pytest.mark.slow
-def test_map_build_chooses_mscd_layers_and_stores_them(pair: dict[str, Path], tmp_path: Path) -> None:
+def test_map_build_chooses_mscd_layers_and_stores_them(mscd_orchard_build: Path) -> None:
+    """On the shared orchard build with MSCD (conftest.py): a session that revisits itself,
+    as the database session here does."""
     from descriptors import from_state
     from slam.database import open_database
 
-    out = tmp_path / "out"
-    result = run_map("build", str(pair["db"] / "bag"), "--recognizer", "mscd", "--out", str(out), "--quiet")
-    assert result.returncode == 0, result.stderr
+    out = mscd_orchard_build
     summary = json.loads((out / "summary.json").read_text())
     (calibration,) = summary["layer_calibration"]
     assert calibration["recognizer"] == "mscd" and calibration["chosen"] and calibration["triplets"] > 0

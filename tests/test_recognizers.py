@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_map
+from conftest import REVISIT_SCANS, run_map
 
 from descriptors import from_state, make_recognizer, recognizer_names
 from descriptors.layer_selection import read_layers_file, select_effective_layers, write_layers_file
@@ -298,26 +298,21 @@ def test_key_index_switches_to_ivf_and_still_finds_the_nearest() -> None:
 
 
 # -- map build end to end ------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def revisit_orchard(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """420 scans of the small orchard: a cruise through both aisles and 20 m of the second,
-    which revisits the first aisle 0.3 m aside (measured: 3 loops accepted with either method)."""
-    from pipelines.simulate import run_simulate
-
-    root = tmp_path_factory.mktemp("revisit_orchard")
-    run_simulate("orchard", root / "sim", seed=3, rows=2, row_length=16.0, max_speed=2.0, scans=420, progress=False)
-    return root / "sim"
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["mscd", "cylindrical-gabor"])
-def test_map_build_runs_with_the_recognizer(revisit_orchard: Path, tmp_path: Path, name: str) -> None:
-    out = tmp_path / "out"
-    result = run_map("build", str(revisit_orchard / "bag"), "--config", "orchard", "--recognizer", name,
-                     "--gt", str(revisit_orchard / "ground_truth.tum"), "--out", str(out), "--quiet")
-    assert result.returncode == 0, result.stderr
+def test_map_build_runs_with_the_recognizer(request, orchard_sim: Path, tmp_path: Path, name: str) -> None:
+    """Both on the first REVISIT_SCANS of the shared orchard (conftest.py): a cruise through
+    both aisles and 20 m of the second, revisiting the first aisle 0.3 m aside."""
+    if name == "mscd":
+        out = request.getfixturevalue("mscd_orchard_build")  # the same build, shared with test_recognition_defaults
+    else:
+        out = tmp_path / "out"
+        result = run_map("build", str(orchard_sim / "bag"), "--config", "orchard", "--recognizer", name,
+                         "--stop", str(REVISIT_SCANS), "--gt", str(orchard_sim / "ground_truth.tum"),
+                         "--out", str(out), "--quiet")
+        assert result.returncode == 0, result.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["recognizer"] == name
+    assert summary["recognizer"] == name and summary["scans"] == REVISIT_SCANS
     assert summary["keyframes"] > 20 and summary["stage_seconds"]["recognition"] > 0
     assert summary["accepted_loops"] >= 1 and summary["ground_truth"]["false_loops"] == 0
     header = (out / "loops.csv").read_text().splitlines()[0]

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_map
+from conftest import REVISIT_SCANS, run_map
 
 torch = pytest.importorskip("torch")
 
@@ -94,8 +94,8 @@ def test_netvlad_is_orderless_unit_length_and_starts_from_kmeans() -> None:
 # -- the commands ----------------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_map_train_and_build_refuse_bad_requests(orchard_build: tuple[Path, Path], tmp_path: Path) -> None:
-    sim, _ = orchard_build
+def test_map_train_and_build_refuse_bad_requests(orchard_sim: Path, tmp_path: Path) -> None:
+    sim = orchard_sim
     bag, poses = str(sim / "bag"), str(sim / "ground_truth.tum")
     cases = [
         (["train", "scan-context", "--bag", bag, "--poses", poses, "--out", str(tmp_path / "m.safetensors")],
@@ -118,9 +118,9 @@ def test_map_train_and_build_refuse_bad_requests(orchard_build: tuple[Path, Path
 
 
 @pytest.fixture(scope="module")
-def trained(orchard_build: tuple[Path, Path], tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+def trained(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Each learned method trained briefly by `map train` on the small simulated orchard."""
-    sim, _ = orchard_build
+    sim = orchard_sim
     root = tmp_path_factory.mktemp("learned")
     models = {}
     for name in LEARNED:
@@ -156,12 +156,14 @@ def test_map_train_writes_weights_and_a_record(trained: dict[str, Path], name: s
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", LEARNED)
-def test_a_learned_recognizer_maps_and_relocalizes(orchard_build: tuple[Path, Path], trained: dict[str, Path],
+def test_a_learned_recognizer_maps_and_relocalizes(orchard_sim: Path, trained: dict[str, Path],
                                                     name: str, tmp_path: Path) -> None:
-    sim, _ = orchard_build
+    sim = orchard_sim
     out = tmp_path / "build"
+    # The revisit window of the shared orchard (conftest.py): loops for the network to propose.
     result = run_map("build", str(sim / "bag"), "--config", "orchard", "--recognizer", name, "--model", str(trained[name]),
-                     "--gt", str(sim / "ground_truth.tum"), "--out", str(out), "--quiet", "--no-report")
+                     "--stop", str(REVISIT_SCANS), "--gt", str(sim / "ground_truth.tum"), "--out", str(out), "--quiet",
+                     "--no-report")
     assert result.returncode == 0, result.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["keyframes"] > 20 and summary["ground_truth"]["false_loops"] == 0
@@ -177,10 +179,10 @@ def test_a_learned_recognizer_maps_and_relocalizes(orchard_build: tuple[Path, Pa
 
 
 @pytest.mark.slow
-def test_map_train_is_deterministic_with_its_seed(orchard_build: tuple[Path, Path], trained: dict[str, Path],
+def test_map_train_is_deterministic_with_its_seed(orchard_sim: Path, trained: dict[str, Path],
                                                    tmp_path: Path) -> None:
     """The same command again gives the same file, byte for byte (weights and header)."""
-    sim, _ = orchard_build
+    sim = orchard_sim
     again = tmp_path / "again.safetensors"
     result = run_map(
         "train", "triloc-netvlad:steps_per_epoch=3", "--bag", str(sim / "bag"), "--poses", str(sim / "ground_truth.tum"),

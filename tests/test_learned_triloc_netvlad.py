@@ -23,12 +23,12 @@ def _rotated(points: np.ndarray, yaw: float) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def orchard_places(orchard_build: tuple[Path, Path]):
+def orchard_places(orchard_sim: Path):
     """The small simulated orchard's places as TriLoc-NetVLAD inputs (default MSCD input)."""
     from pipelines.train import sample_training_set
     from slam.config import load_config
 
-    sim, _ = orchard_build
+    sim = orchard_sim
     recognizer = TriLocNetVLAD.untrained(seed=0, **TINY)
     data, _ = sample_training_set(recognizer, [(sim / "bag", sim / "ground_truth.tum")], load_config("orchard"),
                                   progress=False)

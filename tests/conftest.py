@@ -71,6 +71,17 @@ def orchard_build(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -
     return orchard_sim, out
 
 
+@pytest.fixture(scope="session")
+def short_revisit_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """250 scans of a smaller orchard (2 rows of 8 m), the route's return leg included: a few
+    loops to verify and revisits to train on. Simulated once per session, read only."""
+    from pipelines.simulate import run_simulate
+
+    sim = tmp_path_factory.mktemp("short_revisit") / "sim"
+    run_simulate("orchard", sim, seed=3, rows=2, row_length=8.0, cruises=2, max_speed=2.5, scans=250, progress=False)
+    return sim
+
+
 # The first cruise through both aisles and 20 m of the second, which revisits the first aisle
 # 0.3 m aside: loops to find with any recognizer (3 accepted with MSCD and cylindrical Gabor).
 REVISIT_SCANS = 420

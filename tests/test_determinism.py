@@ -29,14 +29,10 @@ EPOCH = "1700000000"
 
 
 @pytest.fixture(scope="module")
-def small_bag(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """250 scans of a small orchard, the route's return leg included: a few loops to verify."""
-    from pipelines.simulate import run_simulate
-
-    root = tmp_path_factory.mktemp("determinism")
-    run_simulate("orchard", root / "sim", seed=3, rows=2, row_length=8.0, cruises=2, max_speed=2.5,
-                 scans=250, progress=False)
-    return root / "sim" / "bag"
+def small_bag(short_revisit_sim: Path) -> Path:
+    """250 scans of a small orchard, the route's return leg included: a few loops to verify
+    (the session's, conftest.py)."""
+    return short_revisit_sim / "bag"
 
 
 def _build(bag: Path, out: Path, threads: int) -> Path:

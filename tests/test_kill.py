@@ -226,13 +226,10 @@ def test_killed_merge_of_bags_leaves_no_scratch(tiny, tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def revisited(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A small simulated orchard whose route comes back (places with revisits to train on)."""
-    from pipelines.simulate import run_simulate
-
-    sim = tmp_path_factory.mktemp("train") / "sim"
-    run_simulate("orchard", sim, seed=3, rows=2, row_length=8.0, cruises=2, max_speed=2.5, scans=300, progress=False)
-    return sim
+def revisited(short_revisit_sim: Path) -> Path:
+    """A small simulated orchard whose route comes back (places with revisits to train on):
+    the session's, conftest.py."""
+    return short_revisit_sim
 
 
 @pytest.mark.parametrize("moment", ["temporary", "weights"])

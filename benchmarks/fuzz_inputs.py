@@ -1079,6 +1079,9 @@ def _tamper_db(data: bytes, rng: random.Random, mutation: str, other: bytes) -> 
     names = source.namelist()
     npy = [n for n in names if n.endswith(".npy")]
     victim = {"manifest-edited": "manifest.json", "manifest-garbage": "manifest.json"}.get(mutation)
+    if mutation == "member-swapped":  # one the other map holds different bytes of
+        differing = [n for n in npy if n not in donor.namelist() or donor.read(n) != source.read(n)]
+        victim = rng.choice(differing or npy)
     victim = victim or rng.choice(npy if mutation.startswith("npy-") else names)
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as target:

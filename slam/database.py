@@ -122,11 +122,28 @@ class MapDatabase:
         from slam.config import LoopmapConfig
 
         try:
-            return LoopmapConfig(**self.config)
+            config = LoopmapConfig(**self.config)
         except ValidationError as exc:
             first = exc.errors()[0]
             key = ".".join(str(part) for part in first["loc"])
             raise InputError(f"the database's config does not fit this loopmap ('{key}': {first['msg']}): rebuild the map") from None
+        # It was written whole (model_dump): a setting missing now would silently be a default.
+        missing = _first_missing(config.model_dump(mode="json"), self.config)
+        if missing is not None:
+            raise InputError(f"the database's config lacks '{missing}', which every map of this loopmap stores: rebuild the map")
+        return config
+
+
+def _first_missing(full: dict, stored: dict, prefix: str = "") -> str | None:
+    """The first key of ``full`` (nested) that ``stored`` does not have, or None."""
+    for key, value in full.items():
+        if key not in stored:
+            return prefix + key
+        if isinstance(value, dict) and isinstance(stored[key], dict):
+            missing = _first_missing(value, stored[key], f"{prefix}{key}.")
+            if missing is not None:
+                return missing
+    return None
 
 
 # -- building one from a mapping run ----------------------------------------------------------

@@ -195,6 +195,16 @@ def test_a_member_the_manifest_does_not_list_is_refused(database_file: Path, tmp
         open_database(target)
 
 
+def test_a_stored_config_missing_a_setting_is_refused(database_file: Path, tmp_path: Path) -> None:
+    """A re-signed manifest whose config lost a key loaded it as the default, unsaid."""
+    config = open_database(database_file).config
+    del config["grid"]["trunk_band"]
+    target = tmp_path / "no-trunk-band.db"
+    _rewrite(database_file, target, {"config": config})
+    with pytest.raises(InputError, match="the database's config lacks 'grid.trunk_band'"):
+        open_database(target).loop_config()
+
+
 @pytest.mark.slow
 def test_map_build_writes_the_database(orchard_build: tuple[Path, Path]) -> None:
     from slam.trajectory import read_tum

@@ -262,14 +262,37 @@ class _Progress:
                             counts=f"{done} done, {failed} failed, {running} running")
 
 
-def _task_environment() -> dict:
-    """Workers of every node run with the driver's OpenMP wait policy (the `map` command sets
-    PASSIVE: spinning OpenMP threads burn the cores the other tasks of the node need); nodes
-    started by `ray start` would not have it."""
-    return {"env_vars": {"OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "PASSIVE")}}
+def _inherits_driver_environment(ray) -> bool:
+    """Whether every worker starts with this process's environment: Ray was started by this
+    process (``ray.init`` without an address, here or by the caller) and no other node
+    joined, so the one raylet, and the workers it forks, inherited this process's variables
+    as they were at ``ray.init``. A joined cluster (``--address``, ``ray://``) or a failed
+    check answers no."""
+    try:
+        node = ray._private.worker._global_node  # None in client mode (ray://)
+        alive = [n for n in ray.nodes() if n.get("Alive")]
+    except Exception:  # noqa: BLE001  (a Ray without these internals: ship the environment)
+        return False
+    return bool(node is not None and getattr(node, "head", False) and len(alive) == 1)
 
 
-def _build_all(ray, jobs: list[dict], threads: int, max_retries: int, progress: bool, build: Callable) -> list[dict]:
+def _environment_option(ray) -> dict:
+    """The tasks' ``runtime_env`` option, ``{}`` or ``{"runtime_env": ...}``: workers of every
+    node run with the driver's OpenMP wait policy (the `map` command sets PASSIVE: spinning
+    OpenMP threads burn the cores the other tasks of the node need; nodes started by
+    `ray start` would not have it), PASSIVE where the driver sets none.
+
+    ``{}`` where the workers inherit the driver's policy already (a local Ray of this process):
+    Ray reuses a worker only for tasks of its own runtime_env, and the prestarted workers have
+    none, so a runtime_env would make the first task of each worker wait for a new process."""
+    policy = os.environ.get("OMP_WAIT_POLICY")
+    if policy is not None and _inherits_driver_environment(ray):
+        return {}
+    return {"runtime_env": {"env_vars": {"OMP_WAIT_POLICY": policy or "PASSIVE"}}}
+
+
+def _build_all(ray, jobs: list[dict], threads: int, max_retries: int, progress: bool, build: Callable,
+               environment: dict) -> list[dict]:
     remote = ray.remote(build)
     # No more than the largest node has: a task no node can hold would wait for ever.
     largest = max((n["Resources"].get("memory", 0) for n in ray.nodes() if n.get("Alive")), default=0)
@@ -277,7 +300,7 @@ def _build_all(ray, jobs: list[dict], threads: int, max_retries: int, progress: 
     for job in jobs:
         memory = min(memory_estimate(job["bytes"]), int(largest)) if largest else memory_estimate(job["bytes"])
         options = dict(num_cpus=threads, memory=memory, max_retries=max_retries,
-                       retry_exceptions=False, name=f"build {job['name']}", runtime_env=_task_environment())
+                       retry_exceptions=False, name=f"build {job['name']}", **environment)
         ref = remote.options(**options).remote(job["input"], job["out"], job["config"], job["hash_mode"], job["report"])
         refs[ref] = job
     slots = max(1, int(ray.cluster_resources().get("CPU", 1) // threads))
@@ -306,7 +329,7 @@ def ray_verifier(ray, max_retries: int):
     """A ``pipelines.merge.Verifier`` running each job as a Ray task (1 CPU)."""
     from pipelines.merge import verify_candidates
 
-    remote = ray.remote(verify_candidates).options(num_cpus=1, max_retries=max_retries, runtime_env=_task_environment())
+    remote = ray.remote(verify_candidates).options(num_cpus=1, max_retries=max_retries, **_environment_option(ray))
 
     def verify(jobs, loops_config):
         config = ray.put(loops_config)
@@ -365,14 +388,16 @@ def run_batch(
     start = time.perf_counter()
     ray, started = _connect(address, num_cpus)
     try:
-        results = _build_all(ray, jobs, threads, max_retries, progress, build)
+        environment = _environment_option(ray)
+        results = _build_all(ray, jobs, threads, max_retries, progress, build, environment)
         build_seconds = time.perf_counter() - start
         succeeded = [r for r in results if r["status"] != "failed"]
         failed = [r for r in results if r["status"] == "failed"]
         exit_code = 0 if not failed else (2 if not succeeded else 3)
         record = {
             "format": "loopmap-batch-1", "out": str(out), "config_digest": config.digest(),
-            "threads_per_bag": threads, "hash_mode": hash_mode, "bags": results,
+            "threads_per_bag": threads, "hash_mode": hash_mode, "runtime_env": environment.get("runtime_env"),
+            "bags": results,
             "succeeded": [r["name"] for r in succeeded], "failed": [r["name"] for r in failed],
             "build_seconds": round(build_seconds, 3), "exit_code": exit_code,
         }

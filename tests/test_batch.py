@@ -86,6 +86,18 @@ def test_inputs_expand_from_folders_globs_and_lists(bags, tmp_path: Path) -> Non
     assert expand_inputs([str(root / "s*" / "bag")]) == [bags["spring"] / "bag", bags["summer"] / "bag"]
 
 
+def test_a_local_ray_runs_tasks_with_the_drivers_environment_and_no_runtime_env(local_ray, monkeypatch) -> None:
+    from pipelines.batch import _environment_option
+
+    # The Ray of this process: its workers inherited the driver's OpenMP policy (conftest's).
+    assert _environment_option(ray) == {}
+    probe = ray.remote(lambda: os.environ.get("OMP_WAIT_POLICY")).options(num_cpus=1)
+    assert ray.get(probe.remote()) == os.environ["OMP_WAIT_POLICY"]
+    # A driver without one ships the default, as to a cluster.
+    monkeypatch.delenv("OMP_WAIT_POLICY")
+    assert _environment_option(ray) == {"runtime_env": {"env_vars": {"OMP_WAIT_POLICY": "PASSIVE"}}}
+
+
 def test_a_broken_bag_is_reported_and_the_rest_go_on(first_batch, bags) -> None:
     assert first_batch.exit_code == 3
     broken = _bag(first_batch, "broken")
@@ -228,6 +240,8 @@ def test_map_batch_on_a_two_node_cluster(bags, tmp_path: Path) -> None:
         assert result.returncode == 0, result.stderr
         record = json.loads((out / "batch.json").read_text())
         assert [b["status"] for b in record["bags"]] == ["built", "built"]
+        # Nodes of `ray start` have their own environment: the tasks carry the driver's policy.
+        assert record["runtime_env"] == {"env_vars": {"OMP_WAIT_POLICY": os.environ["OMP_WAIT_POLICY"]}}
         # One CPU a node and one a bag: the two builds ran on the two nodes.
         assert len({b["node"] for b in record["bags"]}) == 2
         assert (out / "sessions" / "spring" / "map.db").is_file()

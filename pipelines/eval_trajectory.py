@@ -20,6 +20,8 @@ def evaluate_files(
     from slam.evaluation import evaluate_trajectory
     from slam.trajectory import read_trajectory
 
+    if not tolerance_s >= 0:  # NaN too
+        raise InputError(f"--tolerance must be 0 s or more, not {tolerance_s}")
     est, gt = read_trajectory(estimate), read_trajectory(ground_truth)
     try:
         evaluation = evaluate_trajectory(est, gt, align=align, tolerance_s=tolerance_s, lengths_m=lengths_m)

@@ -199,6 +199,9 @@ def test_trajectories_with_no_rotation_or_no_motion_are_refused_not_scored(fuzz,
         with pytest.raises(InputError, match="stands still"):
             evaluate_files(estimate, truth, align="sim3")
     assert evaluate_files(still, moving, align="se3")["matched"] == 30  # rigid alignment is defined
+    for tolerance in (-1.0, float("nan")):  # was "only 0 poses match within nan s"
+        with pytest.raises(InputError, match="--tolerance must be 0 s or more"):
+            evaluate_files(moving, moving, tolerance_s=tolerance)
 
 
 @pytest.mark.parametrize("text", ["odometry:\n  voxel_size: .inf\n", "keyframes:\n  distance: .inf\n",

@@ -34,6 +34,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+# As the `map` command (pipelines/cli.py), before any library loads OpenMP: the sequential
+# builds then run as `map build` would, and the local Ray's workers inherit it (run_batch ships
+# a runtime_env, so a new worker process a slot, only to workers without the driver's policy).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def simulate_bags(root: Path, count: int, scans: int) -> list[Path]:

@@ -1,22 +1,29 @@
 """Fuzz campaign: broken inputs of every kind given to `map build` (and the other commands).
 
-    nice -n 10 .venv/bin/python benchmarks/fuzz_inputs.py --cases 1000 --seed 0 --out /tmp/fuzz [--jobs 2]
+    nice -n 10 .venv/bin/python benchmarks/fuzz_inputs.py --cases 1000 --seed 0 --out /tmp/fuzz --jobs 2
     .venv/bin/python benchmarks/fuzz_inputs.py --cases 100 --mode reader   # in-process, the readers only
+    ... --numbers 193,216 --keep --runner subprocess   # some cases again, as new `map` processes
 
 Base inputs are small bags and scan folders written by loopmap's own writer
 (:mod:`slam.io.writer`) from the first real scans of ``shared/data/real/balm_ouster`` (thinned,
 so a case takes a second or two): rosbag2 mcap and sqlite3 folders, bare ``.mcap`` in the ROS 2
 and the ROS 1 profile, a ROS 1 ``.bag``, a KITTI ``.bin`` folder and ``.pcd`` / ``.ply`` folders.
-Each case mutates one of them, either byte by byte (truncation, bit flips, zeroed, repeated,
-spliced or garbage blocks, wrong CRCs, length fields claiming terabytes, sqlite pages) or
-message by message through the writer (NaN/inf/huge coordinates, empty clouds, short data,
-layouts out of range, fields missing or of other types, per-point times in other units,
-broken stamps, mixed sizes, several cloud topics, other message types).  Further cases give
-broken map databases to `map db info` / `map relocalize` / `map merge`, broken trajectories to
-`map eval-trajectory` and broken YAML to `--config`.
+Each case mutates one of them: byte by byte (truncation, bit flips, zeroed, repeated, spliced
+or garbage blocks, wrong CRCs, length fields claiming terabytes, sqlite pages, where the kind
+has them); a bag's files and folder (metadata.yaml fields, missing, doubled or foreign data
+files, a bare file renamed, emptied or beside another); message by message through the writer
+(NaN/inf/huge coordinates, empty clouds, short data, layouts out of range, fields missing or of
+other types, per-point times in other units, broken stamps, mixed sizes, several cloud topics,
+other message types); or scan files (PCD/PLY encodings and headers, KITTI sizes and times).
+Further cases give broken map databases (bytes, or members changed, dropped, added or swapped
+from another map, re-signed so that the checks behind the content hash answer) to `map db
+info` / `map relocalize` / `map merge`, broken trajectories to `map eval-trajectory` and broken
+YAML to `--config`.
 
-Every case runs in a subprocess under a memory limit (RLIMIT_AS, ``--memory-gib``) and a
-timeout proportional to its input's size, and ends in one of:
+Every case runs as a `map` command under a memory limit (RLIMIT_AS, ``--memory-gib``) and a
+timeout proportional to its input's size: by default forked from a worker that imported the
+commands' modules once (``--runner subprocess``: a new process, as a user runs it, three times
+the CPU), and ends in one of:
 
 ``ok``        exit 0, nothing lost (or lost with a warning: ``ok-warned``);
 ``error``     exit 2 with exactly one stderr line starting ``error:``;

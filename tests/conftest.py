@@ -37,6 +37,16 @@ def run_map(*args: str, env: dict[str, str] | None = None) -> subprocess.Complet
     )
 
 
+def run_maps(*commands: list[str], env: dict[str, str] | None = None) -> list[subprocess.CompletedProcess]:
+    """`run_map` of each of several independent commands (no one reads what another writes),
+    as many at once as the machine has cores: a build, a training or a simulation runs
+    mostly on one. The results come in the commands' order."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        return list(pool.map(lambda arguments: run_map(*arguments, env=env), commands))
+
+
 @pytest.fixture(scope="session")
 def balm_build(real_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`map build` of the real balm bag (default config, report included), built once per session."""

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REVISIT_SCANS, run_map
+from conftest import REVISIT_SCANS, run_map, run_maps
 
 torch = pytest.importorskip("torch")
 
@@ -117,21 +117,53 @@ def test_map_train_and_build_refuse_bad_requests(orchard_sim: Path, tmp_path: Pa
     assert not (tmp_path / "b").exists() and not (tmp_path / "m.safetensors").exists()
 
 
+def _train(name: str, sim: Path, out: Path) -> list[str]:
+    return ["train", f"{name}:steps_per_epoch=3", "--bag", str(sim / "bag"), "--poses", str(sim / "ground_truth.tum"),
+            "--config", "orchard", "--epochs", "1", "--seed", "1", "--out", str(out), "--quiet"]
+
+
 @pytest.fixture(scope="module")
-def trained(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Each learned method trained briefly by `map train` on the small simulated orchard."""
-    sim = orchard_sim
+def trainings(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Each learned method trained briefly by `map train` on the small simulated orchard, and
+    TriLoc-NetVLAD a second time by the same command ("again"), the trainings side by side."""
     root = tmp_path_factory.mktemp("learned")
-    models = {}
-    for name in LEARNED:
-        out = root / f"{name}.safetensors"
-        result = run_map(
-            "train", f"{name}:steps_per_epoch=3", "--bag", str(sim / "bag"), "--poses", str(sim / "ground_truth.tum"),
-            "--config", "orchard", "--epochs", "1", "--seed", "1", "--out", str(out), "--quiet",
-        )
+    models = {name: root / f"{name}.safetensors" for name in LEARNED}
+    models["again"] = root / "again.safetensors"
+    commands = [_train(name, orchard_sim, out) for name, out in models.items() if name != "again"]
+    commands.append(_train("triloc-netvlad", orchard_sim, models["again"]))
+    for result in run_maps(*commands):
         assert result.returncode == 0, result.stderr
-        models[name] = out
     return models
+
+
+@pytest.fixture(scope="module")
+def trained(trainings: dict[str, Path]) -> dict[str, Path]:
+    return {name: trainings[name] for name in LEARNED}
+
+
+@pytest.fixture(scope="module")
+def learned_maps(orchard_sim: Path, trained: dict[str, Path], tmp_path_factory: pytest.TempPathFactory):
+    """Each learned method's `map build --gt` over the revisit window of the shared orchard
+    (conftest.py: loops for the network to propose), then `map relocalize` of the bag's first
+    60 scans in it, the three methods side by side: {name: (build, relocalized)}."""
+    root = tmp_path_factory.mktemp("learned_maps")
+    outs = {name: (root / f"{name}-build", root / f"{name}-reloc") for name in LEARNED}
+    builds = run_maps(*[
+        ["build", str(orchard_sim / "bag"), "--config", "orchard", "--recognizer", name, "--model", str(trained[name]),
+         "--stop", str(REVISIT_SCANS), "--gt", str(orchard_sim / "ground_truth.tum"), "--out", str(build), "--quiet",
+         "--no-report"]
+        for name, (build, _) in outs.items()
+    ])
+    for result in builds:
+        assert result.returncode == 0, result.stderr
+    relocalizations = run_maps(*[
+        ["relocalize", str(build / "map.db"), str(orchard_sim / "bag"), "--out", str(reloc), "--quiet", "--no-report",
+         "--stop", "60"]
+        for build, reloc in outs.values()
+    ])
+    for result in relocalizations:
+        assert result.returncode == 0, result.stderr
+    return outs
 
 
 @pytest.mark.slow
@@ -156,37 +188,18 @@ def test_map_train_writes_weights_and_a_record(trained: dict[str, Path], name: s
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", LEARNED)
-def test_a_learned_recognizer_maps_and_relocalizes(orchard_sim: Path, trained: dict[str, Path],
-                                                    name: str, tmp_path: Path) -> None:
-    sim = orchard_sim
-    out = tmp_path / "build"
-    # The revisit window of the shared orchard (conftest.py): loops for the network to propose.
-    result = run_map("build", str(sim / "bag"), "--config", "orchard", "--recognizer", name, "--model", str(trained[name]),
-                     "--stop", str(REVISIT_SCANS), "--gt", str(sim / "ground_truth.tum"), "--out", str(out), "--quiet",
-                     "--no-report")
-    assert result.returncode == 0, result.stderr
+def test_a_learned_recognizer_maps_and_relocalizes(learned_maps, name: str) -> None:
+    out, relocalized = learned_maps[name]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["keyframes"] > 20 and summary["ground_truth"]["false_loops"] == 0
     # Never worse than odometry alone, whatever a briefly trained network proposes.
     assert summary["ground_truth"]["optimized_ate_rmse_m"] <= summary["ground_truth"]["odometry_ate_rmse_m"] + 0.02
     info = run_map("db", "info", str(out / "map.db"))
     assert info.returncode == 0 and name in info.stdout, info.stderr
-    relocalized = tmp_path / "reloc"
-    result = run_map("relocalize", str(out / "map.db"), str(sim / "bag"), "--out", str(relocalized), "--quiet",
-                     "--no-report", "--stop", "60")
-    assert result.returncode == 0, result.stderr
     assert (relocalized / "summary.json").is_file()
 
 
 @pytest.mark.slow
-def test_map_train_is_deterministic_with_its_seed(orchard_sim: Path, trained: dict[str, Path],
-                                                   tmp_path: Path) -> None:
+def test_map_train_is_deterministic_with_its_seed(trainings: dict[str, Path]) -> None:
     """The same command again gives the same file, byte for byte (weights and header)."""
-    sim = orchard_sim
-    again = tmp_path / "again.safetensors"
-    result = run_map(
-        "train", "triloc-netvlad:steps_per_epoch=3", "--bag", str(sim / "bag"), "--poses", str(sim / "ground_truth.tum"),
-        "--config", "orchard", "--epochs", "1", "--seed", "1", "--out", str(again), "--quiet",
-    )
-    assert result.returncode == 0, result.stderr
-    assert again.read_bytes() == trained["triloc-netvlad"].read_bytes()
+    assert trainings["again"].read_bytes() == trainings["triloc-netvlad"].read_bytes()

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_map
+from conftest import run_map, run_maps
 
 LEVER_ARM = (0.0, 0.0, 0.5)
 
@@ -23,16 +23,15 @@ def gnss_session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("gnss")
     run_simulate("orchard", root / "sim", seed=5, rows=2, row_length=8.0, cruises=1, max_speed=2.0, gnss=True,
                  gnss_multipath=0.1, gnss_lever_arm=LEVER_ARM, progress=False)
-    outs = {"sim": root / "sim"}
+    commands = []
     for name, enabled in (("on", True), ("off", False)):
         config = root / f"{name}.yaml"
         config.write_text(f"preset: orchard\ngnss:\n  enabled: {str(enabled).lower()}\n  lever_arm: {list(LEVER_ARM)}\n")
-        out = root / name
-        result = run_map("build", str(root / "sim" / "bag"), "--config", str(config), "--gt",
-                         str(root / "sim" / "ground_truth.tum"), "--out", str(out), "--quiet", "--no-report")
+        commands.append(["build", str(root / "sim" / "bag"), "--config", str(config), "--gt",
+                         str(root / "sim" / "ground_truth.tum"), "--out", str(root / name), "--quiet", "--no-report"])
+    for result in run_maps(*commands):  # the two builds side by side
         assert result.returncode == 0, result.stderr
-        outs[name] = out
-    return outs
+    return {"sim": root / "sim", "on": root / "on", "off": root / "off"}
 
 
 def _summary(out: Path) -> dict:

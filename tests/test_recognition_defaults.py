@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import run_maps
+
 from pipelines.eval_recognition import (
     EvaluationSettings, describe_session, make_spec_recognizer, parse_recognizer_spec, score_recognizers,
 )
@@ -34,16 +36,24 @@ RECOGNIZERS = {
 }
 
 
+def _simulate(out: Path, **options) -> list[str]:
+    """`map simulate orchard` of the block with ``options`` (as run_simulate takes them)."""
+    arguments = ["simulate", "orchard", "--out", str(out), "--quiet"]
+    for key, value in {**LAYOUT, **options}.items():
+        flag = "--" + key.replace("_", "-")
+        arguments += [flag] if value is True else [flag, *map(str, value if isinstance(value, tuple) else [value])]
+    return arguments
+
+
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    from pipelines.simulate import run_simulate
-
     root = tmp_path_factory.mktemp("cross_season_pair")
-    run_simulate("orchard", root / "db", cruises=2, progress=False, **LAYOUT)
-    for name, season in (("spring", "spring"), ("summer", "summer")):
-        run_simulate("orchard", root / name, cruises=1, season=season, reverse=True, route_offset=(0.5, 0.0),
-                     progress=False, **LAYOUT)
-    return {name: root / name for name in ("db", "spring", "summer")}
+    sessions = {"db": dict(cruises=2)}
+    for season in ("spring", "summer"):
+        sessions[season] = dict(cruises=1, season=season, reverse=True, route_offset=(0.5, 0.0))
+    for result in run_maps(*[_simulate(root / name, **options) for name, options in sessions.items()]):
+        assert result.returncode == 0, result.stderr  # the three simulations side by side
+    return {name: root / name for name in sessions}
 
 
 @pytest.fixture(scope="module")

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import pytest
@@ -28,51 +32,145 @@ def kitti_scan(real_data: Path) -> np.ndarray:
     return raw.reshape(-1, 4)[:, :3].astype(np.float64)
 
 
+# `map` commands run beside the tests (run_maps, inputs made ahead) take one of these slots
+# each while they run: no more of them at once than the machine has cores.
+_SIDE_SLOTS = threading.BoundedSemaphore(os.cpu_count() or 1)
+
+
 def run_map(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     """`map ARGS...` in a fresh interpreter from the repository root, its output captured as
     text: the one way the tests run the command line (``env``: the whole environment, when a
-    test needs its own)."""
-    return subprocess.run(
-        [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900, cwd=REPO, env=env,
-    )
+    test needs its own). Called off the main thread (beside the tests), it waits for a slot."""
+    beside = threading.current_thread() is not threading.main_thread()
+    with _SIDE_SLOTS if beside else contextlib.nullcontext():
+        return subprocess.run(
+            [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900, cwd=REPO,
+            env=env,
+        )
 
 
 def run_maps(*commands: list[str], env: dict[str, str] | None = None) -> list[subprocess.CompletedProcess]:
     """`run_map` of each of several independent commands (no one reads what another writes),
     as many at once as the machine has cores: a build, a training or a simulation runs
     mostly on one. The results come in the commands' order."""
-    from concurrent.futures import ThreadPoolExecutor
-
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         return list(pool.map(lambda arguments: run_map(*arguments, env=env), commands))
 
 
-@pytest.fixture(scope="session")
-def balm_build(real_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`map build` of the real balm bag (default config, report included), built once per session."""
-    out = tmp_path_factory.mktemp("balm") / "out"
-    result = run_map("build", str(real_data / "balm_ouster" / "bag"), "--out", str(out), "--quiet")
+def simulate_command(out: Path, world: str, **options: Any) -> list[str]:
+    """The `map simulate` command of ``run_simulate(world, out, **options)`` (the same files):
+    a tuple is the values of one of the command's own options (``route_offset=(0.5, 0.0)``),
+    a list one scenario value (``gnss_lever_arm=[0, 0, 0.5]``)."""
+    arguments = ["simulate", world, "--out", str(out), "--quiet"]
+    for key, value in options.items():
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            arguments.append(flag)
+        elif isinstance(value, tuple):
+            arguments += [flag, *map(str, value)]
+        else:
+            arguments += [flag, ",".join(map(str, value)) if isinstance(value, list) else str(value)]
+    return arguments
+
+
+def simulate(out: Path, world: str, **options: Any) -> Path:
+    """``out``, simulated by `map simulate` (``simulate_command``)."""
+    result = run_map(*simulate_command(out, world, **options))
     assert result.returncode == 0, result.stderr
     return out
 
 
-@pytest.fixture(scope="session")
-def orchard_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+# -- inputs made ahead -----------------------------------------------------------------------
+class Ahead:
+    """Inputs the tests share, each made once a session by `map` commands, beside the tests:
+    from the session's start, the inputs its tests need are made in the order they are first
+    needed, on as many threads as there are cores (each waits on its commands; run_map's slots
+    keep the commands to one a core); a test that needs one before it is made waits for it.
+    A build or a simulation runs mostly on one core, and most tests too: the other core makes
+    the next inputs."""
+
+    def __init__(self) -> None:
+        self.makers: dict[str, tuple[Callable[..., Any], tuple[str, ...]]] = {}
+        self._made: dict[str, Future] = {}
+        self._lock = threading.Lock()
+        self._pool: ThreadPoolExecutor | None = None
+        self._folders: pytest.TempPathFactory | None = None
+
+    def begin(self, folders: pytest.TempPathFactory, names: list[str]) -> None:
+        self._folders = folders
+        self._pool = ThreadPoolExecutor(max_workers=os.cpu_count() or 1, thread_name_prefix="ahead")
+        for name in names:
+            self._start(name)
+
+    def end(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+
+    def get(self, name: str) -> Any:
+        return self._start(name).result()
+
+    def _start(self, name: str) -> Future:
+        make, needs = self.makers[name]
+        with self._lock:
+            if name in self._made:
+                return self._made[name]
+        started = [self._start(need) for need in needs]  # before this one: a maker never waits on a later one
+        folder = self._folders.mktemp(name)
+        with self._lock:
+            if name not in self._made:
+                self._made[name] = self._pool.submit(lambda: make(folder, *[need.result() for need in started]))
+            return self._made[name]
+
+
+AHEAD = Ahead()
+
+
+def ahead(*needs: str):
+    """Decorator: ``make(folder, *needs)`` (a fresh folder, then the inputs it needs, by
+    fixture name) becomes the session fixture of its name, made ahead (``Ahead``). ``make``
+    runs only `map` commands (run_map), so the tests' interpreter stays free."""
+    def register(make: Callable[..., Any]):
+        assert make.__name__ not in AHEAD.makers, f"two inputs made ahead are called {make.__name__}"
+        AHEAD.makers[make.__name__] = (make, needs)
+
+        def fixture() -> Any:
+            return AHEAD.get(make.__name__)
+
+        fixture.__doc__ = make.__doc__
+        return pytest.fixture(scope="session", name=make.__name__)(fixture)
+
+    return register
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _inputs_ahead(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
+    needed = [name for item in request.session.items for name in getattr(item, "fixturenames", ()) if name in AHEAD.makers]
+    AHEAD.begin(tmp_path_factory, list(dict.fromkeys(needed)))
+    yield
+    AHEAD.end()
+
+
+@ahead()
+def balm_build(folder: Path) -> Path:
+    """`map build` of the real balm bag (default config, report included)."""
+    result = run_map("build", str(REAL_DATA / "balm_ouster" / "bag"), "--out", str(folder / "out"), "--quiet")
+    assert result.returncode == 0, result.stderr
+    return folder / "out"
+
+
+@ahead()
+def orchard_sim(folder: Path) -> Path:
     """A small simulated orchard, 2 rows of 16 m driven twice (the second cruise revisits
-    every aisle 0.3 m aside): 626 scans with exact ground truth, simulated once per session.
-    Shared: tests read it and write elsewhere. A scan window of it (``--stop N``) is the
-    session of ``scans=N`` (the simulator's scans are a prefix of the full run)."""
-    from pipelines.simulate import run_simulate
-
-    sim = tmp_path_factory.mktemp("orchard_sim") / "sim"
-    run_simulate("orchard", sim, seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0, progress=False)
-    return sim
+    every aisle 0.3 m aside): 626 scans with exact ground truth. Shared: tests read it and
+    write elsewhere. A scan window of it (``--stop N``) is the session of ``scans=N`` (the
+    simulator's scans are a prefix of the full run)."""
+    return simulate(folder / "sim", "orchard", seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0)
 
 
-@pytest.fixture(scope="session")
-def orchard_build(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+@ahead("orchard_sim")
+def orchard_build(folder: Path, orchard_sim: Path) -> tuple[Path, Path]:
     """`map build --gt` of ``orchard_sim`` (orchard config, report included): (sim, out)."""
-    out = tmp_path_factory.mktemp("orchard") / "build"
+    out = folder / "build"
     result = run_map(
         "build", str(orchard_sim / "bag"), "--config", "orchard", "--gt",
         str(orchard_sim / "ground_truth.tum"), "--out", str(out), "--quiet",
@@ -81,15 +179,18 @@ def orchard_build(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -
     return orchard_sim, out
 
 
-@pytest.fixture(scope="session")
-def short_revisit_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
+@ahead()
+def short_revisit_sim(folder: Path) -> Path:
     """250 scans of a smaller orchard (2 rows of 8 m), the route's return leg included: a few
-    loops to verify and revisits to train on. Simulated once per session, read only."""
-    from pipelines.simulate import run_simulate
+    loops to verify and revisits to train on. Read only."""
+    return simulate(folder / "sim", "orchard", seed=3, rows=2, row_length=8.0, cruises=2, max_speed=2.5, scans=250)
 
-    sim = tmp_path_factory.mktemp("short_revisit") / "sim"
-    run_simulate("orchard", sim, seed=3, rows=2, row_length=8.0, cruises=2, max_speed=2.5, scans=250, progress=False)
-    return sim
+
+@ahead()
+def rows_sim(folder: Path) -> Path:
+    """150 scans along a short orchard (3 rows of 20 m, seed 5), where both odometry backends
+    track. Read only."""
+    return simulate(folder / "sim", "orchard", seed=5, scans=150, rows=3, row_length=20.0)
 
 
 # The first cruise through both aisles and 20 m of the second, which revisits the first aisle
@@ -97,18 +198,25 @@ def short_revisit_sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
 REVISIT_SCANS = 420
 
 
-@pytest.fixture(scope="session")
-def mscd_orchard_build(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`map build --recognizer mscd --gt` of the first ``REVISIT_SCANS`` of ``orchard_sim``
-    (orchard config): the build that calibrates MSCD's layers on its own session, shared by
-    the recognizer tests and the recognition-defaults tests."""
-    out = tmp_path_factory.mktemp("mscd_build") / "out"
-    result = run_map(
-        "build", str(orchard_sim / "bag"), "--config", "orchard", "--recognizer", "mscd", "--stop", str(REVISIT_SCANS),
-        "--gt", str(orchard_sim / "ground_truth.tum"), "--out", str(out), "--quiet",
-    )
+def revisit_command(orchard_sim: Path, out: Path, recognizer: str, *options: str) -> list[str]:
+    """`map build --gt` of the first ``REVISIT_SCANS`` of ``orchard_sim`` with ``recognizer``
+    (orchard config)."""
+    return ["build", str(orchard_sim / "bag"), "--config", "orchard", "--recognizer", recognizer, *options,
+            "--stop", str(REVISIT_SCANS), "--gt", str(orchard_sim / "ground_truth.tum"), "--out", str(out), "--quiet"]
+
+
+def revisit_build(orchard_sim: Path, out: Path, recognizer: str, *options: str) -> Path:
+    """``out``, built by ``revisit_command``."""
+    result = run_map(*revisit_command(orchard_sim, out, recognizer, *options))
     assert result.returncode == 0, result.stderr
     return out
+
+
+@ahead("orchard_sim")
+def mscd_orchard_build(folder: Path, orchard_sim: Path) -> Path:
+    """The revisit build with MSCD, which calibrates its layers on its own session: shared by
+    the recognizer tests and the recognition-defaults tests."""
+    return revisit_build(orchard_sim, folder / "out", "mscd")
 
 
 # As `map` does (pipelines/cli.py), before any test imports a library that loads OpenMP:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_map
+from conftest import REAL_DATA, ahead, run_map
 
 from slam.evaluation import absolute_trajectory_error
 from slam.trajectory import read_tum
@@ -75,11 +75,17 @@ def test_balm_trajectory_matches_the_reference(balm_build: Path, real_data: Path
     assert optimized.rmse <= odometry.rmse + 0.02
 
 
-@pytest.mark.slow
-def test_hku_livox_lands_near_the_optimized_reference(real_data: Path, tmp_path: Path) -> None:
-    out = tmp_path / "hku"
-    result = run_map("build", str(real_data / "hku_mb_livox" / "bag"), "--out", str(out), "--quiet")
+@ahead()
+def hku_build(folder: Path) -> Path:
+    """`map build` of the real HKU Livox bag (default config)."""
+    result = run_map("build", str(REAL_DATA / "hku_mb_livox" / "bag"), "--out", str(folder / "hku"), "--quiet")
     assert result.returncode == 0, result.stderr
+    return folder / "hku"
+
+
+@pytest.mark.slow
+def test_hku_livox_lands_near_the_optimized_reference(real_data: Path, hku_build: Path) -> None:
+    out = hku_build
     reference = read_tum(real_data / "hku_mb_livox" / "optimized_poses_tum.txt")
     error = absolute_trajectory_error(read_tum(out / "trajectory.tum"), reference)
     assert error.rmse < 0.5  # KISS-ICP alone: 1.5 m; measured here: 0.09 m

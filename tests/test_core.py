@@ -236,12 +236,9 @@ def test_staged_output_leaves_nothing_when_the_job_fails(tmp_path: Path) -> None
 # -- odometry and verification on real scans ---------------------------------------------
 
 @pytest.fixture(scope="module")
-def short_orchard(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipelines.simulate import run_simulate
-
-    out = tmp_path_factory.mktemp("odometry") / "sim"
-    run_simulate("orchard", out, seed=5, scans=150, rows=3, row_length=20.0, progress=False)
-    return out
+def short_orchard(rows_sim: Path) -> Path:
+    """150 scans along 3 rows of 20 m (conftest.py)."""
+    return rows_sim
 
 
 @pytest.mark.parametrize("backend", ["kiss-icp", "gicp"])

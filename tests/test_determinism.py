@@ -20,7 +20,7 @@ from typing import Iterator
 
 import pytest
 
-from conftest import run_map
+from conftest import ahead, run_map
 
 pytestmark = pytest.mark.slow  # three builds
 
@@ -63,16 +63,22 @@ def _manifest_and_members(path: Path) -> tuple[dict, dict[str, bytes]]:
     return json.loads(members.pop("manifest.json")), members
 
 
-@pytest.fixture(scope="module")
-def reference(small_bag: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+@ahead("short_revisit_sim")
+def reference(folder: Path, short_revisit_sim: Path) -> Path:
     """The build on two threads, on whatever else the machine is doing."""
-    return _build(small_bag, tmp_path_factory.mktemp("reference") / "two", threads=2)
+    return _build(short_revisit_sim / "bag", folder / "two", threads=2)
 
 
-def test_same_bytes_under_load_and_on_one_or_two_threads(small_bag: Path, reference: Path, tmp_path: Path) -> None:
+@ahead("short_revisit_sim")
+def single(folder: Path, short_revisit_sim: Path) -> Path:
+    """The build on one thread, on whatever else the machine is doing."""
+    return _build(short_revisit_sim / "bag", folder / "one", threads=1)
+
+
+def test_same_bytes_under_load_and_on_one_or_two_threads(small_bag: Path, reference: Path, single: Path,
+                                                          tmp_path: Path) -> None:
     with _cpu_load():
         loaded = _build(small_bag, tmp_path / "loaded", threads=2)
-    single = _build(small_bag, tmp_path / "one", threads=1)
 
     accepted = [line for line in (reference / "loops.csv").read_text().splitlines()[1:]
                 if line.split(",")[8] == "1"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_map
+from conftest import ahead, run_map
 
 from pipelines.eval_recognition import (
     max_recall_at_full_precision,
@@ -69,11 +69,12 @@ def small_orchard(orchard_sim: Path) -> Path:
     return orchard_sim
 
 
-@pytest.fixture(scope="module")
-def layers_file(small_orchard: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("recognition") / "layers.yaml"
+@ahead("orchard_sim")
+def layers_file(folder: Path, orchard_sim: Path) -> Path:
+    """`map calibrate-layers` of the orchard (400 triplets)."""
+    out = folder / "layers.yaml"
     result = run_map(
-        "calibrate-layers", str(small_orchard / "bag"), "--poses", str(small_orchard / "ground_truth.tum"),
+        "calibrate-layers", str(orchard_sim / "bag"), "--poses", str(orchard_sim / "ground_truth.tum"),
         "--out", str(out), "--config", "orchard", "--triplets", "400", "--quiet",
     )
     assert result.returncode == 0, result.stderr
@@ -81,10 +82,11 @@ def layers_file(small_orchard: Path, tmp_path_factory: pytest.TempPathFactory) -
     return out
 
 
-@pytest.fixture(scope="module")
-def evaluation(small_orchard: Path, layers_file: Path) -> Path:
-    out = layers_file.parent / "eval"
-    bag, poses = str(small_orchard / "bag"), str(small_orchard / "ground_truth.tum")
+@ahead("orchard_sim", "layers_file")
+def evaluation(folder: Path, orchard_sim: Path, layers_file: Path) -> Path:
+    """`map eval-recognition` of the orchard against itself, with MSCD on the calibrated layers."""
+    out = folder / "eval"
+    bag, poses = str(orchard_sim / "bag"), str(orchard_sim / "ground_truth.tum")
     result = run_map(
         "eval-recognition", "--db", bag, "--db-poses", poses, "--query", bag, "--query-poses", poses,
         "--recognizer", "scan-context",

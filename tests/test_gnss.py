@@ -9,29 +9,26 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_map, run_maps
+from conftest import ahead, run_map, run_maps, simulate
 
 LEVER_ARM = (0.0, 0.0, 0.5)
 
 
-@pytest.fixture(scope="module")
-def gnss_session(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+@ahead()
+def gnss_session(folder: Path) -> dict[str, Path]:
     """A two-aisle orchard (one cruise) with 10 Hz RTK fixes and 10 % of the epochs in
     multipath bursts, built with its fixes ("on") and with ``gnss.enabled: false`` ("off")."""
-    from pipelines.simulate import run_simulate
-
-    root = tmp_path_factory.mktemp("gnss")
-    run_simulate("orchard", root / "sim", seed=5, rows=2, row_length=8.0, cruises=1, max_speed=2.0, gnss=True,
-                 gnss_multipath=0.1, gnss_lever_arm=LEVER_ARM, progress=False)
+    sim = simulate(folder / "sim", "orchard", seed=5, rows=2, row_length=8.0, cruises=1, max_speed=2.0, gnss=True,
+                   gnss_multipath=0.1, gnss_lever_arm=list(LEVER_ARM))
     commands = []
     for name, enabled in (("on", True), ("off", False)):
-        config = root / f"{name}.yaml"
+        config = folder / f"{name}.yaml"
         config.write_text(f"preset: orchard\ngnss:\n  enabled: {str(enabled).lower()}\n  lever_arm: {list(LEVER_ARM)}\n")
-        commands.append(["build", str(root / "sim" / "bag"), "--config", str(config), "--gt",
-                         str(root / "sim" / "ground_truth.tum"), "--out", str(root / name), "--quiet", "--no-report"])
+        commands.append(["build", str(sim / "bag"), "--config", str(config), "--gt", str(sim / "ground_truth.tum"),
+                         "--out", str(folder / name), "--quiet", "--no-report"])
     for result in run_maps(*commands):  # the two builds side by side
         assert result.returncode == 0, result.stderr
-    return {"sim": root / "sim", "on": root / "on", "off": root / "off"}
+    return {"sim": sim, "on": folder / "on", "off": folder / "off"}
 
 
 def _summary(out: Path) -> dict:

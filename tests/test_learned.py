@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REVISIT_SCANS, run_map, run_maps
+from conftest import ahead, revisit_command, run_map, run_maps
 
 torch = pytest.importorskip("torch")
 
@@ -122,13 +122,12 @@ def _train(name: str, sim: Path, out: Path) -> list[str]:
             "--config", "orchard", "--epochs", "1", "--seed", "1", "--out", str(out), "--quiet"]
 
 
-@pytest.fixture(scope="module")
-def trainings(orchard_sim: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+@ahead("orchard_sim")
+def trainings(folder: Path, orchard_sim: Path) -> dict[str, Path]:
     """Each learned method trained briefly by `map train` on the small simulated orchard, and
     TriLoc-NetVLAD a second time by the same command ("again"), the trainings side by side."""
-    root = tmp_path_factory.mktemp("learned")
-    models = {name: root / f"{name}.safetensors" for name in LEARNED}
-    models["again"] = root / "again.safetensors"
+    models = {name: folder / f"{name}.safetensors" for name in LEARNED}
+    models["again"] = folder / "again.safetensors"
     commands = [_train(name, orchard_sim, out) for name, out in models.items() if name != "again"]
     commands.append(_train("triloc-netvlad", orchard_sim, models["again"]))
     for result in run_maps(*commands):
@@ -141,19 +140,13 @@ def trained(trainings: dict[str, Path]) -> dict[str, Path]:
     return {name: trainings[name] for name in LEARNED}
 
 
-@pytest.fixture(scope="module")
-def learned_maps(orchard_sim: Path, trained: dict[str, Path], tmp_path_factory: pytest.TempPathFactory):
-    """Each learned method's `map build --gt` over the revisit window of the shared orchard
-    (conftest.py: loops for the network to propose), then `map relocalize` of the bag's first
-    60 scans in it, the three methods side by side: {name: (build, relocalized)}."""
-    root = tmp_path_factory.mktemp("learned_maps")
-    outs = {name: (root / f"{name}-build", root / f"{name}-reloc") for name in LEARNED}
-    builds = run_maps(*[
-        ["build", str(orchard_sim / "bag"), "--config", "orchard", "--recognizer", name, "--model", str(trained[name]),
-         "--stop", str(REVISIT_SCANS), "--gt", str(orchard_sim / "ground_truth.tum"), "--out", str(build), "--quiet",
-         "--no-report"]
-        for name, (build, _) in outs.items()
-    ])
+@ahead("orchard_sim", "trainings")
+def learned_maps(folder: Path, orchard_sim: Path, trainings: dict[str, Path]) -> dict[str, tuple[Path, Path]]:
+    """Each learned method's revisit build (conftest.py: loops for the network to propose),
+    then `map relocalize` of the bag's first 60 scans in it: {name: (build, relocalized)}."""
+    outs = {name: (folder / f"{name}-build", folder / f"{name}-reloc") for name in LEARNED}
+    builds = run_maps(*[revisit_command(orchard_sim, build, name, "--model", str(trainings[name]), "--no-report")
+                        for name, (build, _) in outs.items()])
     for result in builds:
         assert result.returncode == 0, result.stderr
     relocalizations = run_maps(*[

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import ahead, simulate
+
 from slam.config import LoopmapConfig, load_config
 from slam.evaluation import absolute_trajectory_error
 from slam.graph import odometry_covariance
@@ -34,16 +36,10 @@ def _travel(poses: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum())
 
 
-@pytest.fixture(scope="module")
-def corridor(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from pipelines.simulate import run_simulate
-
-    out = tmp_path_factory.mktemp("corridor") / "sim"
-    run_simulate(
-        "indoor", out, scans=250, progress=False,
-        ring_length=120.0, ring_width=12.0, bay=15.0, cabinets_per_10m=0.0,
-    )
-    return out
+@ahead()
+def corridor(folder: Path) -> Path:
+    return simulate(folder / "sim", "indoor", scans=250, ring_length=120.0, ring_width=12.0, bay=15.0,
+                    cabinets_per_10m=0.0)
 
 
 def _odometry(corridor: Path, backend: str) -> Run:
@@ -176,13 +172,9 @@ def test_scans_without_points_keep_their_place_among_waiting_scans(corridor: Pat
 
 
 @pytest.fixture(scope="module")
-def rows(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A short simulated orchard (3 rows of 20 m), where both backends track."""
-    from pipelines.simulate import run_simulate
-
-    out = tmp_path_factory.mktemp("rows") / "sim"
-    run_simulate("orchard", out, seed=5, scans=120, rows=3, row_length=20.0, progress=False)
-    return out
+def rows(rows_sim: Path) -> Path:
+    """A short simulated orchard (3 rows of 20 m, conftest.py), where both backends track."""
+    return rows_sim
 
 
 @pytest.mark.slow
@@ -190,7 +182,7 @@ def test_kiss_icp_leaves_scans_out_too(rows: Path) -> None:
     """The stream asks any backend whether the motion is smooth: KISS-ICP answers by its own
     adaptive threshold; interpolating the scans it leaves out costs little accuracy, and with
     ``register_every: 1`` the stream is plain registration."""
-    scans = list(open_source(rows / "bag"))
+    scans = list(open_source(rows / "bag", scan_range=(0, 120)))
     truth = read_tum(rows / "ground_truth.tum")
     kiss = make_backend(load_config("orchard", {"odometry": {"backend": "kiss-icp"}}).odometry)
     plain = np.stack([kiss.register(scan).pose for scan in scans])

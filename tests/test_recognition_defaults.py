@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_maps
+from conftest import ahead, run_maps, simulate_command
 
 from pipelines.eval_recognition import (
     EvaluationSettings, describe_session, make_spec_recognizer, parse_recognizer_spec, score_recognizers,
@@ -36,24 +36,16 @@ RECOGNIZERS = {
 }
 
 
-def _simulate(out: Path, **options) -> list[str]:
-    """`map simulate orchard` of the block with ``options`` (as run_simulate takes them)."""
-    arguments = ["simulate", "orchard", "--out", str(out), "--quiet"]
-    for key, value in {**LAYOUT, **options}.items():
-        flag = "--" + key.replace("_", "-")
-        arguments += [flag] if value is True else [flag, *map(str, value if isinstance(value, tuple) else [value])]
-    return arguments
-
-
-@pytest.fixture(scope="module")
-def pair(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("cross_season_pair")
+@ahead()
+def pair(folder: Path) -> dict[str, Path]:
+    """The database session and the two query sessions, simulated side by side."""
     sessions = {"db": dict(cruises=2)}
     for season in ("spring", "summer"):
         sessions[season] = dict(cruises=1, season=season, reverse=True, route_offset=(0.5, 0.0))
-    for result in run_maps(*[_simulate(root / name, **options) for name, options in sessions.items()]):
-        assert result.returncode == 0, result.stderr  # the three simulations side by side
-    return {name: root / name for name in sessions}
+    for result in run_maps(*[simulate_command(folder / name, "orchard", **LAYOUT, **options)
+                             for name, options in sessions.items()]):
+        assert result.returncode == 0, result.stderr
+    return {name: folder / name for name in sessions}
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REVISIT_SCANS, run_map
+from conftest import REVISIT_SCANS, ahead, revisit_build
 
 from descriptors import from_state, make_recognizer, recognizer_names
 from descriptors.layer_selection import read_layers_file, select_effective_layers, write_layers_file
@@ -298,19 +298,19 @@ def test_key_index_switches_to_ivf_and_still_finds_the_nearest() -> None:
 
 
 # -- map build end to end ------------------------------------------------------------------
+@ahead("orchard_sim")
+def gabor_orchard_build(folder: Path, orchard_sim: Path) -> Path:
+    """The revisit build (conftest.py) with cylindrical Gabor."""
+    return revisit_build(orchard_sim, folder / "out", "cylindrical-gabor")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["mscd", "cylindrical-gabor"])
-def test_map_build_runs_with_the_recognizer(request, orchard_sim: Path, tmp_path: Path, name: str) -> None:
+def test_map_build_runs_with_the_recognizer(mscd_orchard_build: Path, gabor_orchard_build: Path, name: str) -> None:
     """Both on the first REVISIT_SCANS of the shared orchard (conftest.py): a cruise through
-    both aisles and 20 m of the second, revisiting the first aisle 0.3 m aside."""
-    if name == "mscd":
-        out = request.getfixturevalue("mscd_orchard_build")  # the same build, shared with test_recognition_defaults
-    else:
-        out = tmp_path / "out"
-        result = run_map("build", str(orchard_sim / "bag"), "--config", "orchard", "--recognizer", name,
-                         "--stop", str(REVISIT_SCANS), "--gt", str(orchard_sim / "ground_truth.tum"),
-                         "--out", str(out), "--quiet")
-        assert result.returncode == 0, result.stderr
+    both aisles and 20 m of the second, revisiting the first aisle 0.3 m aside. The MSCD build
+    is the one test_recognition_defaults reads too."""
+    out = {"mscd": mscd_orchard_build, "cylindrical-gabor": gabor_orchard_build}[name]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["recognizer"] == name and summary["scans"] == REVISIT_SCANS
     assert summary["keyframes"] > 20 and summary["stage_seconds"]["recognition"] > 0

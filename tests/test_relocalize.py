@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run_map
+from conftest import ahead, run_map, simulate
 
 from pipelines.relocalize import read_reference
 from slam.database import open_database
@@ -24,30 +24,46 @@ from slam.trajectory import read_tum
 
 
 def _simulate(root: Path, **options) -> Path:
-    from pipelines.simulate import run_simulate
-
-    run_simulate("orchard", root, rows=2, row_length=16.0, progress=False, **options)
-    return root
+    return simulate(root, "orchard", rows=2, row_length=16.0, **options)
 
 
-@pytest.fixture(scope="module")
-def spring_query(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _simulate(
-        tmp_path_factory.mktemp("spring") / "sim", season="spring", seed=3, cruises=1, max_speed=1.6,
-        reverse=True, route_offset=(0.2, 0.0),
-    )
+@ahead()
+def spring_query(folder: Path) -> Path:
+    return _simulate(folder / "sim", season="spring", seed=3, cruises=1, max_speed=1.6, reverse=True,
+                     route_offset=(0.2, 0.0))
 
 
-@pytest.fixture(scope="module")
-def spring_relocalized(orchard_build: tuple[Path, Path], spring_query: Path, tmp_path_factory) -> Path:
+@ahead("orchard_build", "spring_query")
+def spring_relocalized(folder: Path, orchard_build: tuple[Path, Path], spring_query: Path) -> Path:
     map_sim, build = orchard_build
-    out = tmp_path_factory.mktemp("reloc") / "out"
+    out = folder / "out"
     result = run_map(
         "relocalize", str(build / "map.db"), str(spring_query / "bag"), "--out", str(out),
         "--gt", str(spring_query), "--map-gt", str(map_sim), "--quiet",
     )
     assert result.returncode == 0, result.stderr
     return out
+
+
+@ahead("orchard_build")
+def other_relocalized(folder: Path, orchard_build: tuple[Path, Path]) -> Path:
+    """A spring orchard of another layout seed (same size, other trees) relocalized in the map."""
+    other = _simulate(folder / "other", season="spring", seed=11, cruises=1, max_speed=1.6, scans=150)
+    out = folder / "out"
+    _, build = orchard_build
+    result = run_map("relocalize", str(build / "map.db"), str(other / "bag"), "--out", str(out), "--quiet", "--no-report")
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@ahead("orchard_build", "spring_query")
+def spring_merged(folder: Path, orchard_build: tuple[Path, Path], spring_query: Path) -> Path:
+    """`map merge` of the map's database and the spring bag."""
+    _, build = orchard_build
+    merged = folder / "merged.db"
+    result = run_map("merge", str(build / "map.db"), str(spring_query / "bag"), "--out", str(merged), "--quiet")
+    assert result.returncode == 0, result.stderr
+    return merged
 
 
 @pytest.mark.slow
@@ -96,12 +112,8 @@ def test_relocalized_poses_match_the_truth_without_the_tool_s_own_scoring(
 
 
 @pytest.mark.slow
-def test_a_different_orchard_localizes_nothing(orchard_build: tuple[Path, Path], tmp_path: Path) -> None:
-    other = _simulate(tmp_path / "other", season="spring", seed=11, cruises=1, max_speed=1.6, scans=150)
-    out = tmp_path / "out"
-    _, build = orchard_build
-    result = run_map("relocalize", str(build / "map.db"), str(other / "bag"), "--out", str(out), "--quiet", "--no-report")
-    assert result.returncode == 0, result.stderr
+def test_a_different_orchard_localizes_nothing(other_relocalized: Path) -> None:
+    out = other_relocalized
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scans"] == 150 and summary["localized_scans"] == 0, summary
     assert summary["global_searches"] > 10
@@ -115,14 +127,12 @@ def read_tum_or_empty(path: Path) -> int:
 
 @pytest.mark.slow
 def test_merge_puts_the_second_session_in_the_first_frame(
-    orchard_build: tuple[Path, Path], spring_query: Path, tmp_path: Path
+    orchard_build: tuple[Path, Path], spring_query: Path, spring_merged: Path
 ) -> None:
     from slam.evaluation import associate
 
     map_sim, build = orchard_build
-    merged_path = tmp_path / "merged.db"
-    result = run_map("merge", str(build / "map.db"), str(spring_query / "bag"), "--out", str(merged_path), "--quiet")
-    assert result.returncode == 0, result.stderr
+    merged_path = spring_merged
     first = open_database(build / "map.db")
     merged = open_database(merged_path)
     assert len(merged.session_info) == 2 and set(np.unique(merged.sessions)) == {0, 1}

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import subprocess
 import sys
@@ -33,20 +32,30 @@ def kitti_scan(real_data: Path) -> np.ndarray:
 
 
 # `map` commands run beside the tests (run_maps, inputs made ahead) take one of these slots
-# each while they run: no more of them at once than the machine has cores.
+# each while they run: no more of them at once than the machine has cores. They run at a
+# lower priority than the tests, so that they take the cores the tests leave idle rather
+# than slow down the test running (a Ray batch, a build under load).
 _SIDE_SLOTS = threading.BoundedSemaphore(os.cpu_count() or 1)
+SIDE_NICENESS = 10
 
 
 def run_map(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     """`map ARGS...` in a fresh interpreter from the repository root, its output captured as
     text: the one way the tests run the command line (``env``: the whole environment, when a
-    test needs its own). Called off the main thread (beside the tests), it waits for a slot."""
-    beside = threading.current_thread() is not threading.main_thread()
-    with _SIDE_SLOTS if beside else contextlib.nullcontext():
-        return subprocess.run(
-            [sys.executable, "-m", "pipelines.cli", *args], capture_output=True, text=True, timeout=900, cwd=REPO,
-            env=env,
-        )
+    test needs its own). Called off the main thread (beside the tests), it waits for a slot
+    and runs ``SIDE_NICENESS`` below the tests."""
+    command = [sys.executable, "-m", "pipelines.cli", *args]
+    if threading.current_thread() is threading.main_thread():
+        return subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=REPO, env=env)
+    with _SIDE_SLOTS, subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                                       env=env) as process:
+        os.setpriority(os.PRIO_PROCESS, process.pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + SIDE_NICENESS))
+        try:
+            stdout, stderr = process.communicate(timeout=900)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            raise
+        return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
 
 
 def run_maps(*commands: list[str], env: dict[str, str] | None = None) -> list[subprocess.CompletedProcess]:

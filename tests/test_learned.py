@@ -109,8 +109,8 @@ def test_map_train_and_build_refuse_bad_requests(orchard_sim: Path, tmp_path: Pa
         (["build", bag, "--recognizer", "iscat", "--model", str(tmp_path / "none.safetensors"), "--out", str(tmp_path / "b")],
          "no such model file"),
     ]
-    for args, message in cases:
-        result = run_map(*args)
+    results = run_maps(*[args for args, _ in cases])  # side by side: each is refused before it writes anything
+    for (args, message), result in zip(cases, results):
         assert result.returncode == 2, (args, result.stderr)
         assert message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr)
         assert len(result.stderr.strip().splitlines()) == 1, result.stderr

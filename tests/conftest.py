@@ -8,7 +8,7 @@ import sys
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import pytest
@@ -42,10 +42,24 @@ SIDE_NICENESS = 10
 def run_map(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     """`map ARGS...` in a fresh interpreter from the repository root, its output captured as
     text: the one way the tests run the command line (``env``: the whole environment, when a
-    test needs its own). Called off the main thread (beside the tests), it waits for a slot
-    and runs ``SIDE_NICENESS`` below the tests."""
+    test needs its own). Called beside the tests (off the main thread: an input made ahead),
+    it waits for a slot and runs ``SIDE_NICENESS`` below the tests."""
+    return _run_map(args, env, beside=threading.current_thread() is not threading.main_thread())
+
+
+def run_maps(*commands: list[str], env: dict[str, str] | None = None) -> list[subprocess.CompletedProcess]:
+    """`run_map` of each of several independent commands (no one reads what another writes),
+    as many at once as the machine has cores: a build, a training or a simulation runs
+    mostly on one. The results come in the commands' order. Called by a test, they are the
+    test's own commands (its priority, no slot); by an input made ahead, side commands."""
+    beside = threading.current_thread() is not threading.main_thread()
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        return list(pool.map(lambda arguments: _run_map(arguments, env, beside), commands))
+
+
+def _run_map(args: Sequence[str], env: dict[str, str] | None, beside: bool) -> subprocess.CompletedProcess:
     command = [sys.executable, "-m", "pipelines.cli", *args]
-    if threading.current_thread() is threading.main_thread():
+    if not beside:
         return subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=REPO, env=env)
     with _SIDE_SLOTS, subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
                                        env=env) as process:
@@ -56,14 +70,6 @@ def run_map(*args: str, env: dict[str, str] | None = None) -> subprocess.Complet
             process.kill()
             raise
         return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
-
-
-def run_maps(*commands: list[str], env: dict[str, str] | None = None) -> list[subprocess.CompletedProcess]:
-    """`run_map` of each of several independent commands (no one reads what another writes),
-    as many at once as the machine has cores: a build, a training or a simulation runs
-    mostly on one. The results come in the commands' order."""
-    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        return list(pool.map(lambda arguments: run_map(*arguments, env=env), commands))
 
 
 def simulate_command(out: Path, world: str, **options: Any) -> list[str]:

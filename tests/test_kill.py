@@ -242,7 +242,8 @@ def test_killed_training_leaves_a_model_that_loads(revisited: Path, tmp_path: Pa
     model = tmp_path / "models" / "m.safetensors"
     save_model(model, ModelData("sci-dictionary", {}, {}, {"previous": True}))  # stands for an older training
     watch = Watch(model.parent)
-    process = _start("train", "sci-dictionary", "--bag", str(revisited / "bag"), "--poses",
+    # A short training (3 steps a stage): what is killed is the writing of its model.
+    process = _start("train", "sci-dictionary:steps_per_epoch=3", "--bag", str(revisited / "bag"), "--poses",
                      str(revisited / "ground_truth.tum"), "--out", str(model), "--epochs", "1", "--force")
     if moment == "temporary":
         watch.wait_for(lambda folder, name, mask: name.startswith(".m.safetensors.") and bool(mask & IN_CREATE), process)

@@ -37,6 +37,8 @@ def kitti_scan(real_data: Path) -> np.ndarray:
 # than slow down the test running (a Ray batch, a build under load).
 _SIDE_SLOTS = threading.BoundedSemaphore(os.cpu_count() or 1)
 SIDE_NICENESS = 10
+_SIDE_PROCESSES: set[subprocess.Popen] = set()  # running; killed when the session ends first
+_SESSION_ENDED = threading.Event()  # no side command starts after it
 
 
 def run_map(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
@@ -61,15 +63,21 @@ def _run_map(args: Sequence[str], env: dict[str, str] | None, beside: bool) -> s
     command = [sys.executable, "-m", "pipelines.cli", *args]
     if not beside:
         return subprocess.run(command, capture_output=True, text=True, timeout=900, cwd=REPO, env=env)
-    with _SIDE_SLOTS, subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
-                                       env=env) as process:
-        os.setpriority(os.PRIO_PROCESS, process.pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + SIDE_NICENESS))
-        try:
-            stdout, stderr = process.communicate(timeout=900)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            raise
-        return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
+    with _SIDE_SLOTS:
+        if _SESSION_ENDED.is_set():
+            raise RuntimeError("the test session has ended")
+        with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                              env=env) as process:
+            _SIDE_PROCESSES.add(process)
+            os.setpriority(os.PRIO_PROCESS, process.pid, min(19, os.getpriority(os.PRIO_PROCESS, 0) + SIDE_NICENESS))
+            try:
+                stdout, stderr = process.communicate(timeout=900)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                raise
+            finally:
+                _SIDE_PROCESSES.discard(process)
+            return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
 
 
 def simulate_command(out: Path, world: str, **options: Any) -> list[str]:
@@ -118,8 +126,14 @@ class Ahead:
             self._start(name)
 
     def end(self) -> None:
+        """What no test waited for (the session stopped early) is not made: the queued
+        inputs are dropped and the running commands killed."""
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            _SESSION_ENDED.set()
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            for process in list(_SIDE_PROCESSES):
+                process.kill()
+            self._pool.shutdown(wait=True)
 
     def get(self, name: str) -> Any:
         return self._start(name).result()

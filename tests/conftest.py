@@ -1,4 +1,6 @@
-"""Shared fixtures: where the real data lives, and small real inputs."""
+"""Shared fixtures and helpers: where the real data lives, small real inputs, the one way the
+tests run `map` (``run_map``, ``run_maps`` side by side), and the shared simulated sessions and
+builds, made ahead of the tests that read them (``ahead``: on the cores the tests leave idle)."""
 
 from __future__ import annotations
 

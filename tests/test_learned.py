@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ahead, revisit_command, run_map, run_maps
+from conftest import ahead, run_map, run_maps
 
 torch = pytest.importorskip("torch")
 
@@ -94,8 +94,8 @@ def test_netvlad_is_orderless_unit_length_and_starts_from_kmeans() -> None:
 # -- the commands ----------------------------------------------------------------------------------
 
 @pytest.mark.slow
-def test_map_train_and_build_refuse_bad_requests(orchard_sim: Path, tmp_path: Path) -> None:
-    sim = orchard_sim
+def test_map_train_and_build_refuse_bad_requests(short_revisit_sim: Path, tmp_path: Path) -> None:
+    sim = short_revisit_sim
     bag, poses = str(sim / "bag"), str(sim / "ground_truth.tum")
     cases = [
         (["train", "scan-context", "--bag", bag, "--poses", poses, "--out", str(tmp_path / "m.safetensors")],
@@ -122,14 +122,15 @@ def _train(name: str, sim: Path, out: Path) -> list[str]:
             "--config", "orchard", "--epochs", "1", "--seed", "1", "--out", str(out), "--quiet"]
 
 
-@ahead("orchard_sim")
-def trainings(folder: Path, orchard_sim: Path) -> dict[str, Path]:
-    """Each learned method trained briefly by `map train` on the small simulated orchard, and
-    TriLoc-NetVLAD a second time by the same command ("again"), the trainings side by side."""
+@ahead("short_revisit_sim")
+def trainings(folder: Path, short_revisit_sim: Path) -> dict[str, Path]:
+    """Each learned method trained briefly by `map train` on a small simulated orchard whose
+    route comes back (conftest.py), and TriLoc-NetVLAD a second time by the same command
+    ("again"), the trainings side by side."""
     models = {name: folder / f"{name}.safetensors" for name in LEARNED}
     models["again"] = folder / "again.safetensors"
-    commands = [_train(name, orchard_sim, out) for name, out in models.items() if name != "again"]
-    commands.append(_train("triloc-netvlad", orchard_sim, models["again"]))
+    commands = [_train(name, short_revisit_sim, out) for name, out in models.items() if name != "again"]
+    commands.append(_train("triloc-netvlad", short_revisit_sim, models["again"]))
     for result in run_maps(*commands):
         assert result.returncode == 0, result.stderr
     return models
@@ -140,17 +141,22 @@ def trained(trainings: dict[str, Path]) -> dict[str, Path]:
     return {name: trainings[name] for name in LEARNED}
 
 
-@ahead("orchard_sim", "trainings")
-def learned_maps(folder: Path, orchard_sim: Path, trainings: dict[str, Path]) -> dict[str, tuple[Path, Path]]:
-    """Each learned method's revisit build (conftest.py: loops for the network to propose),
-    then `map relocalize` of the bag's first 60 scans in it: {name: (build, relocalized)}."""
+@ahead("short_revisit_sim", "trainings")
+def learned_maps(folder: Path, short_revisit_sim: Path, trainings: dict[str, Path]) -> dict[str, tuple[Path, Path]]:
+    """Each learned method's `map build --gt` of the session it was trained on (its return
+    leg: loops for the network to propose), then `map relocalize` of the bag's first 60 scans
+    in it: {name: (build, relocalized)}."""
+    sim = short_revisit_sim
     outs = {name: (folder / f"{name}-build", folder / f"{name}-reloc") for name in LEARNED}
-    builds = run_maps(*[revisit_command(orchard_sim, build, name, "--model", str(trainings[name]), "--no-report")
-                        for name, (build, _) in outs.items()])
+    builds = run_maps(*[
+        ["build", str(sim / "bag"), "--config", "orchard", "--recognizer", name, "--model", str(trainings[name]),
+         "--gt", str(sim / "ground_truth.tum"), "--out", str(build), "--quiet", "--no-report"]
+        for name, (build, _) in outs.items()
+    ])
     for result in builds:
         assert result.returncode == 0, result.stderr
     relocalizations = run_maps(*[
-        ["relocalize", str(build / "map.db"), str(orchard_sim / "bag"), "--out", str(reloc), "--quiet", "--no-report",
+        ["relocalize", str(build / "map.db"), str(sim / "bag"), "--out", str(reloc), "--quiet", "--no-report",
          "--stop", "60"]
         for build, reloc in outs.values()
     ])

@@ -147,8 +147,7 @@ class BuildPipeline:
                     ready = odometry.add(scan) if scan is not None else odometry.finish()
                 for done, step in ready:
                     advance()
-                    if step is None:
-                        self.skipped_scans += 1
+                    if step is None:  # too few points: counted by the odometry stream
                         continue
                     self.scan_stamps.append(done.stamp_ns)
                     self.scan_indices.append(done.index)
@@ -180,6 +179,7 @@ class BuildPipeline:
                     break
         with self.timer("keyframes"):
             self.tracker.finish()
+        self.skipped_scans = odometry.too_few
         self.too_few_points_note = odometry.too_few_points_note()
         if not self.scan_poses:
             raise InputError(

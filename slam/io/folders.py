@@ -13,6 +13,7 @@ Points are cleaned like bag scans: non-finite points and points at the origin ar
 
 from __future__ import annotations
 
+import io
 import re
 import struct
 from collections.abc import Iterator
@@ -312,16 +313,14 @@ def _ascii_rows_problem(path: Path, start: int, skip: int, rows: int, values: in
         lines = stream.read().splitlines()[skip : skip + rows]
     if len(lines) < rows:
         return f"its data end after {len(lines)} of the {rows} points its header promises"
-    words = []
-    for number, line in enumerate(lines):
-        row = line.split()
-        if len(row) != values:
-            return f"point {number + 1} of its data has {len(row)} values, not {values}"
-        words += row
     try:
-        np.array(words, dtype=np.float64)
+        # numpy's parser, not a Python loop over the points: it names the row where the count
+        # of values changes or a value is not a number.
+        parsed = np.loadtxt(io.StringIO(b"\n".join(lines).decode("latin-1")), dtype=np.float64, ndmin=2, comments=None)
     except ValueError as error:
-        return f"its data hold a value that is not a number ({' '.join(str(error).split())[:80]})"
+        return f"its data are not {values} numbers a point ({' '.join(str(error).split())[:80]})"
+    if parsed.shape != (rows, values):
+        return f"its data hold {parsed.shape[0]} points of {parsed.shape[1]} values, not {rows} of {values}"
     return None
 
 

@@ -102,11 +102,15 @@ class BuildPipeline:
         from pipelines.output import staged_output_dir
 
         start = time.perf_counter()
-        self._track()
-        self._optimize()
-        self._correct_trajectory()
-        self._diagnose()
         with staged_output_dir(self.out_dir, self.force) as staging:
+            # The keyframes' map segments wait for the map assembly on disk, in the staging
+            # folder, so that they go with it however the build ends (SIGKILL included) and
+            # the build's memory does not grow with the bag (slam.segment_files).
+            self.segment_folder = staging / ".segments"
+            self._track()
+            self._optimize()
+            self._correct_trajectory()
+            self._diagnose()
             self._write_trajectories_and_loops(staging)
             self._assemble_map()
             self.wall_time = time.perf_counter() - start
@@ -122,10 +126,12 @@ class BuildPipeline:
         from slam.loops import LoopDetector
         from slam.odometry import make_odometry
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
+        from slam.segment_files import SegmentFiles
 
         odometry = make_odometry(self.config)
         uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
-        self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size)
+        self.tracker = KeyframeTracker(self.config.keyframes, self.config.mapping.voxel_size,
+                                       segments=SegmentFiles(self.segment_folder))
         detector = LoopDetector(self.config.loops, self.recognizer)
         # Recognizers whose effective layers this session chooses (``needs_calibration``) keep
         # each place's layer stack until the session is tracked; the mapping one's loops are
@@ -291,7 +297,8 @@ class BuildPipeline:
                 "is left at the map voxel"
             )
         # The segments are in the map now; the outputs still to write (map.db, the report)
-        # need the places only, and the segments are the largest thing the build holds.
+        # need the places only. Clearing removes their folder from the staging folder, which
+        # becomes the output.
         self.tracker.segments.clear()
 
     def _write_trajectories_and_loops(self, staging: Path) -> None:

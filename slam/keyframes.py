@@ -22,6 +22,7 @@ from slam.types import Place
 
 if TYPE_CHECKING:
     from slam.odometry import Sweep
+    from slam.segment_files import SegmentFiles
 
 
 @dataclass
@@ -79,11 +80,15 @@ def _merge(parts: list[tuple[np.ndarray, np.ndarray | None]], voxel: float):
 class KeyframeTracker:
     """Decides keyframes from odometry poses and builds their segments and places."""
 
-    def __init__(self, config: KeyframeConfig, map_voxel_size: float) -> None:
+    def __init__(
+        self, config: KeyframeConfig, map_voxel_size: float, segments: list[Segment] | SegmentFiles | None = None,
+    ) -> None:
+        """``segments``: where the closed segments are appended (default a list in memory;
+        `map build` passes ``slam.segment_files.SegmentFiles``, which keeps them on disk)."""
         self.config = config
         self.map_voxel_size = map_voxel_size
         self.keyframes: list[Keyframe] = []
-        self.segments: list[Segment] = []
+        self.segments: list[Segment] | SegmentFiles = [] if segments is None else segments
         self.travel = 0.0
         self._last_pose: np.ndarray | None = None
         self._pending: list[tuple[np.ndarray, np.ndarray | None]] = []
@@ -106,8 +111,9 @@ class KeyframeTracker:
         owner = self.keyframes[-1]
         place_points, place_intensity = voxel_downsample(points, self.config.place_voxel_size, intensity)
         self._recent.add(transform_points(owner.pose, place_points), place_intensity, owner.travel)
-        # Stored as float32 (millimetres at 100 m): the segments of a long bag are most of the
-        # build's memory, and they are moved back to float64 whenever they are used.
+        # Stored as float32 (millimetres at 100 m): the segments of a long bag are the largest
+        # thing a build makes (it keeps them on disk: SegmentFiles), and they are moved back
+        # to float64 whenever they are used.
         self.segments.append(
             Segment(owner.id, points.astype(np.float32), None if intensity is None else intensity.astype(np.float32))
         )

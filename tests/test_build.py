@@ -245,3 +245,50 @@ def test_a_build_killed_while_writing_leaves_the_previous_output_whole(real_data
     assert killed.returncode == -9, killed.stderr
     assert [p.name for p in out.iterdir()] == ["precious.txt"]
     assert (out / "precious.txt").read_text() == "keep me"
+
+
+def test_the_map_segments_wait_on_disk_in_the_staging_folder(rows_sim: Path, tmp_path: Path, monkeypatch) -> None:
+    """`map build` keeps each keyframe's map segment in its staging folder (.npy files) from
+    when it is made until the map is assembled: what is read back is bit for bit what was
+    made, so the map is the one the segments held in memory make; the files are gone from
+    the output."""
+    from pipelines.build import BuildPipeline
+    from slam import segment_files
+    from slam.config import load_config
+    from slam.mapping import assemble_map
+
+    made = []  # each segment as the tracker made it, kept in memory here only
+
+    class Remembered(segment_files.SegmentFiles):
+        def append(self, segment) -> None:
+            made.append(segment)
+            super().append(segment)
+
+    monkeypatch.setattr(segment_files, "SegmentFiles", Remembered)
+    on_disk: dict = {}
+
+    class Build(BuildPipeline):
+        def _assemble_map(self) -> None:
+            folder = self.tracker.segments.folder
+            on_disk["folder"] = folder.parent.name, folder.name
+            on_disk["files"] = sorted(p.name for p in folder.iterdir())
+            on_disk["read_back"] = list(self.tracker.segments)
+            super()._assemble_map()
+            on_disk["left"] = folder.exists()
+
+    config = load_config("default")
+    out = tmp_path / "out"
+    pipeline = Build(rows_sim / "bag", config, out, progress=False, report=False, scan_range=(0, 60))
+    summary = pipeline.run()
+    assert summary["keyframes"] == len(made) >= 3
+    assert on_disk["folder"][0].startswith(".out.tmp-") and on_disk["folder"][1] == ".segments"
+    assert on_disk["files"] == sorted([f"{i}.points.npy" for i in range(len(made))]
+                                      + [f"{i}.intensity.npy" for i in range(len(made))])
+    for kept, read in zip(made, on_disk["read_back"], strict=True):
+        assert read.keyframe_id == kept.keyframe_id
+        assert read.points.dtype == kept.points.dtype == np.float32 and np.array_equal(read.points, kept.points)
+        assert read.intensity.dtype == np.float32 and np.array_equal(read.intensity, kept.intensity)
+    points, intensity = assemble_map(made, pipeline.graph.poses, config.mapping.voxel_size)
+    assert np.array_equal(pipeline.map_points, points) and np.array_equal(pipeline.map_intensity, intensity)
+    assert not on_disk["left"] and not (out / ".segments").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no staging folder left beside it

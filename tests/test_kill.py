@@ -152,6 +152,29 @@ def test_build_killed_while_writing_leaves_no_output(tiny, tmp_path: Path) -> No
     assert_nothing_left(tmp_path, shm)
 
 
+def test_build_killed_while_its_segments_are_on_disk_leaves_nothing(tiny, tmp_path: Path) -> None:
+    """Killed once a map segment waits in the staging folder (slam.segment_files): the files
+    go with the staging folder."""
+    bag, reference = tiny
+    shm = set(os.listdir("/dev/shm"))
+    out = tmp_path / "out"
+    watch = Watch(tmp_path)
+    process = _start("build", str(bag), "--out", str(out), "--no-report")
+    staging = out.parent / watch.wait_for(_staging_of(out), process)
+    watch.add(staging)  # before looking, so that nothing made after the look is missed
+    segments = staging / ".segments"
+    if not segments.exists():
+        watch.wait_for(lambda folder, name, mask: folder == staging and name == ".segments", process)
+    watch.add(segments)
+    if not any(segments.glob("*.points.npy")):
+        watch.wait_for(lambda folder, name, mask: folder == segments and name.endswith(".points.npy"), process)
+    _kill(process)
+    watch.close()
+    assert not out.exists()
+    assert_nothing_left(tmp_path, shm)
+    assert not list(tmp_path.rglob("*.npy"))
+
+
 @pytest.mark.parametrize("moment", ["reading", "map.db", "swapped"])
 def test_killed_force_rebuild_keeps_a_whole_output(tiny, tmp_path: Path, moment: str) -> None:
     """Killed while it reads the bag, while it writes map.db, or just after the new output

@@ -1,12 +1,11 @@
 """Where `map build`'s peak memory goes: RSS per pipeline step and the numpy arrays the
 pipeline holds when tracking ends.
 
-    .venv/bin/python benchmarks/profile_build_memory.py BAG --config orchard
+    .venv/bin/python benchmarks/profile_build_memory.py BAG --config orchard [--stop N]
 
 Runs BuildPipeline in this process, samples its RSS (with its children's) every 0.1 s and
 attributes each sample to
-the step running (`_track`, `_optimize`, `_correct_trajectory`, `_assemble_map`,
-`_write_outputs`, the report); after `_track` it sums the bytes of the numpy arrays reachable
+the step running (``STEPS``, in BuildPipeline.run's order); after `_track` it sums the bytes of the numpy arrays reachable
 from the pipeline's attributes, per attribute. Prints JSON.
 """
 
@@ -24,7 +23,8 @@ from pathlib import Path
 import numpy as np
 from bench_peers import tree_rss_mib  # this script's folder is on sys.path
 
-STEPS = ("_track", "_optimize", "_correct_trajectory", "_assemble_map", "_write_outputs")
+STEPS = ("_track", "_optimize", "_correct_trajectory", "_diagnose", "_write_trajectories_and_loops", "_assemble_map",
+         "_write_map_and_summary")
 
 
 def rss_mib() -> float:
@@ -65,6 +65,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("bag", type=Path)
     parser.add_argument("--config", default="default")
+    parser.add_argument("--stop", type=int, default=None, help="the first STOP scans only (map build --stop)")
     args = parser.parse_args()
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the `map` command sets it (pipelines/cli.py)
 
@@ -86,7 +87,8 @@ def main() -> None:
     held: dict[str, float] = {}
     counts: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        pipeline = BuildPipeline(args.bag, load_config(args.config), Path(tmp) / "out", progress=False)
+        pipeline = BuildPipeline(args.bag, load_config(args.config), Path(tmp) / "out", progress=False,
+                                 scan_range=(None, args.stop))
         for step in STEPS:
             original = getattr(pipeline, step)
 
@@ -98,9 +100,9 @@ def main() -> None:
                     held.update({
                         name: round(array_bytes(value) / 2**20, 1) for name, value in vars(pipeline).items()
                     })
-                    segments = pipeline.tracker.segments
-                    counts["segment_points"] = int(sum(len(s.points) for s in segments))
-                    counts["segment_place_points"] = int(sum(len(s.place_points) for s in segments))
+                    # The segments are on disk (slam.segment_files); the places in memory.
+                    counts["segment_points"] = int(sum(len(s.points) for s in pipeline.tracker.segments))
+                    counts["place_points"] = int(sum(len(k.place.points) for k in pipeline.tracker.keyframes))
                 return result
 
             setattr(pipeline, step, wrapped)

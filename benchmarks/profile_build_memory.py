@@ -100,7 +100,7 @@ def main() -> None:
                     held.update({
                         name: round(array_bytes(value) / 2**20, 1) for name, value in vars(pipeline).items()
                     })
-                    # The segments are on disk (slam.segment_files); the places in memory.
+                    # Both on disk (slam.cloud_files): read back one at a time to count them.
                     counts["segment_points"] = int(sum(len(s.points) for s in pipeline.tracker.segments))
                     counts["place_points"] = int(sum(len(k.place.points) for k in pipeline.tracker.keyframes))
                 return result

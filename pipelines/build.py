@@ -100,13 +100,16 @@ class BuildPipeline:
     # -- the steps, in order -------------------------------------------------------------
     def run(self) -> dict:
         from pipelines.output import staged_output_dir
+        from slam.cloud_files import CloudFiles
 
         start = time.perf_counter()
         with staged_output_dir(self.out_dir, self.force) as staging:
-            # The keyframes' map segments wait for the map assembly on disk, in the staging
-            # folder, so that they go with it however the build ends (SIGKILL included) and
-            # the build's memory does not grow with the bag (slam.segment_files).
+            # The keyframes' map segments and places wait on disk, in the staging folder, for
+            # the map assembly and map.db, so that they go with it however the build ends
+            # (SIGKILL included) and the build's memory does not grow with the bag
+            # (slam.cloud_files); each is removed once used, before the folder is the output.
             self.segment_folder = staging / ".segments"
+            self.place_files = CloudFiles(staging / ".places")
             self._track()
             self._optimize()
             self._correct_trajectory()
@@ -115,6 +118,7 @@ class BuildPipeline:
             self._assemble_map()
             self.wall_time = time.perf_counter() - start
             self._write_map_and_summary(staging)
+            self.place_files.remove()  # in map.db now; the keyframes' places are unreadable from here on
             if self.report:
                 self._write_report(staging)
         return self.summary
@@ -126,7 +130,7 @@ class BuildPipeline:
         from slam.loops import LoopDetector
         from slam.odometry import make_odometry
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
-        from slam.segment_files import SegmentFiles
+        from slam.cloud_files import SegmentFiles, StoredPlace
 
         odometry = make_odometry(self.config)
         uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
@@ -141,8 +145,7 @@ class BuildPipeline:
         }
         deferred = self.database_recognizers[0][0] in stacks
         # Described, a place is only needed for ICP verification and map.db, which both
-        # voxelize it coarser: keeping every place at full resolution was most of a long
-        # build's memory.
+        # voxelize it coarser: it is kept at that voxel, on disk (StoredPlace).
         kept_place_voxel = min(self.config.loops.verification.voxel_size, self.config.database.place_voxel_size)
         scans = iter(self.source)
         with self._progress_bar() as advance:
@@ -177,7 +180,7 @@ class BuildPipeline:
                                 keyframe.descriptor = recognizer.describe(keyframe.place)
                             else:
                                 keyframe.stored_descriptors[name] = recognizer.describe(keyframe.place)
-                    keyframe.place = keyframe.place.thinned(kept_place_voxel)
+                    keyframe.place = StoredPlace(keyframe.place.thinned(kept_place_voxel), self.place_files, keyframe.id)
                     if not deferred:
                         with self.timer("loops"):
                             self.loops.extend(detector.add(keyframe))

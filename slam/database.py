@@ -31,7 +31,7 @@ import numpy as np
 
 from slam.errors import InputError
 from slam.leftovers import removed_when_done
-from slam.types import Recognizer, RecognizerFactory
+from slam.types import Place, Recognizer, RecognizerFactory
 
 FORMAT = "loopmap-map-db"
 FORMAT_VERSION = 1
@@ -148,40 +148,45 @@ def _first_missing(full: dict, stored: dict, prefix: str = "") -> str | None:
 
 # -- building one from a mapping run ----------------------------------------------------------
 
-def quantize_places(
-    places: Sequence[np.ndarray], voxel_size: float, intensities: Sequence[np.ndarray | None] | None = None
-) -> tuple[np.ndarray, np.ndarray, float, np.ndarray | None]:
+def quantize_places(places: Sequence[Place], voxel_size: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray | None]:
     """Voxelize each place at ``voxel_size`` and quantize all to int16 with one quantum.
 
     The quantum is the finest multiple of 1 mm that fits the largest coordinate; ICP
     verification voxelizes at ``voxel_size`` anyway, so this loses nothing it uses.
+    Two passes, one place at a time (the largest coordinate and the sizes, then the
+    quantized points, each place written into its rows): a build's places are on disk
+    (``slam.cloud_files.StoredPlace``), and neither all of them nor a copy of the quantized
+    whole is in memory at once.
     """
     from slam.geometry import voxel_downsample
 
-    intensities = list(intensities) if intensities is not None else [None] * len(places)
-    kept, kept_intensity = [], []
-    for points, intensity in zip(places, intensities):
-        points = np.asarray(points)
-        thinned, thinned_intensity = voxel_downsample(np.asarray(points, dtype=np.float64), voxel_size, intensity)
-        if len(thinned) == len(points):
-            # Already one point per voxel (a build's places are): the caller's points, not a
-            # float64 copy of each place kept at once, which was the peak of a build's end.
-            thinned, thinned_intensity = points, intensity
-        kept.append(thinned)
-        kept_intensity.append(thinned_intensity)
-    largest = max((float(np.abs(p).max()) for p in kept if len(p)), default=1.0)
-    quantum = max(np.ceil(largest / _INT16_LIMIT * 1000.0) / 1000.0, 0.001)
-    offsets = np.zeros(len(kept) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum([len(p) for p in kept])
-    # Place by place: quantizing the concatenation made two float64 copies of every place
-    # point at once, the largest allocation of a long build's last step.
-    for index, thinned in enumerate(kept):
-        kept[index] = np.round(np.asarray(thinned, dtype=np.float64) / quantum).astype(np.int16).reshape(-1, 3)
-    quantized = np.concatenate(kept) if kept else np.empty((0, 3), dtype=np.int16)
-    intensity = None
-    if kept and all(i is not None for i in kept_intensity):
-        intensity = np.concatenate(kept_intensity).astype(np.float16)
-    return quantized, offsets, float(quantum), intensity
+    def thinned(place: Place) -> tuple[np.ndarray, np.ndarray | None]:
+        points, intensity = np.asarray(place.points), place.intensity
+        kept, kept_intensity = voxel_downsample(np.asarray(points, dtype=np.float64), voxel_size, intensity)
+        if len(kept) == len(points):
+            # Already one point per voxel (a build's places are): the place's own points.
+            return points, intensity
+        return kept, kept_intensity
+
+    sizes, largest, has_intensity = [], 0.0, bool(places)
+    for place in places:
+        points, intensity = thinned(place)
+        sizes.append(len(points))
+        if len(points):
+            largest = max(largest, float(np.abs(points).max()))
+        has_intensity = has_intensity and intensity is not None
+    quantum = max(np.ceil((largest or 1.0) / _INT16_LIMIT * 1000.0) / 1000.0, 0.001)
+    offsets = np.zeros(len(sizes) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum(sizes)
+    quantized = np.empty((offsets[-1], 3), dtype=np.int16)
+    intensity_rows = np.empty(offsets[-1], dtype=np.float16) if has_intensity else None
+    for index, place in enumerate(places):
+        points, intensity = thinned(place)
+        rows = slice(offsets[index], offsets[index + 1])
+        quantized[rows] = np.round(np.asarray(points, dtype=np.float64) / quantum).astype(np.int16).reshape(-1, 3)
+        if intensity_rows is not None:
+            intensity_rows[rows] = intensity
+    return quantized, offsets, float(quantum), intensity_rows
 
 
 def database_from_keyframes(
@@ -211,9 +216,7 @@ def database_from_keyframes(
             descriptors = np.stack([recognizer.describe(place) for place in places])
         entries[name] = RecognizerData(name, recognizer.state(), descriptors, retrieval_keys(recognizer, descriptors))
     voxel = float(config.database.place_voxel_size)
-    points, offsets, quantum, intensity = quantize_places(
-        [p.points for p in places], voxel, [p.intensity for p in places]
-    )
+    points, offsets, quantum, intensity = quantize_places(places, voxel)
     accepted = [edge for edge in loops if edge.accepted]
     info = {
         "input": source_info.path, "input_kind": source_info.kind, "topic": source_info.topic,
@@ -318,7 +321,8 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
         "keyframes/travel.npy": database.travel.astype(np.float64),
         "keyframes/sessions.npy": database.sessions.astype(np.int32),
         "keyframes/scan_indices.npy": database.scan_indices.astype(np.int64),
-        "places/points.npy": database.place_points.astype(np.int16),
+        # The places are most of a long map's bytes: written as they are, not copied first.
+        "places/points.npy": database.place_points.astype(np.int16, copy=False),
         "places/offsets.npy": database.place_offsets.astype(np.int64),
         "loops/pairs.npy": database.loops.astype(np.int64),
         "loops/transforms.npy": database.loop_transforms.astype(np.float64),
@@ -326,7 +330,7 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
         "loops/rmse.npy": database.loop_rmse.astype(np.float64),
     }
     if database.place_intensity is not None:
-        arrays["places/intensity.npy"] = database.place_intensity.astype(np.float16)
+        arrays["places/intensity.npy"] = database.place_intensity.astype(np.float16, copy=False)
     recognizers = []
     for name, entry in database.recognizers.items():
         if len(entry.descriptors) != len(database):

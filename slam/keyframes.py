@@ -22,7 +22,7 @@ from slam.types import Place
 
 if TYPE_CHECKING:
     from slam.odometry import Sweep
-    from slam.segment_files import SegmentFiles
+    from slam.cloud_files import SegmentFiles
 
 
 @dataclass
@@ -84,7 +84,7 @@ class KeyframeTracker:
         self, config: KeyframeConfig, map_voxel_size: float, segments: list[Segment] | SegmentFiles | None = None,
     ) -> None:
         """``segments``: where the closed segments are appended (default a list in memory;
-        `map build` passes ``slam.segment_files.SegmentFiles``, which keeps them on disk)."""
+        `map build` passes ``slam.cloud_files.SegmentFiles``, which keeps them on disk)."""
         self.config = config
         self.map_voxel_size = map_voxel_size
         self.keyframes: list[Keyframe] = []

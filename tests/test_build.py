@@ -247,48 +247,61 @@ def test_a_build_killed_while_writing_leaves_the_previous_output_whole(real_data
     assert (out / "precious.txt").read_text() == "keep me"
 
 
-def test_the_map_segments_wait_on_disk_in_the_staging_folder(rows_sim: Path, tmp_path: Path, monkeypatch) -> None:
-    """`map build` keeps each keyframe's map segment in its staging folder (.npy files) from
-    when it is made until the map is assembled: what is read back is bit for bit what was
-    made, so the map is the one the segments held in memory make; the files are gone from
-    the output."""
+def test_the_segments_and_places_wait_on_disk_in_the_staging_folder(rows_sim: Path, tmp_path: Path, monkeypatch) -> None:
+    """`map build` keeps each keyframe's map segment and place in its staging folder (.npy
+    files) from when they are made until the map and map.db are written: what is read back
+    is bit for bit what was made, so the map and map.db's places are the ones the clouds held
+    in memory make; the files are gone from the output."""
     from pipelines.build import BuildPipeline
-    from slam import segment_files
+    from slam import cloud_files
     from slam.config import load_config
+    from slam.database import open_database, quantize_places
     from slam.mapping import assemble_map
 
-    made = []  # each segment as the tracker made it, kept in memory here only
+    segments, places = [], []  # each cloud as the build made it, kept in memory here only
 
-    class Remembered(segment_files.SegmentFiles):
+    class RememberedSegments(cloud_files.SegmentFiles):
         def append(self, segment) -> None:
-            made.append(segment)
+            segments.append(segment)
             super().append(segment)
 
-    monkeypatch.setattr(segment_files, "SegmentFiles", Remembered)
-    on_disk: dict = {}
+    class RememberedPlace(cloud_files.StoredPlace):
+        def __init__(self, place, files, number) -> None:
+            places.append(place)
+            super().__init__(place, files, number)
+
+    monkeypatch.setattr(cloud_files, "SegmentFiles", RememberedSegments)
+    monkeypatch.setattr(cloud_files, "StoredPlace", RememberedPlace)
+    seen: dict = {}
 
     class Build(BuildPipeline):
         def _assemble_map(self) -> None:
-            folder = self.tracker.segments.folder
-            on_disk["folder"] = folder.parent.name, folder.name
-            on_disk["files"] = sorted(p.name for p in folder.iterdir())
-            on_disk["read_back"] = list(self.tracker.segments)
+            for name, folder in (("segments", self.tracker.segments.folder), ("places", self.place_files.folder)):
+                seen[name] = folder.parent.name, folder.name, sorted(p.name for p in folder.iterdir())
+            seen["segments read back"] = list(self.tracker.segments)
+            seen["places read back"] = [(kf.place.points, kf.place.intensity) for kf in self.tracker.keyframes]
             super()._assemble_map()
-            on_disk["left"] = folder.exists()
 
     config = load_config("default")
     out = tmp_path / "out"
     pipeline = Build(rows_sim / "bag", config, out, progress=False, report=False, scan_range=(0, 60))
     summary = pipeline.run()
-    assert summary["keyframes"] == len(made) >= 3
-    assert on_disk["folder"][0].startswith(".out.tmp-") and on_disk["folder"][1] == ".segments"
-    assert on_disk["files"] == sorted([f"{i}.points.npy" for i in range(len(made))]
-                                      + [f"{i}.intensity.npy" for i in range(len(made))])
-    for kept, read in zip(made, on_disk["read_back"], strict=True):
+    assert summary["keyframes"] == len(segments) == len(places) >= 3
+    files = sorted([f"{i}.points.npy" for i in range(len(places))] + [f"{i}.intensity.npy" for i in range(len(places))])
+    assert seen["segments"][0].startswith(".out.tmp-") and seen["segments"][1:] == (".segments", files)
+    assert seen["places"][0] == seen["segments"][0] and seen["places"][1:] == (".places", files)
+    for kept, read in zip(segments, seen["segments read back"], strict=True):
         assert read.keyframe_id == kept.keyframe_id
         assert read.points.dtype == kept.points.dtype == np.float32 and np.array_equal(read.points, kept.points)
         assert read.intensity.dtype == np.float32 and np.array_equal(read.intensity, kept.intensity)
-    points, intensity = assemble_map(made, pipeline.graph.poses, config.mapping.voxel_size)
-    assert np.array_equal(pipeline.map_points, points) and np.array_equal(pipeline.map_intensity, intensity)
-    assert not on_disk["left"] and not (out / ".segments").exists()
+    for kept, (points, intensity) in zip(places, seen["places read back"], strict=True):
+        assert points.dtype == kept.points.dtype == np.float32 and np.array_equal(points, kept.points)
+        assert intensity.dtype == np.float32 and np.array_equal(intensity, kept.intensity)
+    map_points, map_intensity = assemble_map(segments, pipeline.graph.poses, config.mapping.voxel_size)
+    assert np.array_equal(pipeline.map_points, map_points) and np.array_equal(pipeline.map_intensity, map_intensity)
+    database = open_database(out / "map.db")
+    place_points, offsets, quantum, place_intensity = quantize_places(places, database.place_voxel_size)
+    assert np.array_equal(database.place_points, place_points) and np.array_equal(database.place_offsets, offsets)
+    assert database.place_quantum == quantum and np.array_equal(database.place_intensity, place_intensity)
+    assert not (out / ".segments").exists() and not (out / ".places").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no staging folder left beside it

@@ -153,8 +153,8 @@ def test_build_killed_while_writing_leaves_no_output(tiny, tmp_path: Path) -> No
 
 
 def test_build_killed_while_its_segments_are_on_disk_leaves_nothing(tiny, tmp_path: Path) -> None:
-    """Killed once a map segment waits in the staging folder (slam.segment_files): the files
-    go with the staging folder."""
+    """Killed once a map segment waits in the staging folder (slam.cloud_files; the places
+    wait beside them): the files go with the staging folder."""
     bag, reference = tiny
     shm = set(os.listdir("/dev/shm"))
     out = tmp_path / "out"

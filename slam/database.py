@@ -391,8 +391,12 @@ def _write_archive(temp: Path, manifest: dict[str, Any], arrays: dict[str, np.nd
     with zipfile.ZipFile(temp, "x", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
         _write_member(archive, "manifest.json", json.dumps(manifest, indent=1))
         for name, array in arrays.items():
-            # Quantized coordinates are close to random bytes, which deflate barely: stored.
-            _write_member(archive, name, _npy_bytes(array), stored=name == "places/points.npy")
+            if name == "places/points.npy":
+                # Quantized coordinates are close to random bytes, which deflate barely: stored,
+                # and written slice by slice (they are most of a long map's bytes).
+                _write_stored_array(archive, name, array)
+            else:
+                _write_member(archive, name, _npy_bytes(array))
         # The digest covers every byte before it (archive and comment prefix) and is
         # written over this placeholder at the very end of the file.
         archive.comment = f"{FORMAT}/{FORMAT_VERSION} sha256:".encode() + b"0" * _DIGEST_LENGTH
@@ -411,13 +415,35 @@ def _creation_time() -> str:
         raise InputError(f"SOURCE_DATE_EPOCH must be whole seconds since 1970, not {epoch[:40]!r}") from None
 
 
-def _write_member(archive: zipfile.ZipFile, name: str, data: bytes | str, stored: bool = False) -> None:
-    """One member, dated the ZIP epoch instead of by the clock, so that its header, like the
+def _member_info(name: str) -> zipfile.ZipInfo:
+    """A member dated the ZIP epoch instead of by the clock, so that its header, like the
     array in it, is the same bytes whenever it is written."""
     info = zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0))
     info.external_attr = 0o644 << 16
-    archive.writestr(info, data, compress_type=zipfile.ZIP_STORED if stored else zipfile.ZIP_DEFLATED,
-                     compresslevel=1)
+    return info
+
+
+def _write_member(archive: zipfile.ZipFile, name: str, data: bytes | str) -> None:
+    archive.writestr(_member_info(name), data, compress_type=zipfile.ZIP_DEFLATED, compresslevel=1)
+
+
+_SLICE_BYTES = 16 << 20
+
+
+def _write_stored_array(archive: zipfile.ZipFile, name: str, array: np.ndarray) -> None:
+    """``array`` as an uncompressed .npy member, written a slice at a time instead of as one
+    bytes copy of the whole: the same bytes as ``writestr`` of ``_npy_bytes(array)``."""
+    array = np.ascontiguousarray(array)
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, np.lib.format.header_data_from_array_1_0(array))
+    info = _member_info(name)
+    info.compress_type = zipfile.ZIP_STORED
+    info.file_size = header.tell() + array.nbytes  # as writestr sets it: it decides on ZIP64
+    data = array.reshape(-1).view(np.uint8)
+    with archive.open(info, "w") as member:
+        member.write(header.getvalue())
+        for start in range(0, len(data), _SLICE_BYTES):
+            member.write(memoryview(data[start:start + _SLICE_BYTES]))
 
 
 def _sha256(f, length: int) -> str:

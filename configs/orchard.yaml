@@ -10,6 +10,9 @@
 # vineyards of the fixed corpus, 9 drifted less (a spring vineyard 0.82 -> 0.15 m), 3 the same
 # and one Livox orchard more (0.040 -> 0.051 m); on office floors 0.2 m maps drifted more, so
 # the code default stays 0.5 m (docs/odometry.md).
+# Nearest-mean correspondences: matched to the voxel a point falls in, the fit along a row
+# (held by trunks and posts a few voxels wide) jittered by several centimetres scan to scan;
+# to the nearest voxel mean it does not (docs/odometry.md). Twice the odometry's cost.
 odometry:
   backend: gicp
   max_range: 60.0
@@ -17,6 +20,7 @@ odometry:
   register_every: 1
   gicp:
     map_voxel_size: 0.35
+    correspondences: nearest
 keyframes:
   distance: 1.0
   place_length: 20.0

@@ -33,8 +33,14 @@ class InputConfig(_Section):
 class GicpConfig(_Section):
     map_voxel_size: float = Field(0.5, gt=0, description="Gaussian voxel map resolution (m)")
     map_horizon: int = Field(100, ge=1, description="scans a voxel survives without being seen")
-    # A source point only ever matches the map voxel it falls in, so every gate above the
-    # voxel's diagonal (0.87 m at 0.5 m) is the same gate: a stage only narrows below that.
+    correspondences: Literal["voxel", "nearest"] = Field(
+        "voxel",
+        description="voxel: a source point matches the map voxel it falls in (VGICP); nearest: the nearest voxel "
+        "mean, its covariance from its neighbours, the map's KD-tree rebuilt every scan (docs/odometry.md)",
+    )
+    # With voxel correspondences a source point only ever matches the map voxel it falls in,
+    # so every gate above the voxel's diagonal (0.87 m at 0.5 m) is the same gate: a stage only
+    # narrows below that.
     correspondence_schedule: list[float] = Field(
         default_factory=lambda: [1.0], min_length=1, description="max correspondence (m) per stage"
     )

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import ahead, simulate
+from conftest import ahead, run_map, simulate
 
 from slam.config import LoopmapConfig, load_config
 from slam.evaluation import absolute_trajectory_error
@@ -273,3 +273,37 @@ def test_deskewing_from_continuity_follows_a_swaying_sensor(tmp_path: Path) -> N
 
     with_continuity, without = rotation_error(True), rotation_error(False)
     assert with_continuity < 0.87 * without  # 0.77-0.80 measured
+
+
+@ahead()
+def vibrating_vineyard(folder: Path) -> Path:
+    """A randomized vineyard (corpus draw 1020350: OS1-64 at 10 Hz, 0.3 m/s between rows of
+    canopy, grass and bumps; 159 scans), where the fit along the rows is held by a few trunks
+    and posts."""
+    result = run_map("simulate", "--randomize", "1020350", "--out", str(folder / "sim"), "--quiet")
+    assert result.returncode == 0, result.stderr
+    return folder / "sim"
+
+
+def test_nearest_mean_correspondences_do_not_jitter_along_the_rows(vibrating_vineyard: Path) -> None:
+    """Matched to the voxel a point falls in, the orchard fit jumps scan to scan along the row
+    (a voxel's Gaussian changes where the point crosses its face); matched to the nearest
+    voxel mean it does not: the motion between scans is closer to the truth and so is the
+    trajectory (docs/odometry.md)."""
+    scans = list(open_source(vibrating_vineyard / "bag"))
+    truth = read_tum(vibrating_vineyard / "ground_truth.tum")
+    stamps = np.array([scan.stamp_ns for scan in scans])
+    true_poses = truth[1][np.searchsorted(truth[0], stamps)]
+    jitter, ate = {}, {}
+    for correspondences in ("voxel", "nearest"):
+        config = load_config("orchard", {"odometry": {"gicp": {"correspondences": correspondences}}})
+        odometry = make_backend(config.odometry)
+        poses = np.stack([odometry.register(scan).pose for scan in scans])
+        errors = [
+            (np.linalg.inv(np.linalg.inv(true_poses[k - 1]) @ true_poses[k]) @ np.linalg.inv(poses[k - 1]) @ poses[k])[:3, 3]
+            for k in range(1, len(poses))
+        ]
+        jitter[correspondences] = float(np.sqrt(np.mean(np.square(errors))))
+        ate[correspondences] = absolute_trajectory_error((stamps, poses), truth).rmse
+    assert jitter["nearest"] < 0.6 * jitter["voxel"], jitter
+    assert ate["nearest"] < ate["voxel"], ate

@@ -45,6 +45,7 @@ class GicpOdometry:
         # Inlier shares of the last scans: what "explains the scan well" means in this scene.
         self._recent_inliers: deque[float] = deque(maxlen=20)
         self._end_pose: np.ndarray | None = None  # pose at the end of the last registered sweep
+        self._target = None  # the nearest-neighbour target of the map as it is (None: not made yet)
 
     def _source(self, sweep):
         """The registration's source: the deskewed voxel means, with their covariances."""
@@ -55,6 +56,24 @@ class GicpOdometry:
                                     num_neighbors=10, num_threads=self.threads)
         return source
 
+    def _nearest_target(self):
+        """(cloud, KD-tree) of the local map's voxel means, each with the covariance of its
+        neighbouring means: the target of nearest-neighbour correspondences, made once per
+        map state.
+
+        Matched to the voxel it falls in, a point's Gaussian changes where it crosses a voxel
+        face, so the cost steps along the directions the scene constrains weakly (along an
+        orchard row, where trunks and posts a few voxels wide hold the position): the fit
+        jitters scan to scan by a good part of a voxel. A nearest mean changes half-way
+        between two means, where both are about as near, so the cost is nearly continuous."""
+        if self._target is None:
+            sg = self._small_gicp
+            cloud = sg.PointCloud(np.asarray(self.local_map.voxel_points())[:, :3])
+            tree = sg.KdTree(cloud, num_threads=self.threads)
+            sg.estimate_covariances(cloud, tree, num_neighbors=10, num_threads=self.threads)
+            self._target = (cloud, tree)
+        return self._target
+
     def _align(self, source, initial: np.ndarray, max_iterations: int | None = None):
         # One thread: small_gicp sums the Hessian per thread over dynamically scheduled
         # chunks, so on several threads the sums' order, hence the pose's last bits, change
@@ -62,12 +81,19 @@ class GicpOdometry:
         # and covariances above are per point and use ``threads`` with identical results.
         result = None
         transform = initial
+        iterations = max_iterations or self.config.gicp.max_iterations
         for distance in self.config.gicp.correspondence_schedule:
-            result = self._small_gicp.align(
-                self.local_map, source, transform,
-                max_correspondence_distance=distance, num_threads=1,
-                max_iterations=max_iterations or self.config.gicp.max_iterations,
-            )
+            if self.config.gicp.correspondences == "nearest":
+                cloud, tree = self._nearest_target()
+                result = self._small_gicp.align(
+                    cloud, source, tree, transform, registration_type="GICP",
+                    max_correspondence_distance=distance, num_threads=1, max_iterations=iterations,
+                )
+            else:
+                result = self._small_gicp.align(
+                    self.local_map, source, transform,
+                    max_correspondence_distance=distance, num_threads=1, max_iterations=iterations,
+                )
             transform = result.T_target_source
         return result
 
@@ -171,6 +197,7 @@ class GicpOdometry:
         self._started = True
         self._left_out = 0
         self.local_map.insert(source, self.pose)
+        self._target = None
         self.sweeps.record(stamp_ns, self.pose)
         return OdometryStep(
             pose=self.pose.copy(), sweep=sweep, information=information, inlier_share=inlier_share,

@@ -215,6 +215,8 @@ def test_a_failing_recognizer_stops_the_build_and_writes_nothing(real_data: Path
     with pytest.raises(RuntimeError, match="descriptor failed"):
         pipeline.run()
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+    # The staging folder went, and with it the segments and places it held (slam.cloud_files).
+    assert not list(tmp_path.glob(".out.tmp-*"))
 
 
 _KILLED_WHILE_WRITING = """

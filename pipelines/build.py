@@ -283,6 +283,7 @@ class BuildPipeline:
             self.loops, informations, self.graph.loop_weights,
             inlier_share=[share for share, _ in self.scan_fits],
             guess_deviation=[deviation for _, deviation in self.scan_fits],
+            keyframe_scans=[keyframe.scan_index for keyframe in self.tracker.keyframes],
         )
         for line in self.health.warnings():
             print(f"warning: {line}", file=sys.stderr)

@@ -511,7 +511,8 @@ def page_context(build: BuildOutput, facts: ReportFacts, images: dict[str, str],
 HEADLINES = {
     "corrected": ("good", "Map corrected: every accepted loop agrees with the optimized graph."),
     "odometry only": ("warn", "Odometry only: no loop was accepted, so drift was not corrected."),
-    "doubtful": ("bad", "Correction doubtful: accepted loops still disagree with the optimized graph."),
+    "doubtful": ("bad", "Correction doubtful: accepted loops disagree with the optimized graph or join places "
+                 "made on unreliable odometry."),
 }
 
 

@@ -239,34 +239,64 @@ def loop_residuals(poses: np.ndarray, loops: Sequence, informations: Sequence[np
     return residuals
 
 
+def _loop_names(loops: Sequence[LoopResidual]) -> str:
+    names = ", ".join(f"{loop.query_id}-{loop.match_id}" for loop in loops[:5])
+    return names + (f" and {len(loops) - 5} more" if len(loops) > 5 else "")
+
+
 @dataclass
 class BuildHealth:
     """What a build knows about its own reliability."""
 
     odometry: OdometryHealth
     loops: list[LoopResidual]
+    # The scan of each keyframe (by keyframe id): where a loop's places were made.
+    keyframe_scans: Sequence[int] = ()
 
     @property
     def inconsistent_loops(self) -> list[LoopResidual]:
         return [loop for loop in self.loops if not loop.consistent]
 
     @property
+    def loops_on_unreliable_odometry(self) -> list[LoopResidual]:
+        """Accepted loops both of whose keyframes lie in an unreliable odometry span. A place
+        is the scans of its last metres laid out by the odometry, and a loop is verified by
+        registering two places and by its agreement with the odometry between them: where the
+        odometry at both ends is doubtful, the places are smeared and the agreement holds the
+        loop to a trajectory that is itself wrong, so the graph agreeing with the loop shows
+        nothing (a loop from a doubtful stretch to a sound one is what closing loops is for)."""
+        if not self.keyframe_scans:
+            return []
+
+        def doubtful(keyframe_id: int) -> bool:
+            scan = self.keyframe_scans[keyframe_id]
+            return any(span.first_scan <= scan <= span.last_scan for span in self.odometry.spans)
+
+        return [loop for loop in self.loops if doubtful(loop.query_id) and doubtful(loop.match_id)]
+
+    @property
     def map_status(self) -> str:
         """``corrected``, ``odometry only`` (no loop accepted) or ``doubtful`` (accepted loops
-        the optimized graph still contradicts: the correction itself is in doubt)."""
+        the optimized graph still contradicts, or loops between places made on unreliable
+        odometry: the correction itself is in doubt)."""
         if not self.loops:
             return "odometry only"
-        return "doubtful" if self.inconsistent_loops else "corrected"
+        return "doubtful" if self.inconsistent_loops or self.loops_on_unreliable_odometry else "corrected"
 
     def warnings(self) -> list[str]:
         lines = [span.describe() for span in self.odometry.spans]
         bad = self.inconsistent_loops
         if bad:
-            names = ", ".join(f"{loop.query_id}-{loop.match_id}" for loop in bad[:5])
-            more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
             lines.append(
                 f"{len(bad)} of {len(self.loops)} accepted loops still disagree with the optimized graph "
-                f"({names}{more}): the map is not reliably corrected"
+                f"({_loop_names(bad)}): the map is not reliably corrected"
+            )
+        unsound = self.loops_on_unreliable_odometry
+        if unsound:
+            lines.append(
+                f"{len(unsound)} of {len(self.loops)} accepted loops join places made where the odometry is "
+                f"unreliable ({_loop_names(unsound)}): their checks against the odometry show nothing, "
+                "the map is not reliably corrected"
             )
         return lines
 
@@ -281,6 +311,9 @@ class BuildHealth:
                      "weight": round(loop.weight, 4)}
                     for loop in self.inconsistent_loops
                 ],
+                "on_unreliable_odometry": [
+                    {"query_id": loop.query_id, "match_id": loop.match_id} for loop in self.loops_on_unreliable_odometry
+                ],
                 "chi2_limit": CHI2_6DOF_99,
             },
             "warnings": self.warnings(),
@@ -292,10 +325,13 @@ def diagnose_build(
     degenerate: Sequence[bool], keyframe_poses: np.ndarray, loops: Sequence,
     loop_informations: Sequence[np.ndarray], loop_weights: Sequence[float],
     inlier_share: Sequence[float | None] | None = None, guess_deviation: Sequence[float | None] | None = None,
+    keyframe_scans: Sequence[int] = (),
 ) -> BuildHealth:
-    """``assess_odometry`` of the scans and ``loop_residuals`` of the optimized keyframes."""
+    """``assess_odometry`` of the scans and ``loop_residuals`` of the optimized keyframes
+    (``keyframe_scans``: each keyframe's scan index, by keyframe id)."""
     return BuildHealth(
         assess_odometry(scan_indices, stamps_ns, odometry_poses, degenerate,
                         inlier_share=inlier_share, guess_deviation=guess_deviation),
         loop_residuals(keyframe_poses, loops, loop_informations, loop_weights),
+        keyframe_scans,
     )

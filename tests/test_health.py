@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam.health import CHI2_6DOF_99, assess_odometry, loop_residuals
+from slam.health import CHI2_6DOF_99, BuildHealth, LoopResidual, assess_odometry, loop_residuals
 from slam.types import LoopEdge
 
 
@@ -105,3 +105,27 @@ def test_odometry_lost_for_the_whole_bag_is_flagged_throughout() -> None:
     assert health.acceleration_limit == pytest.approx(9.81)
     assert health.velocity_jump[2:].mean() > 0.9
     assert [(s.first_scan, s.last_scan) for s in health.spans] == [(2, 199)]
+
+
+def test_a_loop_between_places_made_on_unreliable_odometry_makes_the_map_doubtful() -> None:
+    """The graph agreeing with a loop shows nothing where the odometry at both of its places
+    is doubtful (a fresh corpus draw, 7674908: odometry lost from scan 1, 5 loops accepted, 4
+    of them between places metres apart, and the map was reported as corrected); a loop from a
+    doubtful stretch to a sound one is what loop closure is for, and leaves it corrected."""
+    stamps, poses = _drive(300)
+    degenerate = np.zeros(300, dtype=bool)
+    degenerate[100:200] = True
+    odometry = assess_odometry(range(300), stamps, poses, degenerate)
+    assert [(s.first_scan, s.last_scan) for s in odometry.spans] == [(100, 199)]
+    keyframe_scans = [0, 50, 120, 150, 180, 250]
+    bridging = LoopResidual(query_id=3, match_id=1, chi2=0.5, weight=1.0)
+    inside = LoopResidual(query_id=4, match_id=2, chi2=0.5, weight=1.0)
+
+    sound = BuildHealth(odometry, [bridging], keyframe_scans)
+    assert sound.map_status == "corrected" and sound.loops_on_unreliable_odometry == []
+    doubtful = BuildHealth(odometry, [bridging, inside], keyframe_scans)
+    assert doubtful.map_status == "doubtful"
+    assert doubtful.loops_on_unreliable_odometry == [inside]
+    assert any("1 of 2 accepted loops join places made where the odometry is unreliable (4-2)" in line
+               for line in doubtful.warnings())
+    assert doubtful.summary()["loops"]["on_unreliable_odometry"] == [{"query_id": 4, "match_id": 2}]

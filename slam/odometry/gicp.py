@@ -1,7 +1,8 @@
 """GICP odometry against a local Gaussian voxel map (small_gicp).
 
 Each deskewed scan is registered to a sliding voxel map of the recent scans (least recently
-seen voxels are dropped). The initial guess is the constant-velocity
+seen voxels are dropped): a point to the voxel it falls in (VGICP), or to the nearest voxel
+mean (``gicp.correspondences: nearest``, ``_nearest_target``). The initial guess is the constant-velocity
 prediction *and* the no-motion one; when neither explains the scan well (hand-held sensors
 swinging 20-30 degrees between 2 Hz sweeps, sharp turns), yaw-offset hypotheses are tried too
 and the one with the most inliers wins. "Well" is relative to the inlier share of the

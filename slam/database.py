@@ -160,17 +160,21 @@ def quantize_places(places: Sequence[Place], voxel_size: float) -> tuple[np.ndar
     """
     from slam.geometry import voxel_downsample
 
-    def thinned(place: Place) -> tuple[np.ndarray, np.ndarray | None]:
+    def thinned(place: Place) -> tuple[np.ndarray, np.ndarray | None, bool]:
+        """The place's points and intensity at ``voxel_size``, and whether they were already."""
         points, intensity = np.asarray(place.points), place.intensity
         kept, kept_intensity = voxel_downsample(np.asarray(points, dtype=np.float64), voxel_size, intensity)
         if len(kept) == len(points):
             # Already one point per voxel (a build's places are): the place's own points.
-            return points, intensity
-        return kept, kept_intensity
+            return points, intensity, True
+        return kept, kept_intensity, False
 
-    sizes, largest, has_intensity = [], 0.0, bool(places)
+    # Places the first pass found at one point per voxel are read as they are in the second
+    # (a build's places all are): voxelized once, not twice.
+    sizes, largest, has_intensity, already = [], 0.0, bool(places), []
     for place in places:
-        points, intensity = thinned(place)
+        points, intensity, as_they_are = thinned(place)
+        already.append(as_they_are)
         sizes.append(len(points))
         if len(points):
             largest = max(largest, float(np.abs(points).max()))
@@ -181,7 +185,7 @@ def quantize_places(places: Sequence[Place], voxel_size: float) -> tuple[np.ndar
     quantized = np.empty((offsets[-1], 3), dtype=np.int16)
     intensity_rows = np.empty(offsets[-1], dtype=np.float16) if has_intensity else None
     for index, place in enumerate(places):
-        points, intensity = thinned(place)
+        points, intensity = (np.asarray(place.points), place.intensity) if already[index] else thinned(place)[:2]
         rows = slice(offsets[index], offsets[index + 1])
         quantized[rows] = np.round(np.asarray(points, dtype=np.float64) / quantum).astype(np.int16).reshape(-1, 3)
         if intensity_rows is not None:

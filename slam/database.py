@@ -25,7 +25,7 @@ import zipfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -90,11 +90,13 @@ class MapDatabase:
     travel: np.ndarray  # (K,) m travelled in its session when the keyframe was taken
     sessions: np.ndarray  # (K,) int32 session of each keyframe
     scan_indices: np.ndarray  # (K,) int64 scan of the session that started the keyframe
-    place_points: np.ndarray  # (P,3) int16
+    # Read from a file: arrays. Made by a build: ``PlaceColumn``s, read a place at a time as
+    # they are written (``database_from_keyframes``), which ``place`` cannot slice.
+    place_points: "np.ndarray | PlaceColumn"  # (P,3) int16
     place_offsets: np.ndarray  # (K+1,) int64
     place_quantum: float
     place_voxel_size: float
-    place_intensity: np.ndarray | None  # (P,) float16
+    place_intensity: "np.ndarray | PlaceColumn | None"  # (P,) float16
     recognizers: dict[str, RecognizerData]
     default_recognizer: str
     config: dict[str, Any]  # the resolved LoopmapConfig of the mapping run, as a dict
@@ -148,49 +150,100 @@ def _first_missing(full: dict, stored: dict, prefix: str = "") -> str | None:
 
 # -- building one from a mapping run ----------------------------------------------------------
 
-def quantize_places(places: Sequence[Place], voxel_size: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray | None]:
-    """Voxelize each place at ``voxel_size`` and quantize all to int16 with one quantum.
+class QuantizedPlaces:
+    """Places voxelized at ``voxel_size`` and quantized to int16 with one quantum, made a place
+    at a time whenever they are read (``columns``), so that a build's places, on disk
+    (``slam.cloud_files.StoredPlace``), are written to map.db without all of them, or the
+    quantized whole, being in memory at once.
 
     The quantum is the finest multiple of 1 mm that fits the largest coordinate; ICP
-    verification voxelizes at ``voxel_size`` anyway, so this loses nothing it uses.
-    Two passes, one place at a time (the largest coordinate and the sizes, then the
-    quantized points, each place written into its rows): a build's places are on disk
-    (``slam.cloud_files.StoredPlace``), and neither all of them nor a copy of the quantized
-    whole is in memory at once.
+    verification voxelizes at ``voxel_size`` anyway, so this loses nothing it uses. Made here
+    in a first pass over the places: the largest coordinate, the sizes (``offsets``) and
+    whether every place has intensity.
     """
-    from slam.geometry import voxel_downsample
 
-    def thinned(place: Place) -> tuple[np.ndarray, np.ndarray | None, bool]:
-        """The place's points and intensity at ``voxel_size``, and whether they were already."""
+    def __init__(self, places: Sequence[Place], voxel_size: float) -> None:
+        self.places, self.voxel_size = places, float(voxel_size)
+        # Places this pass finds at one point per voxel are read as they are later (a build's
+        # places all are): voxelized once, not at every read.
+        sizes, largest, has_intensity, self._already = [], 0.0, bool(places), []
+        for place in places:
+            points, intensity, as_they_are = self._thinned(place)
+            self._already.append(as_they_are)
+            sizes.append(len(points))
+            if len(points):
+                largest = max(largest, float(np.abs(points).max()))
+            has_intensity = has_intensity and intensity is not None
+        self.has_intensity = has_intensity
+        self.quantum = float(max(np.ceil((largest or 1.0) / _INT16_LIMIT * 1000.0) / 1000.0, 0.001))
+        self.offsets = np.zeros(len(sizes) + 1, dtype=np.int64)
+        self.offsets[1:] = np.cumsum(sizes)
+
+    def _thinned(self, place: Place) -> tuple[np.ndarray, np.ndarray | None, bool]:
+        """The place's points and intensity at the voxel, and whether they were already."""
+        from slam.geometry import voxel_downsample
+
         points, intensity = np.asarray(place.points), place.intensity
-        kept, kept_intensity = voxel_downsample(np.asarray(points, dtype=np.float64), voxel_size, intensity)
+        kept, kept_intensity = voxel_downsample(np.asarray(points, dtype=np.float64), self.voxel_size, intensity)
         if len(kept) == len(points):
-            # Already one point per voxel (a build's places are): the place's own points.
-            return points, intensity, True
+            return points, intensity, True  # already one point per voxel: the place's own points
         return kept, kept_intensity, False
 
-    # Places the first pass found at one point per voxel are read as they are in the second
-    # (a build's places all are): voxelized once, not twice.
-    sizes, largest, has_intensity, already = [], 0.0, bool(places), []
-    for place in places:
-        points, intensity, as_they_are = thinned(place)
-        already.append(as_they_are)
-        sizes.append(len(points))
-        if len(points):
-            largest = max(largest, float(np.abs(points).max()))
-        has_intensity = has_intensity and intensity is not None
-    quantum = max(np.ceil((largest or 1.0) / _INT16_LIMIT * 1000.0) / 1000.0, 0.001)
-    offsets = np.zeros(len(sizes) + 1, dtype=np.int64)
-    offsets[1:] = np.cumsum(sizes)
-    quantized = np.empty((offsets[-1], 3), dtype=np.int16)
-    intensity_rows = np.empty(offsets[-1], dtype=np.float16) if has_intensity else None
-    for index, place in enumerate(places):
-        points, intensity = (np.asarray(place.points), place.intensity) if already[index] else thinned(place)[:2]
-        rows = slice(offsets[index], offsets[index + 1])
-        quantized[rows] = np.round(np.asarray(points, dtype=np.float64) / quantum).astype(np.int16).reshape(-1, 3)
-        if intensity_rows is not None:
-            intensity_rows[rows] = intensity
-    return quantized, offsets, float(quantum), intensity_rows
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def rows(self, index: int, part: int) -> np.ndarray:
+        """Place ``index``'s (n,3) int16 points (``part`` 0) or (n,) float16 intensity (1)."""
+        place = self.places[index]
+        if not self._already[index]:
+            points, intensity = self._thinned(place)[:2]
+        else:  # read from disk only the member asked for
+            points, intensity = (place.points, None) if part == 0 else (None, place.intensity)
+        if part == 0:
+            return np.round(np.asarray(points, dtype=np.float64) / self.quantum).astype(np.int16).reshape(-1, 3)
+        return np.asarray(intensity).astype(np.float16)
+
+    def columns(self) -> tuple["PlaceColumn", "PlaceColumn | None"]:
+        """The points and the intensity (None where a place has none), each read a place at a time."""
+        return PlaceColumn(self, 0), (PlaceColumn(self, 1) if self.has_intensity else None)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """The points and the intensity, whole, in memory."""
+        points, intensity = self.columns()
+        return points.array(), (None if intensity is None else intensity.array())
+
+
+class PlaceColumn:
+    """The points (``part`` 0: (P,3) int16) or the intensity (1: (P,) float16) of
+    ``QuantizedPlaces`` as ``write_database`` writes them: ``shape``, ``dtype`` and the rows a
+    place at a time (``chunks``); ``len`` is P."""
+
+    def __init__(self, places: QuantizedPlaces, part: int) -> None:
+        self.places, self.part = places, part
+        self.dtype = np.dtype(np.int16 if part == 0 else np.float16)
+        self.shape = (len(places), 3) if part == 0 else (len(places),)
+
+    def __len__(self) -> int:
+        return len(self.places)
+
+    def chunks(self) -> Iterator[np.ndarray]:
+        for index in range(len(self.places.places)):
+            yield self.places.rows(index, self.part)
+
+    def array(self) -> np.ndarray:
+        whole = np.empty(self.shape, dtype=self.dtype)
+        start = 0
+        for chunk in self.chunks():
+            whole[start:start + len(chunk)] = chunk
+            start += len(chunk)
+        return whole
+
+
+def quantize_places(places: Sequence[Place], voxel_size: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray | None]:
+    """(points, offsets, quantum, intensity) of ``QuantizedPlaces``, in memory."""
+    quantized = QuantizedPlaces(places, voxel_size)
+    points, intensity = quantized.arrays()
+    return points, quantized.offsets, quantized.quantum, intensity
 
 
 def database_from_keyframes(
@@ -220,7 +273,9 @@ def database_from_keyframes(
             descriptors = np.stack([recognizer.describe(place) for place in places])
         entries[name] = RecognizerData(name, recognizer.state(), descriptors, retrieval_keys(recognizer, descriptors))
     voxel = float(config.database.place_voxel_size)
-    points, offsets, quantum, intensity = quantize_places(places, voxel)
+    # Read a place at a time when written (a build's places are on disk).
+    quantized = QuantizedPlaces(places, voxel)
+    points, intensity = quantized.columns()
     accepted = [edge for edge in loops if edge.accepted]
     info = {
         "input": source_info.path, "input_kind": source_info.kind, "topic": source_info.topic,
@@ -234,7 +289,7 @@ def database_from_keyframes(
         travel=np.array([kf.travel for kf in keyframes], dtype=np.float64),
         sessions=np.zeros(len(keyframes), dtype=np.int32),
         scan_indices=np.array([kf.scan_index for kf in keyframes], dtype=np.int64),
-        place_points=points, place_offsets=offsets, place_quantum=quantum, place_voxel_size=voxel,
+        place_points=points, place_offsets=quantized.offsets, place_quantum=quantized.quantum, place_voxel_size=voxel,
         place_intensity=intensity, recognizers=entries, default_recognizer=recognizers[0][0],
         config=config.model_dump(mode="json"), session_info=[info],
         loops=np.array([[e.match_id, e.query_id] for e in accepted], dtype=np.int64).reshape(-1, 2),
@@ -325,8 +380,9 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
         "keyframes/travel.npy": database.travel.astype(np.float64),
         "keyframes/sessions.npy": database.sessions.astype(np.int32),
         "keyframes/scan_indices.npy": database.scan_indices.astype(np.int64),
-        # The places are most of a long map's bytes: written as they are, not copied first.
-        "places/points.npy": database.place_points.astype(np.int16, copy=False),
+        # The places are most of a long map's bytes: written as they are (or as they are read,
+        # ``PlaceColumn``), not copied first.
+        "places/points.npy": _as_dtype(database.place_points, np.int16),
         "places/offsets.npy": database.place_offsets.astype(np.int64),
         "loops/pairs.npy": database.loops.astype(np.int64),
         "loops/transforms.npy": database.loop_transforms.astype(np.float64),
@@ -334,7 +390,7 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
         "loops/rmse.npy": database.loop_rmse.astype(np.float64),
     }
     if database.place_intensity is not None:
-        arrays["places/intensity.npy"] = database.place_intensity.astype(np.float16, copy=False)
+        arrays["places/intensity.npy"] = _as_dtype(database.place_intensity, np.float16)
     recognizers = []
     for name, entry in database.recognizers.items():
         if len(entry.descriptors) != len(database):
@@ -389,16 +445,26 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
     return digest
 
 
-def _write_archive(temp: Path, manifest: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:
+def _as_dtype(array: "np.ndarray | PlaceColumn", dtype) -> "np.ndarray | PlaceColumn":
+    if isinstance(array, PlaceColumn):
+        if array.dtype != np.dtype(dtype):
+            raise ValueError(f"a place column of {array.dtype}, not {np.dtype(dtype)}")
+        return array
+    return array.astype(dtype, copy=False)
+
+
+def _write_archive(temp: Path, manifest: dict[str, Any], arrays: "dict[str, np.ndarray | PlaceColumn]") -> None:
     """The archive at ``temp``, the digest in its comment still a placeholder; created anew
     (mode ``x``), so with the usual permissions of new files."""
     with zipfile.ZipFile(temp, "x", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
         _write_member(archive, "manifest.json", json.dumps(manifest, indent=1))
         for name, array in arrays.items():
             if name == "places/points.npy":
-                # Quantized coordinates are close to random bytes, which deflate barely: stored,
-                # and written slice by slice (they are most of a long map's bytes).
-                _write_stored_array(archive, name, array)
+                # Quantized coordinates are close to random bytes, which deflate barely: stored.
+                # Both place members are written a slice at a time (most of a long map's bytes).
+                _write_array_in_slices(archive, name, array, zipfile.ZIP_STORED)
+            elif name == "places/intensity.npy":
+                _write_array_in_slices(archive, name, array, zipfile.ZIP_DEFLATED)
             else:
                 _write_member(archive, name, _npy_bytes(array))
         # The digest covers every byte before it (archive and comment prefix) and is
@@ -434,20 +500,37 @@ def _write_member(archive: zipfile.ZipFile, name: str, data: bytes | str) -> Non
 _SLICE_BYTES = 16 << 20
 
 
-def _write_stored_array(archive: zipfile.ZipFile, name: str, array: np.ndarray) -> None:
-    """``array`` as an uncompressed .npy member, written a slice at a time instead of as one
-    bytes copy of the whole: the same bytes as ``writestr`` of ``_npy_bytes(array)``."""
-    array = np.ascontiguousarray(array)
+def _write_array_in_slices(archive: zipfile.ZipFile, name: str, array: "np.ndarray | PlaceColumn", compression: int) -> None:
+    """``array`` as a .npy member, written a slice at a time (an array's 16 MiB slices, a
+    ``PlaceColumn``'s places) instead of as one bytes copy of the whole: the same bytes as
+    ``_write_member`` (deflated) or ``writestr`` (stored) of ``_npy_bytes(array)``, deflate's
+    output not depending on how its input is cut."""
+    if isinstance(array, PlaceColumn):
+        shape, dtype, chunks = array.shape, array.dtype, array.chunks()
+    else:
+        array = np.ascontiguousarray(array)
+        shape, dtype = array.shape, array.dtype
+        flat = array.reshape(-1)
+        step = max(1, _SLICE_BYTES // array.itemsize)
+        chunks = (flat[start:start + step] for start in range(0, len(flat), step))
     header = io.BytesIO()
-    np.lib.format.write_array_header_1_0(header, np.lib.format.header_data_from_array_1_0(array))
+    np.lib.format.write_array_header_1_0(
+        header, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": tuple(shape)}
+    )
+    size = int(np.prod(shape)) * dtype.itemsize
     info = _member_info(name)
-    info.compress_type = zipfile.ZIP_STORED
-    info.file_size = header.tell() + array.nbytes  # as writestr sets it: it decides on ZIP64
-    data = array.reshape(-1).view(np.uint8)
+    info.compress_type = compression
+    info._compresslevel = 1 if compression == zipfile.ZIP_DEFLATED else None  # as _write_member's
+    info.file_size = header.tell() + size  # as writestr sets it: it decides on ZIP64
+    written = 0
     with archive.open(info, "w") as member:
         member.write(header.getvalue())
-        for start in range(0, len(data), _SLICE_BYTES):
-            member.write(memoryview(data[start:start + _SLICE_BYTES]))
+        for chunk in chunks:
+            data = np.ascontiguousarray(chunk, dtype=dtype).reshape(-1).view(np.uint8)
+            member.write(memoryview(data))
+            written += len(data)
+    if written != size:  # a column whose places changed since it was sized
+        raise ValueError(f"{name}: {written} bytes written for {size}")
 
 
 def _sha256(f, length: int) -> str:

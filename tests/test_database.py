@@ -92,6 +92,44 @@ def test_round_trip_keeps_poses_descriptors_places_and_parameters(
     assert np.array_equal(reread.recognizers["mscd"].descriptors, mscd.descriptors)
 
 
+def test_places_written_a_place_at_a_time_are_the_bytes_of_the_whole(
+    keyframes: list[Keyframe], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A build's map.db reads its places a place at a time as it writes them (they are on
+    disk) and cuts every other place member into slices: the file is the one the whole
+    arrays, written member by member in one piece, make."""
+    import dataclasses
+
+    from slam import database as db
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    info = SourceInfo(path="/data/kitti.bag", kind="rosbag2-mcap", topic="/points", fields=["x", "y", "z", "intensity"])
+    poses = np.stack([kf.pose for kf in keyframes])
+    streamed = database_from_keyframes(keyframes, poses, [], load_config("default"), info,
+                                       [("scan-context", make_recognizer("scan-context"))], scans=40)
+    assert isinstance(streamed.place_points, db.PlaceColumn) and isinstance(streamed.place_intensity, db.PlaceColumn)
+    points, offsets, quantum, intensity = db.quantize_places([kf.place for kf in keyframes], streamed.place_voxel_size)
+    assert np.array_equal(offsets, streamed.place_offsets) and quantum == streamed.place_quantum
+    whole = dataclasses.replace(streamed, place_points=points, place_intensity=intensity)
+    write_database(tmp_path / "streamed.db", streamed)
+    monkeypatch.setattr(db, "_SLICE_BYTES", 1000)  # many slices of the whole arrays too
+    write_database(tmp_path / "sliced.db", whole)
+
+    def in_one_piece(archive, name, array, compression):
+        data = db._npy_bytes(array)
+        if compression == zipfile.ZIP_DEFLATED:
+            db._write_member(archive, name, data)
+        else:
+            archive.writestr(db._member_info(name), data, compress_type=zipfile.ZIP_STORED)
+
+    monkeypatch.setattr(db, "_write_array_in_slices", in_one_piece)
+    write_database(tmp_path / "whole.db", whole)
+    reference = (tmp_path / "whole.db").read_bytes()
+    assert (tmp_path / "streamed.db").read_bytes() == reference == (tmp_path / "sliced.db").read_bytes()
+    reread = open_database(tmp_path / "streamed.db")
+    assert np.array_equal(reread.place_points, points) and np.array_equal(reread.place_intensity, intensity)
+
+
 def _info_error(path: Path) -> str:
     result = run_map("db", "info", str(path))
     assert result.returncode == 2, result.stdout + result.stderr

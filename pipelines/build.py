@@ -86,16 +86,39 @@ class BuildPipeline:
             except (KeyError, TypeError, ValueError) as exc:
                 raise InputError(f"database.recognizers: {exc}".replace("\n", " ")) from None
         self.timer = StageTimer()
-        self.scan_stamps: list[int] = []
-        self.scan_indices: list[int] = []
-        self.scan_poses: list[np.ndarray] = []
+        from slam.scan_records import ScanRecords
+
+        # Per registered scan: stamp, index, odometry pose, constraint, fit (the properties
+        # below), as numpy columns: an hour's bag has 36,000 of them.
+        self.scan_records = ScanRecords()
         self.skipped_scans = 0
         self.too_few_points_note: str | None = None  # the warning for the skipped scans
         self.loops = []
-        self.scan_constraints = []  # per scan: slam.odometry.degeneracy.ScanConstraint or None
-        self.scan_fits: list[tuple[float | None, float | None]] = []  # per scan: inlier share, guess deviation
         self.odometry_shapes: list[np.ndarray | None] = []  # per keyframe, see OdometryUncertainty
         self.layer_calibration: list[dict] = []  # per recognizer whose layers this session chose
+
+    @property
+    def scan_stamps(self) -> list[int]:
+        return self.scan_records.stamps
+
+    @property
+    def scan_indices(self) -> list[int]:
+        return self.scan_records.indices
+
+    @property
+    def scan_poses(self) -> np.ndarray:
+        """(N,4,4) odometry poses of the registered scans."""
+        return self.scan_records.poses
+
+    @property
+    def scan_constraints(self) -> list:
+        """Per scan: slam.odometry.degeneracy.ScanConstraint or None."""
+        return self.scan_records.constraints
+
+    @property
+    def scan_fits(self) -> list[tuple[float | None, float | None]]:
+        """Per scan: inlier share, guess deviation (None: not measured)."""
+        return self.scan_records.fits
 
     # -- the steps, in order -------------------------------------------------------------
     def run(self) -> dict:
@@ -158,14 +181,12 @@ class BuildPipeline:
                     advance()
                     if step is None:  # too few points: counted by the odometry stream
                         continue
-                    self.scan_stamps.append(done.stamp_ns)
-                    self.scan_indices.append(done.index)
-                    self.scan_poses.append(step.pose)
-                    self.scan_constraints.append(
+                    self.scan_records.append(
+                        done.stamp_ns, done.index, step.pose,
                         None if step.information is None
-                        else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio)
+                        else scan_constraint(step.information, step.pose, self.config.odometry.degenerate_ratio),
+                        (step.inlier_share, step.guess_deviation),
                     )
-                    self.scan_fits.append((step.inlier_share, step.guess_deviation))
                     uncertainty.add(step.pose, step.information)
                     with self.timer("keyframes"):  # deskewing the scan included
                         keyframe = self.tracker.add_sweep(done.index, done.stamp_ns, step.pose, step.sweep)
@@ -190,7 +211,7 @@ class BuildPipeline:
             self.tracker.finish()
         self.skipped_scans = odometry.too_few
         self.too_few_points_note = odometry.too_few_points_note()
-        if not self.scan_poses:
+        if not len(self.scan_records):
             raise InputError(
                 f"no scan in {self.source.info.path} has {self.config.input.min_points} or more valid points"
             )
@@ -255,7 +276,7 @@ class BuildPipeline:
     def _correct_trajectory(self) -> None:
         from slam.mapping import correct_scan_poses
 
-        self.odometry_poses = np.stack(self.scan_poses)
+        self.odometry_poses = self.scan_poses.copy()
         keyframe_stamps = np.array([kf.stamp_ns for kf in self.tracker.keyframes])
         with self.timer("mapping"):
             self.optimized_poses = correct_scan_poses(

@@ -15,7 +15,10 @@ loops:
   temporal_consistency: 3
   verification:
     drift_fraction: 0.02
-# The flat-floor factor (`graph: {floor: flat}`, docs/gnss.md) stays opt-in: on the
-# randomized corpus's office floors it made optimized maps worse than their own odometry
-# (seed 1031: 0.066 -> 1.38 m; 1029: 0.0064 -> 0.0095 m; 1023: 0.0238 -> 0.0272 m, 0.0237 m
-# without it), where the benchmark's one office ring gained (docs/benchmarks.md).
+# Flat floors stay flat (`graph.floor: flat`, docs/gnss.md): the keyframes that agree on one
+# floor plane share it as a landmark, weighed by their fits' scatter and by the drift this bag
+# shows (none measurable: the factors change nothing). On the randomized corpus's 16 office
+# floors no optimized map got worse (worst ATE ratio 1.001) and a fresh one drifting in height
+# gained (0.162 -> 0.067 m); two office laps end 0.010 m from the true height (0.091 m without).
+graph:
+  floor: flat

@@ -35,9 +35,10 @@ def graph_priors(config: LoopmapConfig, fixes, scan_stamps, scan_poses, keyframe
     if config.graph.floor == "flat":
         from slam.floor import floor_planes
 
-        priors.floor = floor_planes(keyframes, keyframe_poses, segments)
+        priors.floor = floor_planes(keyframes, keyframe_poses, segments, config.graph)
         if not priors.floor:
-            priors.warnings.append("graph.floor is flat but none of the first keyframes sees a floor: no floor factors")
+            priors.warnings.append("graph.floor is flat but fewer than 8 keyframes, or than half of the keyframes, "
+                                   "agree on one floor plane: no floor factors")
     if fixes is None:
         return priors
     from slam.gnss import gnss_priors, screen_outliers

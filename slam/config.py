@@ -203,11 +203,12 @@ class GraphConfig(_Section):
     robust_kernel_width: float = Field(1.0, gt=0)
     max_iterations: int = Field(100, ge=1)
     floor: Literal["off", "flat"] = Field(
-        "off", description="flat: every keyframe's height above the first keyframe's floor plane and its tilt "
-        "to it are the ones it sees (a ground-plane factor per keyframe, docs/gnss.md): flat floors stay flat"
+        "off", description="flat: the keyframes that agree on one floor plane see it as a shared ground-plane "
+        "landmark (a factor per keyframe, weighed by the fits' own scatter and the bag's drift, docs/gnss.md): "
+        "flat floors stay flat"
     )
-    floor_sigma: float = Field(0.02, gt=0, description="std dev of a keyframe's height above the floor (m)")
-    floor_tilt_sigma_deg: float = Field(0.5, gt=0, description="std dev of a keyframe's tilt to the floor (deg)")
+    floor_sigma: float = Field(0.02, gt=0, description="least std dev of a keyframe's height above the floor (m)")
+    floor_tilt_sigma_deg: float = Field(0.5, gt=0, description="least std dev of a keyframe's tilt to the floor (deg)")
 
 
 class MappingConfig(_Section):

@@ -3,11 +3,12 @@ or graduated non-convexity; of one session (`optimize`) or several (`optimize_se
 
 A single session's graph may also hold position priors (GNSS fixes, ``PositionPrior``) in an
 outside frame (local ENU), the map -> ENU transform coming out with the poses, and floor
-factors (``FloorPlane``) that keep keyframes on one flat floor."""
+factors (``FloorPlane``): what each keyframe sees of a ground-plane landmark (one flat floor,
+or the patches of a sloping ground) shared by the keyframes that see it."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -25,6 +26,7 @@ class GraphResult:
     iterations: int
     loop_weights: list[float] = field(default_factory=list)  # per accepted loop; GNC: 0 = rejected
     map_to_prior: np.ndarray | None = None  # (4,4) map -> position-prior frame, with position priors
+    floor_rejected: list[int] = field(default_factory=list)  # rows of the floor factors dropped as out of line
 
 
 @dataclass
@@ -52,12 +54,30 @@ class PositionPriors:
 
 @dataclass
 class FloorPlane:
-    """What keyframe ``keyframe`` sees of the floor: the plane's unit normal (pointing up) in
-    its frame and the sensor's height above it (m)."""
+    """What keyframe ``keyframe`` sees of the ground plane ``landmark``: the plane's unit normal
+    (pointing up) in its frame and the sensor's height above it (m), with their std devs
+    (rad, m; None: the graph config's ``floor_tilt_sigma_deg`` and ``floor_sigma``)."""
 
     keyframe: int
     normal: np.ndarray
     height: float
+    landmark: int = 0
+    sigma_tilt: float | None = None
+    sigma_height: float | None = None
+    normal_covariance: np.ndarray | None = None  # (3,3) of the seen normal, keyframe frame; replaces sigma_tilt
+    # Near the first keyframe: where the landmark is in the map frame (``_add_floor``), with the
+    # fit's own (tilt rad, height m) std devs, not inflated for the odometry's drift.
+    reference: tuple[float, float] | None = None
+
+
+FLOOR_CHI2 = 16.27  # chi-square, 3 degrees of freedom, p = 0.001: a floor factor out of line
+
+
+def floor_key(landmark: int) -> int:
+    """The graph key of ground-plane landmark ``landmark`` (keyframes are keys 0..K-1)."""
+    import gtsam
+
+    return gtsam.symbol("g", landmark)
 
 
 def loop_covariance(edge: LoopEdge, config: VerificationConfig) -> np.ndarray:
@@ -128,8 +148,7 @@ def _loop_noise(edge: LoopEdge, config: GraphConfig, verification: VerificationC
 def _add_priors(graph, values, keyframes: int, initial: np.ndarray, positions: PositionPriors | None,
                 floor: Sequence[FloorPlane], config: GraphConfig) -> None:
     """The position priors (GPSFactorArm: the antenna ``point`` of its keyframe at
-    ``position``) and the floor factors (``_floor_prior``, relative to the first plane's
-    keyframe at its ``initial`` pose). Both are GTSAM's own factors: GNC copies every factor
+    ``position``) and the floor factors (``_add_floor``). Both are GTSAM's own factors: GNC copies every factor
     it weighs, and a Python CustomFactor cannot be copied."""
     import gtsam
 
@@ -143,46 +162,95 @@ def _add_priors(graph, values, keyframes: int, initial: np.ndarray, positions: P
             graph.add(gtsam.GPSFactorArm(prior.keyframe, np.asarray(prior.position, dtype=np.float64),
                                          np.asarray(prior.point, dtype=np.float64), noise))
     if floor:
-        # The reference floor in the graph frame: the first plane's keyframe at its initial pose.
-        first = np.asarray(initial[floor[0].keyframe], dtype=np.float64)
-        n0 = first[:3, :3] @ _unit(floor[0].normal)
-        d0 = float(floor[0].height - n0 @ first[:3, 3])
-        for entry in floor[1:]:
-            graph.add(_floor_prior(entry, np.asarray(initial[entry.keyframe], dtype=np.float64), n0, d0, config))
+        _add_floor(graph, values, initial, floor, config)
+
+
+def _seen_floor(floor: Sequence[FloorPlane]) -> list[int]:
+    """Rows of ``floor`` whose landmark two keyframes or more see (one alone constrains
+    nothing): the graph's floor factors, in this order."""
+    counts: dict[int, int] = {}
+    for entry in floor:
+        counts[entry.landmark] = counts.get(entry.landmark, 0) + 1
+    return [k for k, entry in enumerate(floor) if counts[entry.landmark] >= 2]
+
+
+def _add_floor(graph, values, initial: np.ndarray, floor: Sequence[FloorPlane], config: GraphConfig) -> None:
+    """A ground-plane landmark (gtsam.OrientedPlane3) per ``landmark`` (``_seen_floor``) and an
+    OrientedPlane3Factor per keyframe that sees it: its error is the seen normal's two tangent
+    angles and the height, nothing else (yaw and the position along the plane are free).
+
+    The landmark starts at the mean of the planes its reference keyframes (or all of its
+    keyframes) see, taken into the graph frame by their ``initial`` poses. With reference
+    entries (none at all: the first entry is the reference) it is held there by one more
+    factor, from the first keyframe (the anchor), as tight as the reference fits together
+    (their ``reference`` std devs over the square root of their count): without it a landmark
+    whose factors are weak is free, and the whole map may tilt with it about the anchored first
+    keyframe (one odometry factor resists) to absorb the drift.
+
+    OrientedPlane3Factor cannot be copied, and GNC copies every factor it weighs: ``optimize``
+    solves a graph with floor factors by Levenberg-Marquardt (see there)."""
+    import gtsam
+
+    rows = _seen_floor(floor)
+    if rows and all(floor[k].reference is None for k in rows):  # the first one seen is the reference
+        first = floor[rows[0]]
+        tilt = first.sigma_tilt if first.sigma_tilt is not None else np.radians(config.floor_tilt_sigma_deg)
+        height = first.sigma_height if first.sigma_height is not None else config.floor_sigma
+        floor = list(floor)
+        floor[rows[0]] = replace(first, reference=(float(tilt), float(height)))
+    seen: dict[int, list[tuple[FloorPlane, np.ndarray, float]]] = {}  # landmark: (entry, normal, offset)
+    for k in rows:
+        entry = floor[k]
+        pose = np.asarray(initial[entry.keyframe], dtype=np.float64)
+        normal = pose[:3, :3] @ _unit(entry.normal)
+        seen.setdefault(entry.landmark, []).append((entry, normal, entry.height - normal @ pose[:3, 3]))
+    anchor = gtsam.Pose3(np.asarray(initial[0], dtype=np.float64))
+    for landmark, views in seen.items():
+        held = [view for view in views if view[0].reference is not None]
+        start = held or views
+        normal = _unit(np.mean([n for _, n, _ in start], axis=0))
+        plane = gtsam.OrientedPlane3(*normal, float(np.mean([d for _, _, d in start])))  # n . x + d = 0
+        values.insert(floor_key(landmark), plane)
+        if held:  # the reference plane as the anchored first keyframe sees it
+            tilt = np.sqrt(np.mean([entry.reference[0] ** 2 for entry, _, _ in held]) / len(held))
+            height = np.sqrt(np.mean([entry.reference[1] ** 2 for entry, _, _ in held]) / len(held))
+            graph.add(gtsam.OrientedPlane3Factor(plane.transform(anchor).planeCoefficients(),
+                                                 gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, height])),
+                                                 0, floor_key(landmark)))
+    for k in rows:
+        graph.add(_floor_factor(floor[k], config))
+
+
+def _floor_factor(entry: FloorPlane, config: GraphConfig):
+    import gtsam
+
+    normal = _unit(entry.normal)
+    height = entry.sigma_height if entry.sigma_height is not None else config.floor_sigma
+    covariance = np.zeros((3, 3))
+    if entry.normal_covariance is not None:
+        basis = np.asarray(gtsam.Unit3(normal).basis())  # (3,2): the error's tangent axes
+        covariance[:2, :2] = basis.T @ np.asarray(entry.normal_covariance) @ basis
+    else:
+        tilt = entry.sigma_tilt if entry.sigma_tilt is not None else np.radians(config.floor_tilt_sigma_deg)
+        covariance[:2, :2] = tilt**2 * np.eye(2)
+    covariance[2, 2] = height**2
+    return gtsam.OrientedPlane3Factor(np.append(normal, entry.height), gtsam.noiseModel.Gaussian.Covariance(covariance),
+                                      entry.keyframe, floor_key(entry.landmark))
+
+
+def _floor_outliers(graph, result, floor: Sequence[FloorPlane], loops: int) -> list[int]:
+    """Rows of ``floor`` whose factor is still out of line (chi-square over ``FLOOR_CHI2``) at
+    the optimized values ``result``: a plane seen wrongly, or a keyframe off the landmark's
+    plane (a step, a ramp), that the checks before the graph let through. The keyframes' floor
+    factors are the graph's last before its ``loops`` loop factors."""
+    rows = _seen_floor(floor)
+    first = graph.size() - loops - len(rows)
+    return [k for j, k in enumerate(rows) if 2.0 * graph.at(first + j).error(result) > FLOOR_CHI2]
 
 
 def _unit(vector) -> np.ndarray:
     vector = np.asarray(vector, dtype=np.float64)
     return vector / np.linalg.norm(vector)
-
-
-def _floor_prior(entry: FloorPlane, pose: np.ndarray, n0: np.ndarray, d0: float, config: GraphConfig):
-    """A pose prior that holds only what the floor fixes: the keyframe's tilt (the normal it
-    sees, ``R n``, is the reference ``n0``) and its height above the reference plane
-    ``n0 . x + d0 = 0`` (the one it sees). Its target is ``pose`` tilted and lifted onto the
-    floor; yaw and the horizontal position are free (variances of 1e6), so the target's
-    values there do not matter. A plain PriorFactorPose3: GNC copies every factor it weighs."""
-    import gtsam
-
-    from slam.geometry import rotation_matrix
-
-    seen = _unit(entry.normal)
-    up = pose[:3, :3] @ seen
-    axis = np.cross(up, n0)
-    angle = np.arctan2(np.linalg.norm(axis), float(up @ n0))
-    tilt = rotation_matrix(axis / np.linalg.norm(axis) * angle) if np.linalg.norm(axis) > 1e-12 else np.eye(3)
-    target = np.eye(4)
-    target[:3, :3] = tilt @ pose[:3, :3]
-    target[:3, 3] = pose[:3, 3] + (entry.height - d0 - n0 @ pose[:3, 3]) * n0
-    # Covariance in the keyframe's frame (GTSAM's Pose3 tangent: rotation, then translation):
-    # rotations about the floor normal and moves along the floor are free.
-    free, tilt_var, height_var = 1e6, np.radians(config.floor_tilt_sigma_deg) ** 2, config.floor_sigma**2
-    along = np.outer(seen, seen)
-    across = np.eye(3) - along
-    covariance = np.zeros((6, 6))
-    covariance[:3, :3] = tilt_var * across + free * along
-    covariance[3:, 3:] = height_var * along + free * across
-    return gtsam.PriorFactorPose3(entry.keyframe, gtsam.Pose3(target), gtsam.noiseModel.Gaussian.Covariance(covariance))
 
 
 def _anchor(graph, key: int, pose: np.ndarray) -> None:
@@ -280,14 +348,60 @@ def optimize(
     with_priors = positions is not None and len(positions.priors) > 0
     if not accepted and not with_priors and len(floor) < 2:
         return GraphResult(np.array(odometry_poses, copy=True), initial_error, initial_error, 0)
+    floor = list(floor)
+    if len(floor) and accepted and config.robust_kernel == "gnc":
+        # GNC copies every factor it weighs and OrientedPlane3Factor has no copy: GNC weighs
+        # the loops without the floor, then Levenberg-Marquardt solves with the loops it kept.
+        plain, plain_values = build_graph(
+            odometry_poses, loops, config, verification, odometry_shapes=odometry_shapes,
+            positions=positions, initial_poses=initial_poses,
+        )
+        _, weights, _ = _solve(plain, plain_values, plain.size() - accepted, accepted, config)
+        kept = iter(weights)
+        loops = [edge for edge in loops if edge.accepted and next(kept) > 0.5]
+        return _optimize_floor(odometry_poses, loops, config, verification, odometry_shapes, positions, floor,
+                               initial_poses, initial_error, weights)
+    if len(floor):
+        return _optimize_floor(odometry_poses, loops, config, verification, odometry_shapes, positions, floor,
+                               initial_poses, initial_error, None)
     # The prior, the odometry, position and floor factors come first: known inliers.
     result, weights, iterations = _solve(graph, values, graph.size() - accepted, accepted, config)
+    return _result(result, odometry_poses, with_priors, initial_error, graph.error(result), iterations, weights, [])
+
+
+def _optimize_floor(odometry_poses, loops, config: GraphConfig, verification, odometry_shapes, positions, floor,
+                    initial_poses, initial_error: float, weights: list[float] | None) -> GraphResult:
+    """``optimize`` with floor factors, by Levenberg-Marquardt (loops under the configured
+    Cauchy/Huber kernel, or the ones GNC kept: ``weights``): solved, and solved once more
+    without the floor factors still out of line (``_floor_outliers``)."""
+    accepted = sum(1 for edge in loops if edge.accepted)
+    lm = config.model_copy(update={"robust_kernel": "none"}) if config.robust_kernel == "gnc" else config
+    rejected: list[int] = []
+    for _ in range(2):
+        kept = [entry for k, entry in enumerate(floor) if k not in set(rejected)]
+        graph, values = build_graph(
+            odometry_poses, loops, lm, verification, odometry_shapes=odometry_shapes,
+            positions=positions, floor=kept, initial_poses=initial_poses,
+        )
+        result, loop_weights, iterations = _solve(graph, values, graph.size() - accepted, accepted, lm)
+        if rejected:
+            break
+        rejected = _floor_outliers(graph, result, kept, accepted)
+        if not rejected:
+            break
+    with_priors = positions is not None and len(positions.priors) > 0
+    return _result(result, odometry_poses, with_priors, initial_error, graph.error(result), iterations,
+                   weights if weights is not None else loop_weights, rejected)
+
+
+def _result(result, odometry_poses: np.ndarray, with_priors: bool, initial_error: float, final_error: float,
+            iterations: int, weights: list[float], rejected: list[int]) -> GraphResult:
     poses = np.stack([result.atPose3(i).matrix() for i in range(len(odometry_poses))])
     alignment = None
     if with_priors:  # back from the priors' frame: the first keyframe defines the map frame
         alignment = poses[0] @ np.linalg.inv(odometry_poses[0])
         poses = np.linalg.inv(alignment)[None] @ poses
-    return GraphResult(poses, initial_error, graph.error(result), iterations, weights, alignment)
+    return GraphResult(poses, initial_error, final_error, iterations, weights, alignment, rejected)
 
 
 # -- several sessions ---------------------------------------------------------------------------

@@ -151,7 +151,7 @@ def test_enu_frame_and_utm_zones() -> None:
 
 def test_floor_factor_flattens_a_drifting_chain() -> None:
     """A straight run on a flat floor whose odometry climbs 1 % ends on the floor with the
-    floor factors (the planes each keyframe sees are the true ones)."""
+    floor factors (the planes each keyframe sees are the true ones, and their std devs say so)."""
     from slam.config import GraphConfig, VerificationConfig
     from slam.graph import FloorPlane, optimize
 
@@ -164,7 +164,8 @@ def test_floor_factor_flattens_a_drifting_chain() -> None:
         step[0, 3] = 1.0
         odometry[i] = odometry[i - 1] @ step
     assert odometry[-1][2, 3] < -1.0  # the climb (pitching nose down: x forward, z up)
-    floor = [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0) for i in range(keyframes)]
+    floor = [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0, sigma_tilt=np.radians(0.05), sigma_height=0.005)
+             for i in range(keyframes)]
     result = optimize(odometry, [], GraphConfig(floor="flat"), VerificationConfig(), floor=floor)
     assert np.max(np.abs(result.poses[:, 2, 3])) < 0.02
     assert result.poses[-1][0, 3] > 25.0  # it still went forward

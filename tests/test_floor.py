@@ -1,0 +1,108 @@
+"""Ground constraints on simulated sessions (docs/gnss.md): the flat floor of an office
+(``graph.floor: flat``, ``slam.floor``).
+
+Keyframes and their segments are made from the simulator's scans placed by the exact
+per-column ground truth (one keyframe per metre, as `map build` makes them), so the ground
+fits are fits of real simulated clouds: walls, glass, grass, bumps. The odometry is the truth
+with a drift added to every step, a climb and a pitch per metre (the z drift users of peer
+mappers report); the tests
+check that the factors take the drift out, and that they change nothing where the odometry did
+not drift."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slam.config import GraphConfig, VerificationConfig
+
+
+def _session(world: str, every: int, **options):
+    """(keyframes, true keyframe poses, segments, world up in the map frame) of a simulated session."""
+    from slam.geometry import voxel_downsample
+    from slam.keyframes import Segment
+    from slam.simulator import Simulation, SimulationConfig
+    from slam.types import Keyframe
+
+    simulation = Simulation(SimulationConfig.from_options(world, **options))
+    to_map = np.linalg.inv(simulation.first_pose_world)
+    stamps, truth = simulation.ground_truth()
+    keyframes, poses, clouds = [], [], []
+    travel, last = 0.0, None
+    for index in range(0, simulation.n_scans, every):
+        if last is not None:
+            travel += float(np.linalg.norm(truth[index][:3, 3] - truth[last][:3, 3]))
+        last = index
+        if not keyframes or travel - keyframes[-1].travel >= 1.0:
+            keyframes.append(Keyframe(len(keyframes), index, int(stamps[index]), truth[index], travel, None))
+            poses.append(truth[index])
+            clouds.append([])
+        sweep = simulation.measure(index)
+        columns = (to_map[None] @ simulation.column_poses(index))[sweep.column]
+        in_map = np.einsum("nij,nj->ni", columns[:, :3, :3], sweep.points) + columns[:, :3, 3]
+        frame = np.linalg.inv(poses[-1])
+        clouds[-1].append(in_map @ frame[:3, :3].T + frame[:3, 3])
+    segments = [Segment(k, voxel_downsample(np.concatenate(c).astype(np.float32), 0.1)[0], None)
+                for k, c in enumerate(clouds)]
+    up = to_map[:3, :3] @ np.array([0.0, 0.0, 1.0])  # the world's up in the map frame
+    return keyframes, np.stack(poses), segments, up
+
+
+def _drifted(truth: np.ndarray, up: np.ndarray, climb: float, pitch: float) -> np.ndarray:
+    """The true keyframe chain as drifting odometry measures it: every step believed ``climb``
+    metres per metre higher (along the world's up seen from the sensor) and turned ``pitch`` rad
+    per metre about the sensor's y (what a biased registration of the ground does)."""
+    from slam.geometry import rotation_matrix
+
+    odometry = [truth[0]]
+    for i in range(1, len(truth)):
+        step = np.linalg.inv(truth[i - 1]) @ truth[i]
+        length = float(np.linalg.norm(step[:3, 3]))
+        error = np.eye(4)
+        error[:3, :3] = rotation_matrix(np.array([0.0, pitch * length, 0.0]))
+        error[:3, 3] = climb * length * (truth[i - 1][:3, :3].T @ up)
+        odometry.append(odometry[-1] @ error @ step)
+    return np.stack(odometry)
+
+
+def _height_error(poses: np.ndarray, truth: np.ndarray, up: np.ndarray) -> np.ndarray:
+    return np.abs((poses[:, :3, 3] - truth[:, :3, 3]) @ up)
+
+
+@pytest.fixture(scope="module")
+def office():
+    # One lap of a small ring, VLP-16 pitched 12 deg down on a 1.6 m mast: the corridor walls
+    # hold more points in any slicing plane than the sparse floor ahead does (issue 26).
+    return _session("indoor", every=3, seed=5, ring_length=16.0, ring_width=10.0, scans=420,
+                    sensor="vlp16", mount_pitch=12.0, mount_height=1.6, max_speed=1.5)
+
+
+def test_floor_fits_are_the_floor_not_a_slice_through_the_walls(office) -> None:
+    from slam.floor import floor_planes
+
+    keyframes, truth, segments, up = office
+    planes = floor_planes(keyframes, truth, segments, GraphConfig(floor="flat"))
+    assert len(planes) >= 0.8 * len(keyframes)
+    for plane in planes:
+        seen = truth[plane.keyframe][:3, :3] @ plane.normal  # into the map frame
+        assert np.degrees(np.arccos(np.clip(seen @ up, -1, 1))) < 1.5
+        true_height = truth[plane.keyframe][:3, 3] @ up - truth[0][:3, 3] @ up + 1.6
+        assert plane.height == pytest.approx(true_height, abs=0.05)
+
+
+def test_floor_takes_out_the_height_drift_and_leaves_good_odometry_alone(office) -> None:
+    from slam.floor import floor_planes
+    from slam.graph import optimize
+
+    keyframes, truth, segments, up = office
+    config = GraphConfig(floor="flat")
+    odometry = _drifted(truth, up, climb=0.005, pitch=np.radians(0.02))
+    drift = _height_error(odometry, truth, up)
+    assert drift[-1] > 0.15  # the drifted chain ends this far off the floor
+    result = optimize(odometry, [], config, VerificationConfig(), floor=floor_planes(keyframes, odometry, segments, config))
+    fixed = _height_error(result.poses, truth, up)
+    assert fixed[-1] < 0.3 * drift[-1] and fixed.max() < 0.5 * drift.max()
+    # The true chain: nothing to correct, and the factors weighed by the bag's own (no) drift
+    # barely move it.
+    exact = optimize(truth, [], config, VerificationConfig(), floor=floor_planes(keyframes, truth, segments, config))
+    assert np.abs(exact.poses[:, :3, 3] - truth[:, :3, 3]).max() < 0.01

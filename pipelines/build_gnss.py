@@ -39,6 +39,13 @@ def graph_priors(config: LoopmapConfig, fixes, scan_stamps, scan_poses, keyframe
         if not priors.floor:
             priors.warnings.append("graph.floor is flat but fewer than 8 keyframes, or than half of the keyframes, "
                                    "agree on one floor plane: no floor factors")
+    elif config.graph.floor == "terrain":
+        from slam.terrain import terrain_planes
+
+        priors.floor = terrain_planes(keyframes, keyframe_poses, segments, config.graph)
+        if not priors.floor:
+            priors.warnings.append("graph.floor is terrain but too few keyframes pass over a common patch of ground "
+                                   "and agree on it: no terrain factors")
     if fixes is None:
         return priors
     from slam.gnss import gnss_priors, screen_outliers

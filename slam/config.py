@@ -202,13 +202,14 @@ class GraphConfig(_Section):
     robust_kernel: Literal["gnc", "cauchy", "huber", "none"] = "gnc"
     robust_kernel_width: float = Field(1.0, gt=0)
     max_iterations: int = Field(100, ge=1)
-    floor: Literal["off", "flat"] = Field(
+    floor: Literal["off", "flat", "terrain"] = Field(
         "off", description="flat: the keyframes that agree on one floor plane see it as a shared ground-plane "
         "landmark (a factor per keyframe, weighed by the fits' own scatter and the bag's drift, docs/gnss.md): "
-        "flat floors stay flat"
+        "flat floors stay flat; terrain: one landmark per patch of ground (graph.terrain_patch), for slopes"
     )
     floor_sigma: float = Field(0.02, gt=0, description="least std dev of a keyframe's height above the floor (m)")
     floor_tilt_sigma_deg: float = Field(0.5, gt=0, description="least std dev of a keyframe's tilt to the floor (deg)")
+    terrain_patch: float = Field(4.0, gt=0, description="side of a patch of ground of graph.floor: terrain (m)")
 
 
 class MappingConfig(_Section):

@@ -1,5 +1,6 @@
 """Ground constraints on simulated sessions (docs/gnss.md): the flat floor of an office
-(``graph.floor: flat``, ``slam.floor``).
+(``graph.floor: flat``, ``slam.floor``) and the patches of a sloping orchard
+(``graph.floor: terrain``, ``slam.terrain``).
 
 Keyframes and their segments are made from the simulator's scans placed by the exact
 per-column ground truth (one keyframe per metre, as `map build` makes them), so the ground
@@ -106,3 +107,28 @@ def test_floor_takes_out_the_height_drift_and_leaves_good_odometry_alone(office)
     # barely move it.
     exact = optimize(truth, [], config, VerificationConfig(), floor=floor_planes(keyframes, truth, segments, config))
     assert np.abs(exact.poses[:, :3, 3] - truth[:, :3, 3]).max() < 0.01
+@pytest.fixture(scope="module")
+def hillside():
+    # Two cruises over two 16 m rows on a 10 deg hillside with bumps: the second cruise drives
+    # over the first one's ground again.
+    return _session("orchard", every=2, seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0,
+                    slope=10.0, slope_azimuth=30.0, bumps=2.0, sensor="vlp16")
+
+
+def test_terrain_ties_the_second_cruise_to_the_ground_of_the_first(hillside) -> None:
+    from slam.graph import optimize
+    from slam.terrain import terrain_planes
+
+    keyframes, truth, segments, up = hillside
+    config = GraphConfig(floor="terrain")
+    odometry = _drifted(truth, up, climb=0.005, pitch=np.radians(0.02))
+    drift = _height_error(odometry, truth, up)
+    assert drift.max() > 0.15
+    planes = terrain_planes(keyframes, odometry, segments, config)
+    assert len({plane.landmark for plane in planes}) >= 5  # patches driven over twice
+    result = optimize(odometry, [], config, VerificationConfig(), floor=planes)
+    fixed = _height_error(result.poses, truth, up)
+    assert np.sqrt(np.mean(fixed**2)) < 0.3 * np.sqrt(np.mean(drift**2))
+    # Without drift the factors, weighed by the bag's own (none), barely move the truth.
+    exact = optimize(truth, [], config, VerificationConfig(), floor=terrain_planes(keyframes, truth, segments, config))
+    assert np.abs(exact.poses[:, :3, 3] - truth[:, :3, 3]).max() < 0.03

@@ -124,6 +124,7 @@ class BuildPipeline:
     def run(self) -> dict:
         from pipelines.output import staged_output_dir
         from slam.cloud_files import CloudFiles
+        from slam.memory import release_free_memory
 
         start = time.perf_counter()
         with staged_output_dir(self.out_dir, self.force) as staging:
@@ -134,11 +135,13 @@ class BuildPipeline:
             self.segment_folder = staging / ".segments"
             self.place_files = CloudFiles(staging / ".places")
             self._track()
+            release_free_memory()  # the tracking's clouds, odometry and loop detector
             self._optimize()
             self._correct_trajectory()
             self._diagnose()
             self._write_trajectories_and_loops(staging)
             self._assemble_map()
+            release_free_memory()  # the map segments and their merging
             self.wall_time = time.perf_counter() - start
             self._write_map_and_summary(staging)
             self.place_files.remove()  # in map.db now; the keyframes' places are unreadable from here on
@@ -154,6 +157,7 @@ class BuildPipeline:
         from slam.odometry import make_odometry
         from slam.odometry.degeneracy import OdometryUncertainty, scan_constraint
         from slam.cloud_files import SegmentFiles, StoredPlace
+        from slam.memory import release_free_memory
 
         odometry = make_odometry(self.config)
         uncertainty = OdometryUncertainty(self.config.graph.max_odometry_inflation)
@@ -205,6 +209,9 @@ class BuildPipeline:
                     if not deferred:
                         with self.timer("loops"):
                             self.loops.extend(detector.add(keyframe))
+                    # Each keyframe frees the clouds that made it and its loops' alignments, among
+                    # what is kept: what lay free between them was a long build's growth.
+                    release_free_memory()
                 if scan is None:
                     break
         with self.timer("keyframes"):

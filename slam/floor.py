@@ -41,6 +41,8 @@ INLIER_M = 0.05  # a point this close to the plane is on it
 BELOW_M = 0.15  # a point this far under a plane was seen through it: the plane is not the floor
 MAX_BELOW_SHARE = 0.05  # of the plane's inliers (range noise, a stray reflection)
 LOW_BAND_M = 0.4  # the floor's points lie this close above the lowest ones (a 4 deg tilt over 6 m)
+SCORED_POINTS = 1500  # of the candidates, and of the points below, that score a RANSAC plane
+HYPOTHESES = 100  # RANSAC planes tried
 GATE_SIGMAS = 3.0  # agreement between two keyframes' floors: within 3 sigma of their drift and fit
 MIN_AGREEING_SHARE = 0.5  # of the keyframes with a fit: fewer agreeing is not one flat floor
 # ... and of all the keyframes: floor factors on a few keyframes far apart pull their heights
@@ -96,33 +98,40 @@ def fit_floor(points: np.ndarray, expected_up: np.ndarray, seed: int = 0,
     if len(pool) < 3:
         return None
     rng = np.random.default_rng(seed)
-    best, best_count = None, 0
-    for _ in range(100):
-        a, b, c = pool[rng.choice(len(pool), 3, replace=False)]
-        normal = np.cross(b - a, c - a)
-        length = np.linalg.norm(normal)
-        if length < 1e-9:
-            continue
-        normal /= length
-        if normal @ up < 0:
-            normal = -normal
-        if np.degrees(np.arccos(np.clip(normal @ up, -1, 1))) > MAX_TILT_DEG:
-            continue
-        count = int(np.sum(np.abs((candidates - a) @ normal) < inlier))
-        if count <= best_count:
-            continue
-        below = int(np.sum((others - a) @ normal < -BELOW_M))
-        if below <= MAX_BELOW_SHARE * count:
-            best, best_count = (normal, a), count
+    # Hypotheses are scored on random subsets (counts scaled back): a keyframe's segments hold
+    # some 10,000 points, and the count of a plane's inliers and of the points below it is a
+    # share that a few thousand estimate to a few per cent.
+    scored = candidates if len(candidates) <= SCORED_POINTS else candidates[rng.choice(len(candidates), SCORED_POINTS, replace=False)]
+    under = others if len(others) <= SCORED_POINTS else others[rng.choice(len(others), SCORED_POINTS, replace=False)]
+    scale_scored, scale_under = len(candidates) / len(scored), len(others) / len(under)
+    # 100 planes through three of the lowest points each, all scored at once.
+    triples = pool[rng.integers(0, len(pool), (HYPOTHESES, 3))]  # a repeated point: no normal, dropped
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    lengths = np.linalg.norm(normals, axis=1)
+    valid = lengths > 1e-9
+    normals = normals[valid] / lengths[valid, None]
+    anchors = triples[valid, 0]
+    normals *= np.where(normals @ up < 0, -1.0, 1.0)[:, None]
+    upright = np.degrees(np.arccos(np.clip(normals @ up, -1, 1))) <= MAX_TILT_DEG
+    normals, anchors = normals[upright], anchors[upright]
+    offsets = np.sum(normals * anchors, axis=1)
+    counts = np.sum(np.abs(scored @ normals.T - offsets) < inlier, axis=0) * scale_scored
+    below = np.sum(under @ normals.T - offsets < -BELOW_M, axis=0) * scale_under
+    counts = np.where(below <= MAX_BELOW_SHARE * counts, counts, 0.0)
+    best, best_count = None, 0.0
+    if len(counts) and counts.max() > 0:
+        k = int(np.argmax(counts))
+        best, best_count = (normals[k], anchors[k]), float(counts[k])
     if best is None or best_count < MIN_FLOOR_POINTS:
         return None
-    normal, a = best
-    inliers = candidates[np.abs((candidates - a) @ normal) < inlier]
-    centre = inliers.mean(axis=0)
-    _, values, axes = np.linalg.svd(inliers - centre, full_matrices=False)
-    normal = axes[-1]
-    if normal @ up < 0:
-        normal = -normal
+    normal, centre = best
+    for _ in range(2):  # least squares on the inliers, and again on the refined plane's
+        inliers = candidates[np.abs((candidates - centre) @ normal) < inlier]
+        if len(inliers) < MIN_FLOOR_POINTS:
+            return None
+        centre = inliers.mean(axis=0)
+        _, values, axes = np.linalg.svd(inliers - centre, full_matrices=False)
+        normal = axes[-1] if axes[-1] @ up >= 0 else -axes[-1]
     sensor_height = float(-(centre @ normal))
     if sensor_height <= 0:
         return None
@@ -164,6 +173,12 @@ def floor_planes(keyframes: Sequence[Keyframe], poses: np.ndarray, segments: Seq
     heights = np.array([f.height for _, f in fits])
     travel = np.array([float(keyframes[i].travel) for i in index])
     supporters = _agreeing(normals, positions, heights, travel, config)
+    # Again among those, within what they show themselves: their fit noise and drift rate
+    # (the graph's drift model, loose on purpose, let fits 30 cm high agree).
+    if len(supporters) >= MIN_AGREEING:
+        measured = _measured(normals[supporters], positions[supporters], heights[supporters], travel[supporters], config)
+        supporters = supporters[_agreeing(normals[supporters], positions[supporters], heights[supporters],
+                                          travel[supporters], config, measured)]
     if len(supporters) < max(MIN_AGREEING, MIN_AGREEING_SHARE * len(fits), MIN_COVERAGE * len(keyframes)):
         return []
     seen = np.stack([f.normal for _, f in fits])
@@ -189,8 +204,26 @@ def _keyframe_step(keyframes: Sequence[Keyframe]) -> float:
     return float(np.median(steps)) if len(steps) and np.median(steps) > 0 else 1.0
 
 
+def _measured(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, travel: np.ndarray,
+              config: GraphConfig) -> tuple[float, float, float, float]:
+    """(fit tilt sigma rad, fit height sigma m, tilt drift rate^2, height drift rate^2) these
+    fits show (``_noise_and_drift`` over their pairs; fit sigmas never below the configured)."""
+    mean_normal = normals.mean(axis=0)
+    mean_normal /= np.linalg.norm(mean_normal)
+    offsets = heights - positions @ mean_normal
+    a, b = np.triu_indices(len(normals), k=1)
+    if len(a) > MAX_PAIRS:
+        chosen = np.random.default_rng(0).choice(len(a), MAX_PAIRS, replace=False)
+        a, b = a[chosen], b[chosen]
+    apart = np.abs(travel[b] - travel[a])
+    tilt_noise, tilt_slope = _noise_and_drift(_angle(normals[a], normals[b]) ** 2, apart, len(normals), lower=False)
+    height_noise, height_slope = _noise_and_drift((offsets[b] - offsets[a]) ** 2, apart, len(normals), lower=False)
+    return (max(np.radians(config.floor_tilt_sigma_deg), float(np.sqrt(tilt_noise / 4.0))),
+            max(config.floor_sigma, float(np.sqrt(height_noise / 2.0))), tilt_slope / 2.0, height_slope)
+
+
 def _agreeing(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, travel: np.ndarray,
-              config: GraphConfig) -> np.ndarray:
+              config: GraphConfig, measured: tuple[float, float, float, float] | None = None) -> np.ndarray:
     """Rows of the fits that agree with the fit most others agree with: both floors, in the map
     frame, within ``GATE_SIGMAS`` of the fits' configured sigmas and the odometry's drift over
     the travel between the two keyframes (the graph's odometry sigmas, a random walk per metre),
@@ -199,6 +232,9 @@ def _agreeing(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, t
     fit_tilt, fit_height = np.radians(config.floor_tilt_sigma_deg), config.floor_sigma
     drift_r = np.radians(config.odometry_sigma_rotation_deg)
     drift_t = config.odometry_sigma_translation
+    if measured is not None:  # what the fits show instead (``_measured``)
+        fit_tilt, fit_height = measured[0], measured[1]
+        drift_r, drift_t = np.sqrt(measured[2]), np.sqrt(measured[3])
     apart = np.abs(travel[:, None] - travel[None, :])  # (candidate, other)
     angles = _angle(normals[:, None, :], normals[None, :, :])
     tilt_gate = GATE_SIGMAS * np.sqrt(2 * fit_tilt**2 + drift_r**2 * apart)
@@ -216,13 +252,14 @@ MAX_PAIRS = 20000  # keyframe pairs for the drift fit (a long bag's are subsampl
 MAX_INFLATION = 1e4  # of a variance: a floor with no drift to correct still makes a defined factor
 
 
-def _noise_and_drift(differences_sq: np.ndarray, apart: np.ndarray, keyframes: int) -> tuple[float, float]:
+def _noise_and_drift(differences_sq: np.ndarray, apart: np.ndarray, keyframes: int,
+                     lower: bool = True) -> tuple[float, float]:
     """(intercept, slope) of E[difference^2] = intercept + slope * travel apart, by least
     squares on the pairs whose squared difference is under nine times the median (a fit the
     gates let through does not set the scale). The slope is the lower end of its two-sigma
     interval, its standard error that of ``keyframes`` independent samples rather than of the
-    pairs (each keyframe is in many): drift the fits cannot show is taken as none. Both
-    clipped at zero."""
+    pairs (each keyframe is in many): drift the fits cannot show is taken as none
+    (``lower=False``: the slope itself). Both clipped at zero."""
     keep = differences_sq <= 9.0 * np.median(differences_sq) + 1e-18
     design = np.column_stack([np.ones(int(keep.sum())), apart[keep]])
     target = differences_sq[keep]
@@ -231,7 +268,7 @@ def _noise_and_drift(differences_sq: np.ndarray, apart: np.ndarray, keyframes: i
     dof = max(len(target) - 2, 1)
     covariance = np.linalg.pinv(design.T @ design) * float(residual @ residual) / dof
     standard_error = float(np.sqrt(max(covariance[1, 1], 0.0) * len(target) / max(keyframes, 1)))
-    return max(float(intercept), 0.0), max(float(slope) - 2.0 * standard_error, 0.0)
+    return max(float(intercept), 0.0), max(float(slope) - (2.0 * standard_error if lower else 0.0), 0.0)
 
 
 def _scatter(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, seen: np.ndarray,

@@ -18,7 +18,8 @@ loops:
 # Flat floors stay flat (`graph.floor: flat`, docs/gnss.md): the keyframes that agree on one
 # floor plane share it as a landmark, weighed by their fits' scatter and by the drift this bag
 # shows (none measurable: the factors change nothing). On the randomized corpus's 16 office
-# floors no optimized map got worse (worst ATE ratio 1.001) and a fresh one drifting in height
-# gained (0.162 -> 0.067 m); two office laps end 0.010 m from the true height (0.091 m without).
+# floors no optimized map got worse (worst ATE ratio 1.000; 1.003 on 7 of a fresh draw) and a
+# fresh one drifting in height gained (0.162 -> 0.067 m); two office laps end 0.010 m from the
+# true height (0.091 m without).
 graph:
   floor: flat

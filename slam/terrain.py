@@ -41,8 +41,9 @@ from slam.types import Keyframe
 
 TERRAIN_RADIUS_M = 4.0  # the ground near the sensor, where a slope with bumps is still nearly a plane
 TERRAIN_INLIER_M = 0.08  # bumps and grass roots: a looser band than an office floor's
-MIN_PATCH_PAIRS = 10  # passes over a common patch, in pairs: fewer show neither noise nor drift
+MIN_PATCH_PAIRS = 5  # passes over a common patch, in pairs: fewer show neither noise nor drift
 PASS_GAP = 2.0  # patches of travel elsewhere: the keyframe is on another pass over the patch
+SAME_GROUND_M = 1.5  # two passes this close (along the ground) see the same ground
 
 
 def _basis(up: np.ndarray) -> np.ndarray:
@@ -89,6 +90,9 @@ def terrain_planes(keyframes: Sequence[Keyframe], poses: np.ndarray, segments: S
     for cell, rows in patches.items():
         chosen = _one_per_pass(np.array(rows), travel, ground, (np.array(cell) + 0.5) * config.terrain_patch,
                                PASS_GAP * config.terrain_patch)
+        # The same ground: passes within SAME_GROUND_M of the first one (a neighbouring aisle
+        # falls in the same patch, across a tree row, and sees other ground).
+        chosen = chosen[np.linalg.norm(ground[chosen] - ground[chosen[0]], axis=1) <= SAME_GROUND_M]
         if len(chosen) >= 2:
             agreeing = chosen[_agreeing_in_patch(normals[chosen], positions[chosen], heights[chosen], travel[chosen],
                                                  config)]
@@ -130,18 +134,21 @@ def terrain_planes(keyframes: Sequence[Keyframe], poses: np.ndarray, segments: S
 
 def _one_per_pass(rows: np.ndarray, travel: np.ndarray, ground: np.ndarray, centre: np.ndarray,
                   gap: float) -> np.ndarray:
-    """Of one patch's keyframes (``rows``, in travel order), the one nearest the patch's centre
-    in each pass over it (a new pass after ``gap`` metres of travel elsewhere): the passes see
-    the same ground from about the same place, and the keyframes of one pass, which see
-    neighbouring ground that bumps make another plane, add nothing the odometry did not."""
-    chosen, current = [], [rows[0]]
+    """Of one patch's keyframes (``rows``, in travel order), one per pass over it (a new pass
+    after ``gap`` metres of travel elsewhere): in the first pass the one nearest the patch's
+    centre, in the others the one nearest that one, so that the passes see the same ground
+    from about the same place. The other keyframes of a pass see neighbouring ground, which
+    bumps make another plane, and add nothing the odometry did not."""
+    passes, current = [], [rows[0]]
     for k in rows[1:]:
         if travel[k] - travel[current[-1]] > gap:
-            chosen.append(min(current, key=lambda j: float(np.linalg.norm(ground[j] - centre))))
+            passes.append(current)
             current = []
         current.append(k)
-    chosen.append(min(current, key=lambda j: float(np.linalg.norm(ground[j] - centre))))
-    return np.array(chosen)
+    passes.append(current)
+    first = min(passes[0], key=lambda j: float(np.linalg.norm(ground[j] - centre)))
+    return np.array([first] + [min(keyframes, key=lambda j: float(np.linalg.norm(ground[j] - ground[first])))
+                               for keyframes in passes[1:]])
 
 
 def _agreeing_in_patch(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, travel: np.ndarray,

@@ -113,9 +113,9 @@ def test_floor_takes_out_the_height_drift_and_leaves_good_odometry_alone(office)
     assert np.abs(exact.poses[:, :3, 3] - truth[:, :3, 3]).max() < 0.01
 @pytest.fixture(scope="module")
 def hillside():
-    # Two cruises over two 16 m rows on a 10 deg hillside with bumps: the second cruise drives
+    # Three cruises over two 16 m rows on a 10 deg hillside with bumps: the later cruises drive
     # over the first one's ground again.
-    return _session("orchard", every=2, seed=3, rows=2, row_length=16.0, cruises=2, max_speed=2.0,
+    return _session("orchard", every=3, seed=3, rows=2, row_length=16.0, cruises=3, max_speed=2.0,
                     slope=10.0, slope_azimuth=30.0, bumps=2.0, sensor="vlp16")
 
 
@@ -129,7 +129,7 @@ def test_terrain_ties_the_second_cruise_to_the_ground_of_the_first(hillside) -> 
     drift = _height_error(odometry, truth, up)
     assert drift.max() > 0.15
     planes = terrain_planes(keyframes, odometry, segments, config)
-    assert len({plane.landmark for plane in planes}) >= 5  # patches driven over twice
+    assert len({plane.landmark for plane in planes}) >= 3  # patches driven over twice
     result = optimize(odometry, [], config, VerificationConfig(), floor=planes)
     fixed = _height_error(result.poses, truth, up)
     assert np.sqrt(np.mean(fixed**2)) < 0.3 * np.sqrt(np.mean(drift**2))

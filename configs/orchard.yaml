@@ -12,7 +12,8 @@
 # the code default stays 0.5 m (docs/odometry.md).
 # Nearest-mean correspondences: matched to the voxel a point falls in, the fit along a row
 # (held by trunks and posts a few voxels wide) jittered by several centimetres scan to scan;
-# to the nearest voxel mean it does not (docs/odometry.md). Twice the odometry's cost.
+# to the nearest voxel mean it does not, and canopy and grass count as scatter, not as planes
+# of arbitrary normals (docs/odometry.md). Each about twice the odometry's cost.
 odometry:
   backend: gicp
   max_range: 60.0

@@ -36,7 +36,8 @@ class GicpConfig(_Section):
     correspondences: Literal["voxel", "nearest"] = Field(
         "voxel",
         description="voxel: a source point matches the map voxel it falls in (VGICP); nearest: the nearest voxel "
-        "mean, its covariance from its neighbours, the map's KD-tree rebuilt every scan (docs/odometry.md)",
+        "mean, its covariance from its neighbours' shape (planes as planes, scatter as scatter), the map's KD-tree "
+        "rebuilt every scan (docs/odometry.md)",
     )
     # With voxel correspondences a source point only ever matches the map voxel it falls in,
     # so every gate above the voxel's diagonal (0.87 m at 0.5 m) is the same gate: a stage only

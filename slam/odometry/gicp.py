@@ -2,7 +2,8 @@
 
 Each deskewed scan is registered to a sliding voxel map of the recent scans (least recently
 seen voxels are dropped): a point to the voxel it falls in (VGICP), or to the nearest voxel
-mean (``gicp.correspondences: nearest``, ``_nearest_target``). The initial guess is the constant-velocity
+mean with covariances that keep each neighbourhood's shape (``gicp.correspondences: nearest``,
+``shape_gicp``). The initial guess is the constant-velocity
 prediction *and* the no-motion one; when neither explains the scan well (hand-held sensors
 swinging 20-30 degrees between 2 Hz sweeps, sharp turns), yaw-offset hypotheses are tried too
 and the one with the most inliers wins. "Well" is relative to the inlier share of the
@@ -14,13 +15,29 @@ from __future__ import annotations
 
 import statistics
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 
 from slam.config import OdometryConfig
 from slam.geometry import scaled_motion, yaw_rotation
 from slam.odometry import OdometryStep, Sweep, SweepPreparer, guess_deviation
+from slam.odometry.shape_gicp import NearestMeanTarget, cloud_covariances
+from slam.odometry.shape_gicp import align as shape_gicp_align
 from slam.types import Scan
+
+
+@dataclass
+class SourceScan:
+    """A sweep's voxel means as small_gicp's cloud (for VGICP and the local map) and as an
+    array with the shape covariances of nearest-mean correspondences (None for VGICP)."""
+
+    cloud: object
+    points: np.ndarray
+    covariances: np.ndarray | None
+
+    def size(self) -> int:
+        return len(self.points)
 
 
 class GicpOdometry:
@@ -48,19 +65,25 @@ class GicpOdometry:
         self._end_pose: np.ndarray | None = None  # pose at the end of the last registered sweep
         self._target = None  # the nearest-neighbour target of the map as it is (None: not made yet)
 
-    def _source(self, sweep):
-        """The registration's source: the deskewed voxel means, with their covariances."""
+    def _source(self, sweep) -> SourceScan:
+        """The registration's source: the deskewed voxel means, with the covariances the
+        correspondences use (small_gicp's for VGICP, ``shape_gicp``'s for nearest means)."""
         sg = self._small_gicp
-        source = sg.PointCloud(sweep.deskewed_centroids(self.config.voxel_size))
-        if source.size() > 0:
-            sg.estimate_covariances(source, sg.KdTree(source, num_threads=self.threads),
-                                    num_neighbors=10, num_threads=self.threads)
-        return source
+        points = np.ascontiguousarray(sweep.deskewed_centroids(self.config.voxel_size), dtype=np.float64)
+        cloud = sg.PointCloud(points)
+        if len(points) == 0:
+            return SourceScan(cloud, points, None)
+        if self.config.gicp.correspondences == "nearest":
+            # small_gicp's covariances of this cloud stay unset: with nearest means only the
+            # local map's voxel means are read, never the voxel covariances they would sum into.
+            return SourceScan(cloud, points, cloud_covariances(points))
+        sg.estimate_covariances(cloud, sg.KdTree(cloud, num_threads=self.threads), num_neighbors=10,
+                                num_threads=self.threads)
+        return SourceScan(cloud, points, None)
 
-    def _nearest_target(self):
-        """(cloud, KD-tree) of the local map's voxel means, each with the covariance of its
-        neighbouring means: the target of nearest-neighbour correspondences, made once per
-        map state.
+    def _nearest_target(self) -> NearestMeanTarget:
+        """The local map's voxel means as the target of nearest-mean correspondences, made
+        once per map state.
 
         Matched to the voxel it falls in, a point's Gaussian changes where it crosses a voxel
         face, so the cost steps along the directions the scene constrains weakly (along an
@@ -68,31 +91,26 @@ class GicpOdometry:
         jitters scan to scan by a good part of a voxel. A nearest mean changes half-way
         between two means, where both are about as near, so the cost is nearly continuous."""
         if self._target is None:
-            sg = self._small_gicp
-            cloud = sg.PointCloud(np.asarray(self.local_map.voxel_points())[:, :3])
-            tree = sg.KdTree(cloud, num_threads=self.threads)
-            sg.estimate_covariances(cloud, tree, num_neighbors=10, num_threads=self.threads)
-            self._target = (cloud, tree)
+            self._target = NearestMeanTarget(np.asarray(self.local_map.voxel_points())[:, :3])
         return self._target
 
     def _align(self, source, initial: np.ndarray, max_iterations: int | None = None):
-        # One thread: small_gicp sums the Hessian per thread over dynamically scheduled
-        # chunks, so on several threads the sums' order, hence the pose's last bits, change
-        # with the load and the thread count, and outputs are not reproducible. The KD-tree
-        # and covariances above are per point and use ``threads`` with identical results.
+        # VGICP on one thread: small_gicp sums the Hessian per thread over dynamically
+        # scheduled chunks, so on several threads the sums' order, hence the pose's last bits,
+        # change with the load and the thread count, and outputs are not reproducible. Its
+        # KD-tree and covariances are per point and use ``threads`` with identical results.
+        # shape_gicp (nearest means) runs on one thread throughout.
         result = None
         transform = initial
         iterations = max_iterations or self.config.gicp.max_iterations
         for distance in self.config.gicp.correspondence_schedule:
             if self.config.gicp.correspondences == "nearest":
-                cloud, tree = self._nearest_target()
-                result = self._small_gicp.align(
-                    cloud, source, tree, transform, registration_type="GICP",
-                    max_correspondence_distance=distance, num_threads=1, max_iterations=iterations,
+                result = shape_gicp_align(
+                    self._nearest_target(), source.points, source.covariances, transform, distance, iterations
                 )
             else:
                 result = self._small_gicp.align(
-                    self.local_map, source, transform,
+                    self.local_map, source.cloud, transform,
                     max_correspondence_distance=distance, num_threads=1, max_iterations=iterations,
                 )
             transform = result.T_target_source
@@ -197,7 +215,7 @@ class GicpOdometry:
         self._end_pose = self.pose @ sweep.motion if sweep.motion is not None and not self._left_out else None
         self._started = True
         self._left_out = 0
-        self.local_map.insert(source, self.pose)
+        self.local_map.insert(source.cloud, self.pose)
         self._target = None
         self.sweeps.record(stamp_ns, self.pose)
         return OdometryStep(

@@ -79,3 +79,14 @@ def test_closed_forms_match_lapack() -> None:
     assert np.allclose(np.linalg.norm(least, axis=1), 1.0) and np.abs(residual).max() < 1e-7
     spd = matrices[:-1] + 1e-3 * np.eye(3)
     assert np.allclose(symmetric_inverse(spd) @ spd, np.eye(3), atol=1e-7)
+
+
+def test_a_source_on_a_line_registers_without_a_singular_solve() -> None:
+    """Points on the x axis leave the rotation about it unconstrained (an exactly zero row of
+    the Hessian): the step moves only what they constrain, and the offset across is found."""
+    line = np.c_[np.linspace(0.0, 10.0, 50), np.zeros(50), np.zeros(50)]
+    offset = np.array([0.0, 0.02, -0.03])
+    result = align(NearestMeanTarget(line + offset), line, cloud_covariances(line), np.eye(4), 1.0, 10)
+    assert np.all(np.isfinite(result.T_target_source))
+    assert np.allclose(result.T_target_source[1:3, 3], offset[1:], atol=1e-6)
+    assert np.allclose(result.T_target_source[:3, :3], np.eye(3), atol=1e-9)

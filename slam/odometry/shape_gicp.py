@@ -207,7 +207,13 @@ def align(
         weighted = weight @ jacobian
         hessian = np.einsum("nia,nib->ab", jacobian, weighted)
         gradient = np.einsum("nia,ni->a", weighted, residual)
-        step = -np.linalg.solve(hessian, gradient)
+        try:
+            step = -np.linalg.solve(hessian, gradient)
+        except np.linalg.LinAlgError:
+            # Exactly singular (a source on a line through the origin: no rotation about it
+            # moves a point): the least-norm step, none along what nothing constrains, as
+            # small_gicp's LDLT solve does.
+            step = -np.linalg.lstsq(hessian, gradient, rcond=None)[0]
         update = np.eye(4)
         update[:3, :3] = rotation_matrix(step[:3])
         update[:3, 3] = step[3:]

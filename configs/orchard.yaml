@@ -13,7 +13,7 @@
 # Nearest-mean correspondences: matched to the voxel a point falls in, the fit along a row
 # (held by trunks and posts a few voxels wide) jittered by several centimetres scan to scan;
 # to the nearest voxel mean it does not, and canopy and grass count as scatter, not as planes
-# of arbitrary normals (docs/odometry.md). Each about twice the odometry's cost.
+# of arbitrary normals (docs/odometry.md, with what each costs).
 odometry:
   backend: gicp
   max_range: 60.0

@@ -228,8 +228,12 @@ def _floor_factor(entry: FloorPlane, config: GraphConfig):
     height = entry.sigma_height if entry.sigma_height is not None else config.floor_sigma
     covariance = np.zeros((3, 3))
     if entry.normal_covariance is not None:
-        basis = np.asarray(gtsam.Unit3(normal).basis())  # (3,2): the error's tangent axes
-        covariance[:2, :2] = basis.T @ np.asarray(entry.normal_covariance) @ basis
+        # GTSAM measures the tilt error along the *predicted* normal's tangent axes, which turn
+        # by 90 degrees where its |n_x| and |n_y| swap (near a level floor's normal): an
+        # anisotropic covariance would land on the wrong axes. Isotropic at the fit's largest
+        # tangent variance holds whatever the axes.
+        basis = np.asarray(gtsam.Unit3(normal).basis())  # (3,2): the measured normal's tangent axes
+        covariance[:2, :2] = np.linalg.eigvalsh(basis.T @ np.asarray(entry.normal_covariance) @ basis)[-1] * np.eye(2)
     else:
         tilt = entry.sigma_tilt if entry.sigma_tilt is not None else np.radians(config.floor_tilt_sigma_deg)
         covariance[:2, :2] = tilt**2 * np.eye(2)

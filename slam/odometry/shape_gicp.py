@@ -128,8 +128,7 @@ class NearestMeanTarget:
     covariance made when a correspondence first needs it (a scan touches a fraction of the
     map)."""
 
-    def __init__(
-        self, means: np.ndarray, model: Model = shape_covariances) -> None:
+    def __init__(self, means: np.ndarray, model: Model = shape_covariances) -> None:
         from scipy.spatial import cKDTree
 
         self.means = np.ascontiguousarray(means, dtype=np.float64)

@@ -33,12 +33,12 @@ def graph_priors(config: LoopmapConfig, fixes, scan_stamps, scan_poses, keyframe
     """The GNSS priors (screened for outliers against the odometry) and the floor planes."""
     priors = GraphPriors()
     if config.graph.floor == "flat":
-        from slam.floor import floor_planes
+        from slam.floor import MIN_AGREEING, floor_planes
 
         priors.floor = floor_planes(keyframes, keyframe_poses, segments, config.graph)
         if not priors.floor:
-            priors.warnings.append("graph.floor is flat but fewer than 8 keyframes, or than half of the keyframes, "
-                                   "agree on one floor plane: no floor factors")
+            priors.warnings.append(f"graph.floor is flat but fewer than {MIN_AGREEING} keyframes, or than half of the "
+                                   "keyframes, agree on one floor plane: no floor factors")
     elif config.graph.floor == "terrain":
         from slam.terrain import terrain_planes
 

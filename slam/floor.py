@@ -211,10 +211,7 @@ def _measured(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, t
     mean_normal = normals.mean(axis=0)
     mean_normal /= np.linalg.norm(mean_normal)
     offsets = heights - positions @ mean_normal
-    a, b = np.triu_indices(len(normals), k=1)
-    if len(a) > MAX_PAIRS:
-        chosen = np.random.default_rng(0).choice(len(a), MAX_PAIRS, replace=False)
-        a, b = a[chosen], b[chosen]
+    a, b = _fit_pairs(len(normals))
     apart = np.abs(travel[b] - travel[a])
     tilt_noise, tilt_slope = _noise_and_drift(_angle(normals[a], normals[b]) ** 2, apart, len(normals), lower=False)
     height_noise, height_slope = _noise_and_drift((offsets[b] - offsets[a]) ** 2, apart, len(normals), lower=False)
@@ -223,17 +220,19 @@ def _measured(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, t
 
 
 def _agreeing(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, travel: np.ndarray,
-              config: GraphConfig, measured: tuple[float, float, float, float] | None = None) -> np.ndarray:
+              config: GraphConfig, measured: tuple[float, float, float, float] | None = None,
+              height_margin: float = 0.0) -> np.ndarray:
     """Rows of the fits that agree with the fit most others agree with: both floors, in the map
     frame, within ``GATE_SIGMAS`` of the fits' configured sigmas and the odometry's drift over
     the travel between the two keyframes (the graph's odometry sigmas, a random walk per metre),
     the height of one keyframe above the other's plane including the tilt between the two
-    planes over the distance between them."""
-    fit_tilt, fit_height = np.radians(config.floor_tilt_sigma_deg), config.floor_sigma
+    planes over the distance between them. ``height_margin`` (m) widens a fit's height sigma
+    (terrain: the bumps and grass of its inlier band)."""
+    fit_tilt, fit_height = np.radians(config.floor_tilt_sigma_deg), config.floor_sigma + height_margin
     drift_r = np.radians(config.odometry_sigma_rotation_deg)
     drift_t = config.odometry_sigma_translation
     if measured is not None:  # what the fits show instead (``_measured``)
-        fit_tilt, fit_height = measured[0], measured[1]
+        fit_tilt, fit_height = measured[0], measured[1] + height_margin
         drift_r, drift_t = np.sqrt(measured[2]), np.sqrt(measured[3])
     apart = np.abs(travel[:, None] - travel[None, :])  # (candidate, other)
     angles = _angle(normals[:, None, :], normals[None, :, :])
@@ -250,6 +249,15 @@ def _agreeing(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, t
 
 MAX_PAIRS = 20000  # keyframe pairs for the drift fit (a long bag's are subsampled, seeded)
 MAX_INFLATION = 1e4  # of a variance: a floor with no drift to correct still makes a defined factor
+
+
+def _fit_pairs(count: int) -> tuple[np.ndarray, np.ndarray]:
+    """(a, b) every pair of ``count`` fits, at most ``MAX_PAIRS`` of them (seeded choice)."""
+    a, b = np.triu_indices(count, k=1)
+    if len(a) > MAX_PAIRS:
+        chosen = np.random.default_rng(0).choice(len(a), MAX_PAIRS, replace=False)
+        a, b = a[chosen], b[chosen]
+    return a, b
 
 
 def _noise_and_drift(differences_sq: np.ndarray, apart: np.ndarray, keyframes: int,
@@ -293,10 +301,7 @@ def _scatter(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, se
     mean_normal /= np.linalg.norm(mean_normal)
     offsets = heights - positions @ mean_normal
     count = len(normals)
-    a, b = np.triu_indices(count, k=1)
-    if len(a) > MAX_PAIRS:
-        chosen = np.random.default_rng(0).choice(len(a), MAX_PAIRS, replace=False)
-        a, b = a[chosen], b[chosen]
+    a, b = _fit_pairs(count)
     apart = np.abs(travel[b] - travel[a])
     # Normals: E[angle^2] = 4 sigma^2 + 2 rate^2 apart (two axes); heights: 2 sigma^2 + rate^2 apart.
     tilt_noise, tilt_slope = _noise_and_drift(_angle(normals[a], normals[b]) ** 2, apart, count)

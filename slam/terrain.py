@@ -26,10 +26,10 @@ import numpy as np
 
 from slam.config import GraphConfig
 from slam.floor import (
-    GATE_SIGMAS,
     MAX_INFLATION,
     MAX_PAIRS,
     REFERENCE_M,
+    _agreeing,
     _angle,
     _keyframe_step,
     _noise_and_drift,
@@ -94,8 +94,8 @@ def terrain_planes(keyframes: Sequence[Keyframe], poses: np.ndarray, segments: S
         # falls in the same patch, across a tree row, and sees other ground).
         chosen = chosen[np.linalg.norm(ground[chosen] - ground[chosen[0]], axis=1) <= SAME_GROUND_M]
         if len(chosen) >= 2:
-            agreeing = chosen[_agreeing_in_patch(normals[chosen], positions[chosen], heights[chosen], travel[chosen],
-                                                 config)]
+            agreeing = chosen[_agreeing(normals[chosen], positions[chosen], heights[chosen], travel[chosen],
+                                        config, height_margin=TERRAIN_INLIER_M)]
             if len(agreeing) >= 2:
                 members[cell] = agreeing
     pairs = [(a, b) for rows in members.values() for j, a in enumerate(rows) for b in rows[j + 1:]]
@@ -149,22 +149,3 @@ def _one_per_pass(rows: np.ndarray, travel: np.ndarray, ground: np.ndarray, cent
     first = min(passes[0], key=lambda j: float(np.linalg.norm(ground[j] - centre)))
     return np.array([first] + [min(keyframes, key=lambda j: float(np.linalg.norm(ground[j] - ground[first])))
                                for keyframes in passes[1:]])
-
-
-def _agreeing_in_patch(normals: np.ndarray, positions: np.ndarray, heights: np.ndarray, travel: np.ndarray,
-                       config: GraphConfig) -> np.ndarray:
-    """Rows of one patch's fits that agree with the fit most of the patch agrees with (the
-    flat floor's gates: the fits' configured sigmas, the odometry's drift over the travel
-    between the two, and the tilt between the planes over the distance between them)."""
-    fit_tilt, fit_height = np.radians(config.floor_tilt_sigma_deg), config.floor_sigma
-    apart = np.abs(travel[:, None] - travel[None, :])
-    angles = _angle(normals[:, None, :], normals[None, :, :])
-    tilt_gate = GATE_SIGMAS * np.sqrt(2 * fit_tilt**2 + np.radians(config.odometry_sigma_rotation_deg) ** 2 * apart)
-    offsets = heights - np.sum(normals * positions, axis=1)
-    above = np.einsum("ja,ka->kj", positions, normals) + offsets[:, None]
-    distance = np.linalg.norm(positions[None, :, :] - positions[:, None, :], axis=2)
-    height_gate = (GATE_SIGMAS * np.sqrt(2 * (fit_height + TERRAIN_INLIER_M) ** 2
-                                         + config.odometry_sigma_translation**2 * apart) + np.sin(angles) * distance)
-    agree = (angles < tilt_gate) & (np.abs(above - heights[None, :]) < height_gate)
-    best = int(np.argmax(agree.sum(axis=1)))
-    return np.flatnonzero(agree[best])

@@ -15,8 +15,9 @@ and planes get the plane model, scatter keeps its own covariance (no eigenvalue 
 plane model's 1e-3 m^2), which weighs it as what it is: a blob that holds the position
 loosely in every direction.
 
-Everything is numpy and scipy's KD-tree, on one thread (on several, scipy starts threads per
-query, which costs more than the searches of a few thousand points); sums run in a fixed order, so
+Everything is numpy and small_gicp's KD-tree searches, on one thread (threads per query cost
+more than the searches of a few thousand points); the Gauss-Newton sums are numpy's over the
+points in a fixed order (each matrix product is of 3-vectors, never split across threads), so
 the pose does not depend on the thread count.
 """
 
@@ -107,20 +108,26 @@ Model = Callable[[np.ndarray], np.ndarray]  # neighbourhood covariances -> regis
 
 def _model_of_neighbourhoods(points: np.ndarray, tree, queries: np.ndarray, model: Model) -> np.ndarray:
     """(M,3,3) ``model`` of the neighbourhood (the ``NEIGHBOURS`` nearest of ``points`` in
-    ``tree``, a cKDTree of them) of each query. A cloud of fewer than three points has no
-    shape: identity (what small_gicp gives a point without enough neighbours)."""
+    ``tree``, small_gicp's KD-tree of them) of each query. A cloud of fewer than three points
+    has no shape: identity (what small_gicp gives a point without enough neighbours)."""
     count = min(NEIGHBOURS, len(points))
     if count < 3:
         return np.broadcast_to(np.eye(3), (len(queries), 3, 3)).copy()
-    _, neighbours = tree.query(queries, count)
-    return model(neighbourhood_covariances(points, neighbours))
+    neighbours, _ = tree.batch_knn_search(queries, count, num_threads=1)
+    return model(neighbourhood_covariances(points, neighbours.astype(np.intp)))
+
+
+def _kd_tree(points: np.ndarray):
+    """small_gicp's KD-tree (exact searches; about twice as fast as scipy's on these clouds)."""
+    import small_gicp
+
+    return small_gicp.KdTree(points, num_threads=1)
 
 
 def cloud_covariances(points: np.ndarray, model: Model = shape_covariances) -> np.ndarray:
     """(N,3,3) the registration model of every point's neighbourhood in its own cloud."""
-    from scipy.spatial import cKDTree
-
-    return _model_of_neighbourhoods(points, cKDTree(points), points, model)
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    return _model_of_neighbourhoods(points, _kd_tree(points), points, model)
 
 
 class NearestMeanTarget:
@@ -129,13 +136,16 @@ class NearestMeanTarget:
     map)."""
 
     def __init__(self, means: np.ndarray, model: Model = shape_covariances) -> None:
-        from scipy.spatial import cKDTree
-
         self.means = np.ascontiguousarray(means, dtype=np.float64)
         self.model = model
-        self.tree = cKDTree(self.means)
+        self.tree = _kd_tree(self.means)
         self._covariances = np.zeros((len(self.means), 3, 3))
         self._known = np.zeros(len(self.means), dtype=bool)
+
+    def nearest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The index of each point's nearest mean and the squared distance to it."""
+        index, squared = self.tree.batch_knn_search(points, 1, num_threads=1)
+        return index[:, 0].astype(np.intp), squared[:, 0]
 
     def covariances(self, indices: np.ndarray) -> np.ndarray:
         missing = np.unique(indices[~self._known[indices]])
@@ -163,6 +173,14 @@ def symmetric_inverse(matrices: np.ndarray) -> np.ndarray:
     return adjugate / determinant[:, None, None]
 
 
+def _rotated_into(rotation: np.ndarray, symmetric: np.ndarray) -> np.ndarray:
+    """(M,3,3) R^T C R of symmetric C, as two (3M,3) x (3,3) products: (C R)^T R = R^T C R
+    (a quarter of the cost of broadcasting the 3x3 products)."""
+    count = len(symmetric)
+    right = (symmetric.reshape(-1, 3) @ rotation).reshape(count, 3, 3)
+    return (right.transpose(0, 2, 1).reshape(-1, 3) @ rotation).reshape(count, 3, 3)
+
+
 @dataclass
 class Registration:
     """small_gicp's result fields that odometry reads."""
@@ -183,6 +201,8 @@ def align(
     transform = np.array(initial, dtype=np.float64)
     hessian = np.zeros((6, 6))
     inliers = 0
+    if len(target.means) == 0:
+        return Registration(transform, hessian, inliers)
     skew_source = np.zeros((len(source), 3, 3))
     skew_source[:, 0, 1], skew_source[:, 0, 2] = -source[:, 2], source[:, 1]
     skew_source[:, 1, 0], skew_source[:, 1, 2] = source[:, 2], -source[:, 0]
@@ -190,22 +210,28 @@ def align(
     for _ in range(max_iterations):
         rotation = transform[:3, :3]
         moved = source @ rotation.T + transform[:3, 3]
-        distance, nearest = target.tree.query(moved, distance_upper_bound=max_correspondence_distance)
-        matched = np.isfinite(distance)
+        nearest, squared = target.nearest(moved)
+        matched = squared <= max_correspondence_distance**2
         inliers = int(matched.sum())
         if inliers < 6:
             break
         index = nearest[matched]
-        combined = target.covariances(index) + rotation @ source_covariances[matched] @ rotation.T
-        weight = symmetric_inverse(combined)
-        residual = target.means[index] - moved[matched]
-        # d(residual)/d(rotation, translation) of T exp(xi) applied to the source point.
-        jacobian = np.concatenate(
-            [rotation @ skew_source[matched], np.broadcast_to(-rotation, (inliers, 3, 3))], axis=2
-        )
-        weighted = weight @ jacobian
-        hessian = np.einsum("nia,nib->ab", jacobian, weighted)
-        gradient = np.einsum("nia,ni->a", weighted, residual)
+        # Everything in the source frame: with S = [s]x, the residual m - (R s + t) has the
+        # Jacobian R [S, -I] in (rotation, translation), so J^T W J = [S, -I]^T W~ [S, -I]
+        # with W~ = R^T W R = (R^T C_target R + C_source)^-1, and J^T W r = [S, -I]^T W~ R^T r.
+        weight = symmetric_inverse(_rotated_into(rotation, target.covariances(index)) + source_covariances[matched])
+        residual = (target.means[index] - moved[matched]) @ rotation
+        weighted_residual = np.einsum("nij,nj->ni", weight, residual)
+        skew = skew_source[matched]
+        skew_weight = skew @ weight  # S W~; S^T W~ S = S W~ S^T as S^T = -S
+        hessian = np.empty((6, 6))
+        hessian[:3, :3] = (skew_weight @ skew.transpose(0, 2, 1)).sum(axis=0)
+        hessian[:3, 3:] = skew_weight.sum(axis=0)
+        hessian[3:, :3] = hessian[:3, 3:].T
+        hessian[3:, 3:] = weight.sum(axis=0)
+        gradient = np.concatenate([
+            -np.einsum("nij,nj->i", skew, weighted_residual), -weighted_residual.sum(axis=0),
+        ])
         try:
             step = -np.linalg.solve(hessian, gradient)
         except np.linalg.LinAlgError:

@@ -18,8 +18,9 @@ The factors check themselves instead of trusting one fit (docs/gnss.md):
   and the graph's odometry noise (loose on purpose) is matched by inflating the factors by the
   same ratio (``_scatter``): odometry that did not drift is left alone;
 * the graph holds the floor as one plane landmark (``slam.graph``), placed by the keyframes of
-  the first metres, and a factor still out of line after the optimization is dropped and the
-  graph solved again.
+  the first metres; while a factor is out of line after the optimization (chi-square in its
+  own covariance, the noise measured here), the worst is dropped and the graph solved again
+  (``slam.graph``): one at a time, since a gross one drags its neighbours out of line.
 """
 
 from __future__ import annotations

@@ -242,14 +242,17 @@ def _floor_factor(entry: FloorPlane, config: GraphConfig):
                                       entry.keyframe, floor_key(entry.landmark))
 
 
-def _floor_outliers(graph, result, floor: Sequence[FloorPlane], loops: int) -> list[int]:
-    """Rows of ``floor`` whose factor is still out of line (chi-square over ``FLOOR_CHI2``) at
-    the optimized values ``result``: a plane seen wrongly, or a keyframe off the landmark's
-    plane (a step, a ramp), that the checks before the graph let through. The keyframes' floor
-    factors are the graph's last before its ``loops`` loop factors."""
+def _floor_outliers(graph, result, floor: Sequence[FloorPlane], loops: int) -> list[tuple[float, int]]:
+    """(chi-square, row of ``floor``) of each factor still out of line (chi-square over
+    ``FLOOR_CHI2``, in the factor's own covariance: the fit noise and drift ``slam.floor``
+    measured on this bag) at the optimized values ``result``: a plane seen wrongly, or a
+    keyframe off the landmark's plane (a step, a ramp), that the checks before the graph let
+    through. The keyframes' floor factors are the graph's last before its ``loops`` loop
+    factors."""
     rows = _seen_floor(floor)
     first = graph.size() - loops - len(rows)
-    return [k for j, k in enumerate(rows) if 2.0 * graph.at(first + j).error(result) > FLOOR_CHI2]
+    chi2 = [(2.0 * graph.at(first + j).error(result), k) for j, k in enumerate(rows)]
+    return [(value, k) for value, k in chi2 if value > FLOOR_CHI2]
 
 
 def _unit(vector) -> np.ndarray:
@@ -376,26 +379,29 @@ def optimize(
 def _optimize_floor(odometry_poses, loops, config: GraphConfig, verification, odometry_shapes, positions, floor,
                     initial_poses, initial_error: float, weights: list[float] | None) -> GraphResult:
     """``optimize`` with floor factors, by Levenberg-Marquardt (loops under the configured
-    Cauchy/Huber kernel, or the ones GNC kept: ``weights``): solved, and solved once more
-    without the floor factors still out of line (``_floor_outliers``)."""
+    Cauchy/Huber kernel, or the ones GNC kept: ``weights``): solved; while a floor factor is
+    out of line (``_floor_outliers``), the worst one is dropped and the graph solved again from
+    the same start. One at a time: a gross outlier pulls its neighbours' keyframes off the
+    floor with it, and their factors, out of line only because of it, agree again once it is
+    gone (dropping all of them at once lost them too). Nothing out of line: one solve."""
     accepted = sum(1 for edge in loops if edge.accepted)
     lm = config.model_copy(update={"robust_kernel": "none"}) if config.robust_kernel == "gnc" else config
-    rejected: list[int] = []
-    for _ in range(2):
-        kept = [entry for k, entry in enumerate(floor) if k not in set(rejected)]
+    rejected: list[int] = []  # rows of ``floor``, in the order dropped
+    while True:
+        rows = [k for k in range(len(floor)) if k not in set(rejected)]
+        kept = [floor[k] for k in rows]
         graph, values = build_graph(
             odometry_poses, loops, lm, verification, odometry_shapes=odometry_shapes,
             positions=positions, floor=kept, initial_poses=initial_poses,
         )
         result, loop_weights, iterations = _solve(graph, values, graph.size() - accepted, accepted, lm)
-        if rejected:
+        outliers = _floor_outliers(graph, result, kept, accepted)
+        if not outliers:
             break
-        rejected = _floor_outliers(graph, result, kept, accepted)
-        if not rejected:
-            break
+        rejected.append(rows[max(outliers)[1]])
     with_priors = positions is not None and len(positions.priors) > 0
     return _result(result, odometry_poses, with_priors, initial_error, graph.error(result), iterations,
-                   weights if weights is not None else loop_weights, rejected)
+                   weights if weights is not None else loop_weights, sorted(rejected))
 
 
 def _result(result, odometry_poses: np.ndarray, with_priors: bool, initial_error: float, final_error: float,

@@ -136,3 +136,61 @@ def test_terrain_ties_the_second_cruise_to_the_ground_of_the_first(hillside) -> 
     # Without drift the factors, weighed by the bag's own (none), barely move the truth.
     exact = optimize(truth, [], config, VerificationConfig(), floor=terrain_planes(keyframes, truth, segments, config))
     assert np.abs(exact.poses[:, :3, 3] - truth[:, :3, 3]).max() < 0.03
+
+
+def _straight_chain(keyframes: int, pitch_deg: float) -> np.ndarray:
+    """Keyframes a metre apart along x on a level floor, as odometry that pitches nose down
+    ``pitch_deg`` a step (so climbs: x forward, z up)."""
+    from slam.geometry import rotation_matrix
+
+    odometry = np.tile(np.eye(4), (keyframes, 1, 1))
+    for i in range(1, keyframes):
+        step = np.eye(4)
+        step[:3, :3] = rotation_matrix(np.array([0.0, np.radians(pitch_deg), 0.0]))
+        step[0, 3] = 1.0
+        odometry[i] = odometry[i - 1] @ step
+    return odometry
+
+
+def test_one_gross_floor_outlier_is_dropped_alone() -> None:
+    """A keyframe that took a raised platform 0.5 m up for the floor: the first solve bends
+    its neighbours towards it, and their factors look out of line too; dropped one at a time
+    (the worst first, solved again), only the platform goes and the result is the graph's
+    without it."""
+    from slam.graph import FloorPlane, optimize
+
+    config = GraphConfig(floor="flat")
+    odometry = _straight_chain(30, 0.3)
+    assert odometry[-1][2, 3] < -1.0
+    floor = [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0, sigma_tilt=np.radians(0.2), sigma_height=0.01)
+             for i in range(30)]
+    platform = list(floor)
+    platform[15] = FloorPlane(15, np.array([0.0, 0.0, 1.0]), 1.5, sigma_tilt=np.radians(0.2), sigma_height=0.01)
+    result = optimize(odometry, [], config, VerificationConfig(), floor=platform)
+    assert result.floor_rejected == [15]  # dropping everything out of line after one solve lost 14 and 16
+    without = optimize(odometry, [], config, VerificationConfig(), floor=floor[:15] + floor[16:])
+    np.testing.assert_allclose(result.poses, without.poses, atol=1e-9)
+    assert np.abs(result.poses[:, 2, 3]).max() < 0.02
+    # Nothing out of line: nothing dropped.
+    assert optimize(odometry, [], config, VerificationConfig(), floor=floor).floor_rejected == []
+
+
+def test_a_wall_slice_the_agreement_let_through_is_dropped_by_the_graph(office) -> None:
+    """The office's own floor factors, one of them replaced by a slice through the walls
+    (12 deg off, a metre high, as the old fit took them): the graph drops that one alone and
+    ends where it ends without it."""
+    from slam.floor import floor_planes
+    from slam.geometry import rotation_matrix
+    from slam.graph import optimize
+
+    keyframes, truth, segments, up = office
+    config = GraphConfig(floor="flat")
+    odometry = _drifted(truth, up, climb=0.005, pitch=np.radians(0.02))
+    planes = floor_planes(keyframes, odometry, segments, config)
+    bad = len(planes) // 2
+    planes[bad].normal = rotation_matrix(np.array([np.radians(12.0), 0.0, 0.0])) @ planes[bad].normal
+    planes[bad].height -= 1.0
+    result = optimize(odometry, [], config, VerificationConfig(), floor=planes)
+    assert result.floor_rejected == [bad]
+    without = optimize(odometry, [], config, VerificationConfig(), floor=planes[:bad] + planes[bad + 1:])
+    np.testing.assert_allclose(result.poses, without.poses, atol=1e-9)

@@ -8,7 +8,9 @@ fits are fits of real simulated clouds: walls, glass, grass, bumps. The odometry
 with a drift added to every step, a climb and a pitch per metre (the z drift users of peer
 mappers report); the tests
 check that the factors take the drift out, and that they change nothing where the odometry did
-not drift."""
+not drift. The graph's own checks (an out-of-line factor dropped, too few agreeing keyframes,
+GNC's loops with the floor) run on synthetic chains and keyframe planes, which put the outlier
+exactly where the test needs it."""
 
 from __future__ import annotations
 
@@ -194,3 +196,109 @@ def test_a_wall_slice_the_agreement_let_through_is_dropped_by_the_graph(office) 
     assert result.floor_rejected == [bad]
     without = optimize(odometry, [], config, VerificationConfig(), floor=planes[:bad] + planes[bad + 1:])
     np.testing.assert_allclose(result.poses, without.poses, atol=1e-9)
+
+
+def _keyframes_seeing(floors: list[tuple[float, float] | None]):
+    """(keyframes, odometry, segments) a metre apart along x on a level floor 1.5 m below the
+    sensor, each keyframe's segment a 10 x 10 m patch of points under it with 5 mm noise:
+    level where ``floors[i]`` is (0, 0), tilted (azimuth of the tilt axis, tilt in deg) where
+    it is another pair (what a keyframe fitting a ramp or a wall slice sees), and only a
+    ceiling (no floor) where it is None."""
+    from slam.geometry import rotation_matrix
+    from slam.keyframes import Segment
+    from slam.types import Keyframe
+
+    rng = np.random.default_rng(3)
+    grid = np.stack(np.meshgrid(np.arange(-5.0, 5.0, 0.3), np.arange(-5.0, 5.0, 0.3)), axis=-1).reshape(-1, 2)
+    keyframes, poses, segments = [], [], []
+    for i, floor in enumerate(floors):
+        pose = np.eye(4)
+        pose[0, 3] = float(i)
+        keyframes.append(Keyframe(i, 10 * i, 100_000_000 * i, pose, float(i), None))
+        poses.append(pose)
+        if floor is None:
+            points = np.column_stack([grid, np.full(len(grid), 1.5)])
+        else:
+            azimuth, tilt = np.radians(floor[0]), np.radians(floor[1])
+            turn = rotation_matrix(tilt * np.array([np.cos(azimuth), np.sin(azimuth), 0.0]))
+            points = np.column_stack([grid, np.zeros(len(grid))]) @ turn.T + [0.0, 0.0, -1.5]
+        points = points + rng.normal(0.0, 0.005, points.shape)
+        segments.append(Segment(i, points.astype(np.float32), None))
+    return keyframes, np.stack(poses), segments
+
+
+def _floor_priors(floors: list[tuple[float, float] | None]):
+    """``map build``'s floor step (indoor preset) on ``_keyframes_seeing(floors)``."""
+    from pipelines.build_gnss import graph_priors
+    from slam.config import load_config
+
+    keyframes, poses, segments = _keyframes_seeing(floors)
+    stamps = [keyframe.stamp_ns for keyframe in keyframes]
+    return graph_priors(load_config("indoor"), None, stamps, poses, keyframes, poses, [None] * len(poses), segments)
+
+
+def test_too_few_agreeing_keyframes_give_no_floor_factors_and_a_warning() -> None:
+    from slam.floor import MIN_AGREEING
+
+    level, unseen = (0.0, 0.0), None
+    # Fewer than MIN_AGREEING keyframes, all on one floor.
+    enough = _floor_priors([level] * MIN_AGREEING)
+    assert len(enough.floor) == MIN_AGREEING and not enough.warnings
+    too_few = _floor_priors([level] * (MIN_AGREEING - 1))
+    assert too_few.floor == [] and any("no floor factors" in line for line in too_few.warnings)
+    # Of 20 keyframes, 11 see the floor (the rest a ceiling only), then 9: under half.
+    count = 20
+    seen = _floor_priors([level] * 11 + [unseen] * (count - 11))
+    assert sorted(plane.keyframe for plane in seen.floor) == list(range(11)) and not seen.warnings
+    unseen_most = _floor_priors([level] * 9 + [unseen] * (count - 9))
+    assert unseen_most.floor == [] and any("no floor factors" in line for line in unseen_most.warnings)
+    # All 20 fit a plane, but 11, then 9, agree on one: the others are tilted 20 deg, each
+    # about another axis (ramps or wall slices that agree with nothing).
+    def tilted(n: int) -> list[tuple[float, float]]:
+        return [(360.0 * k / n, 20.0) for k in range(n)]
+
+    most = _floor_priors([level] * 11 + tilted(count - 11))
+    assert sorted(plane.keyframe for plane in most.floor) == list(range(11)) and not most.warnings
+    under_half = _floor_priors([level] * 9 + tilted(count - 9))
+    assert under_half.floor == [] and any("no floor factors" in line for line in under_half.warnings)
+
+
+def test_floor_with_gnc_loops_keeps_the_true_loops_and_the_floor_flat() -> None:
+    """The default robust loops (GNC) with floor factors: GNC weighs the loops without the
+    floor (it copies every factor, and OrientedPlane3Factor has no copy), then the floor is
+    solved with the loops it kept. Two laps of a 10 m square whose odometry pitches and turns
+    a little every metre; ten true loops from the second lap to the first and one false one
+    (a keyframe said to be where one 14 m away is); one keyframe that took a platform 0.5 m
+    up for the floor."""
+    from slam.geometry import rotation_matrix, yaw_rotation
+    from slam.graph import FloorPlane, optimize
+    from slam.types import LoopEdge
+
+    truth, odometry = [np.eye(4)], [np.eye(4)]
+    for i in range(1, 80):
+        step = yaw_rotation(np.pi / 2 if i % 10 == 0 else 0.0)
+        step[0, 3] = 1.0
+        drift = np.eye(4)
+        drift[:3, :3] = rotation_matrix(np.array([0.0, np.radians(0.1), 0.002]))
+        truth.append(truth[-1] @ step)
+        odometry.append(odometry[-1] @ step @ drift)
+    truth, odometry = np.stack(truth), np.stack(odometry)
+
+    def loop(query: int, match: int, transform: np.ndarray) -> LoopEdge:
+        return LoopEdge(query_id=query, match_id=match, query_stamp_ns=0, match_stamp_ns=0, distance=0.1, yaw=0.0,
+                        accepted=True, fitness=0.9, rmse=0.05, transform=transform, information=np.eye(6))
+
+    loops = [loop(40 + j, j, np.linalg.inv(truth[j]) @ truth[40 + j]) for j in range(0, 40, 4)]
+    loops.append(loop(65, 5, np.eye(4)))  # false: 65 is across the square from 5
+    floor = [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0 + (0.5 if i == 30 else 0.0), sigma_tilt=np.radians(0.2),
+                        sigma_height=0.01) for i in range(80)]
+    config = GraphConfig(floor="flat")
+    assert config.robust_kernel == "gnc"
+    result = optimize(odometry, loops, config, VerificationConfig(), floor=floor)
+    assert result.loop_weights[:-1] == pytest.approx([1.0] * 10, abs=0.01) and result.loop_weights[-1] < 0.01
+    assert result.floor_rejected == [30]
+    assert np.abs(result.poses[:, 2, 3]).max() < 0.005  # flat (the z of the level floor's keyframes is 0)
+    assert np.linalg.norm(result.poses[:, :2, 3] - truth[:, :2, 3], axis=1).max() < 0.15  # the false loop left out
+    # The same loops without the floor: they hold the plan but not the height.
+    loose = optimize(odometry, loops, config, VerificationConfig())
+    assert np.abs(loose.poses[:, 2, 3]).max() > 0.1

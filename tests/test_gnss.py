@@ -133,6 +133,51 @@ def test_a_missing_gnss_topic_is_a_one_line_error(gnss_session, tmp_path: Path) 
     assert "Traceback" not in result.stderr
 
 
+def test_a_fix_without_covariance_is_taken_at_the_unknown_sigma() -> None:
+    """A fix whose NavSatFix says ``position_covariance_type = 0`` (unknown) is weighed by
+    ``gnss.unknown_sigma``, not by the covariance it carries (a driver's placeholder, here a
+    centimetre): by default (5 m, over ``gnss.max_sigma``) it is dropped as a large covariance;
+    with ``unknown_sigma: 0.5`` it is used with that std dev (twice it vertically). The
+    simulator's fixes always report theirs (its no-fix epochs are dropped as no_fix first),
+    so the builds above never reach this."""
+    from slam.config import GnssConfig
+    from slam.geodesy import EnuFrame
+    from slam.gnss import gnss_priors
+    from slam.io.gnss import COVARIANCE_TYPE_UNKNOWN, GnssFixes
+
+    scans = 200  # 10 Hz around a circle of 5 m radius, the sensor's pose its position
+    angles = np.linspace(0.0, 2 * np.pi, scans)
+    scan_poses = np.tile(np.eye(4), (scans, 1, 1))
+    scan_poses[:, 0, 3], scan_poses[:, 1, 3] = 5.0 * np.cos(angles), 5.0 * np.sin(angles)
+    scan_stamps = np.arange(scans, dtype=np.int64) * 100_000_000
+    at_fix = np.arange(0, scans, 5)  # 2 Hz fixes at scan stamps, exact positions
+    frame = EnuFrame(46.23, 7.36, 480.0)
+    kinds = np.where(np.arange(len(at_fix)) % 4 == 0, COVARIANCE_TYPE_UNKNOWN, 2)
+    fixes = GnssFixes(topic="/fix", stamps_ns=scan_stamps[at_fix], geodetic=frame.to_geodetic(scan_poses[at_fix, :3, 3]),
+                      status=np.full(len(at_fix), 2), covariance=np.tile(np.eye(3) * 1e-4, (len(at_fix), 1, 1)),
+                      covariance_type=kinds)
+    unknown = int(np.sum(kinds == COVARIANCE_TYPE_UNKNOWN))
+    assert unknown >= 10
+
+    def setup(config: GnssConfig):
+        made, why = gnss_priors(fixes, config, scan_stamps, scan_poses, scan_stamps[::10], scan_poses[::10])
+        assert made is not None, why
+        return made
+
+    default = setup(GnssConfig(origin=(46.23, 7.36, 480.0)))
+    assert default.dropped["large_covariance"] == unknown
+    assert len(default.priors) == len(at_fix) - unknown
+    np.testing.assert_allclose(default.reported, np.tile(np.eye(3) * (1e-4 + 1e-6), (len(default.priors), 1, 1)))
+    taken = setup(GnssConfig(origin=(46.23, 7.36, 480.0), unknown_sigma=0.5))
+    assert taken.dropped["large_covariance"] == 0 and len(taken.priors) == len(at_fix)
+    without = kinds[taken.used] == COVARIANCE_TYPE_UNKNOWN
+    np.testing.assert_allclose(taken.reported[without], np.tile(np.diag([0.25, 0.25, 1.0]) + 1e-6 * np.eye(3),
+                                                                (unknown, 1, 1)))
+    np.testing.assert_allclose(taken.reported[~without], np.tile(np.eye(3) * (1e-4 + 1e-6), (len(at_fix) - unknown, 1, 1)))
+    # The fixes are where the sensor was (no lever arm): the map -> ENU fit is the identity.
+    np.testing.assert_allclose(taken.map_to_enu, np.eye(4), atol=1e-6)
+
+
 def test_enu_frame_and_utm_zones() -> None:
     from slam.geodesy import EnuFrame
 

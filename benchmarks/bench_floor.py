@@ -7,9 +7,10 @@ A BAG_DIR is a `map simulate` folder (bag/, ground_truth.tum, world.json). Each 
 tracked once, as `map build` tracks it (odometry, keyframes, loops: ``BuildPipeline._track``),
 and its graph optimized twice, with ``graph.floor: off`` and with ``--floor``, then the scans
 corrected as the build corrects them: the two differ in the floor factors only. Printed per
-bag: the factors made, the SE(3)-aligned ATE RMSE (as `map build --gt`), its part along the
-world's up (the aligned height error), and the height error of the last scan and the largest,
-unaligned (world up, as bench_gnss.py's).
+bag (the columns of docs/gnss.md's table): the simulated sensor and its rate, the keyframes,
+the floor factors in the graph (made and not dropped as out of line), the SE(3)-aligned ATE
+RMSE (as `map build --gt`), its part along the world's up (the aligned height error), and the
+height error of the last scan and the largest, unaligned (world up, as bench_gnss.py's).
 """
 
 from __future__ import annotations
@@ -84,14 +85,17 @@ def main() -> int:
     parser.add_argument("--preset", default="indoor")
     parser.add_argument("--floor", default="flat", choices=["flat", "terrain"])
     args = parser.parse_args()
-    print(f"| bag | keyframes | {args.floor} factors | ATE off / {args.floor} (m) | aligned height error off / {args.floor} (m) "
-          f"| height error end, max: off / {args.floor} (m) |")
-    print("|---|---|---|---|---|---|")
+    # docs/gnss.md's per-bag table has these columns.
+    print(f"| bag | sensor | keyframes | {args.floor} factors | ATE off / {args.floor} (m) "
+          f"| aligned height error off / {args.floor} (m) | height error end, max: off / {args.floor} (m) |")
+    print("|---|---|---|---|---|---|---|")
     for bag in args.bags:
         pipeline, segments = track(bag, args.preset)
         off = evaluate(bag, pipeline, segments, args.preset, "off")
         on = evaluate(bag, pipeline, segments, args.preset, args.floor)
-        print(f"| {bag.name} | {len(pipeline.tracker.keyframes)} | {on['factors']} | {off['ate']:.4f} / {on['ate']:.4f} "
+        world = json.loads((bag / "world.json").read_text())
+        sensor = f"{world['sensor']['name']} {world['rate_hz']:g} Hz"
+        print(f"| {bag.name} | {sensor} | {len(pipeline.tracker.keyframes)} | {on['factors']} | {off['ate']:.4f} / {on['ate']:.4f} "
               f"| {off['height']:.4f} / {on['height']:.4f} | {off['end']:.3f}, {off['max']:.3f} / {on['end']:.3f}, {on['max']:.3f} |",
               flush=True)
     return 0

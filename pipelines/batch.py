@@ -214,20 +214,22 @@ def _names(bags: Sequence[Path]) -> list[str]:
 
 def _connect(address: str | None, num_cpus: int | None):
     """Ray, joined (``address``), already initialized by the caller, or started locally.
-    Returns (ray, whether this call started it)."""
+    Returns (ray, origin): ``"local"`` (this call started a Ray of this process's own),
+    ``"joined"`` (this call joined the cluster at ``address``) or ``"caller"`` (Ray was
+    initialized before: by the program calling `run_batch`, which also shuts it down)."""
     import ray
 
     if ray.is_initialized():
-        return ray, False
+        return ray, "caller"
     if address:
         ray.init(address=address, log_to_driver=False)
-    else:
-        # "local": a new Ray of this machine's own, whatever cluster runs here (ray.init()
-        # alone would join the last `ray start`ed one). Only paths and summaries are put in
-        # the object store: a small one will do.
-        ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
-                 object_store_memory=128 << 20)
-    return ray, True
+        return ray, "joined"
+    # "local": a new Ray of this machine's own, whatever cluster runs here (ray.init()
+    # alone would join the last `ray start`ed one). Only paths and summaries are put in
+    # the object store: a small one will do.
+    ray.init(address="local", num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False,
+             object_store_memory=128 << 20)
+    return ray, "local"
 
 
 class _Progress:
@@ -262,31 +264,49 @@ class _Progress:
                             counts=f"{done} done, {failed} failed, {running} running")
 
 
-def _inherits_driver_environment(ray) -> bool:
-    """Whether every worker starts with this process's environment: Ray was started by this
-    process (``ray.init`` without an address, here or by the caller) and no other node
-    joined, so the one raylet, and the workers it forks, inherited this process's variables
-    as they were at ``ray.init``. A joined cluster (``--address``, ``ray://``) or a failed
-    check answers no."""
-    try:
-        node = ray._private.worker._global_node  # None in client mode (ray://)
-        alive = [n for n in ray.nodes() if n.get("Alive")]
-    except Exception:  # noqa: BLE001  (a Ray without these internals: ship the environment)
+def _workers_have_policy(ray, origin: str, policy: str) -> bool:
+    """Whether every worker runs with OpenMP wait policy ``policy`` without a runtime_env.
+
+    * ``"local"``: yes. This process started the Ray a moment ago (``address="local"``): one
+      node, whose raylet, and the workers it forks, inherited this process's environment.
+    * ``"joined"``: no. Nodes of `ray start` have the environment of wherever they were
+      started, and more may join during the batch.
+    * ``"caller"``: asked of the Ray itself, through public calls only: one node alive, and a
+      task on it (no runtime_env, no CPU) sees ``policy``. All workers of a node are forked by
+      its one raylet, so one answers for all. A Ray started in this process before the
+      policy changed, or a `ray start`ed node of another policy, answers no; so does any
+      failure of the check (shipping the runtime_env is always correct, only slower). A node
+      that joins after the check is not asked: a caller whose cluster may grow passes
+      ``address`` to `run_batch` instead of initializing Ray."""
+    if origin == "local":
+        return True
+    if origin != "caller":
         return False
-    return bool(node is not None and getattr(node, "head", False) and len(alive) == 1)
+    try:
+        if sum(bool(n.get("Alive")) for n in ray.nodes()) != 1:
+            return False
+        probe = ray.remote(_omp_wait_policy).options(num_cpus=0, max_retries=1)
+        return ray.get(probe.remote()) == policy
+    except Exception:  # noqa: BLE001  (a failed check: ship the environment)
+        return False
 
 
-def _environment_option(ray) -> dict:
+def _omp_wait_policy() -> str | None:
+    return os.environ.get("OMP_WAIT_POLICY")
+
+
+def _environment_option(ray, origin: str) -> dict:
     """The tasks' ``runtime_env`` option, ``{}`` or ``{"runtime_env": ...}``: workers of every
     node run with the driver's OpenMP wait policy (the `map` command sets PASSIVE: spinning
     OpenMP threads burn the cores the other tasks of the node need; nodes started by
-    `ray start` would not have it), PASSIVE where the driver sets none.
+    `ray start` would not have it), PASSIVE where the driver sets none. ``origin``: how this
+    process came to Ray (`_connect`).
 
-    ``{}`` where the workers inherit the driver's policy already (a local Ray of this process):
-    Ray reuses a worker only for tasks of its own runtime_env, and the prestarted workers have
+    ``{}`` where the workers have the driver's policy already (`_workers_have_policy`): Ray
+    reuses a worker only for tasks of its own runtime_env, and the prestarted workers have
     none, so a runtime_env would make the first task of each worker wait for a new process."""
     policy = os.environ.get("OMP_WAIT_POLICY")
-    if policy is not None and _inherits_driver_environment(ray):
+    if policy is not None and _workers_have_policy(ray, origin, policy):
         return {}
     return {"runtime_env": {"env_vars": {"OMP_WAIT_POLICY": policy or "PASSIVE"}}}
 
@@ -325,11 +345,15 @@ def _build_all(ray, jobs: list[dict], threads: int, max_retries: int, progress: 
     return [results[job["name"]] for job in jobs]
 
 
-def ray_verifier(ray, max_retries: int):
-    """A ``pipelines.merge.Verifier`` running each job as a Ray task (1 CPU)."""
+def ray_verifier(ray, max_retries: int, environment: dict | None = None):
+    """A ``pipelines.merge.Verifier`` running each job as a Ray task (1 CPU), with the
+    ``environment`` option (`_environment_option`; by default that of a Ray the caller
+    initialized)."""
     from pipelines.merge import verify_candidates
 
-    remote = ray.remote(verify_candidates).options(num_cpus=1, max_retries=max_retries, **_environment_option(ray))
+    if environment is None:
+        environment = _environment_option(ray, "caller")
+    remote = ray.remote(verify_candidates).options(num_cpus=1, max_retries=max_retries, **environment)
 
     def verify(jobs, loops_config):
         config = ray.put(loops_config)
@@ -386,9 +410,9 @@ def run_batch(
         for name, bag in zip(_names(bags), bags)
     ]
     start = time.perf_counter()
-    ray, started = _connect(address, num_cpus)
+    ray, origin = _connect(address, num_cpus)
     try:
-        environment = _environment_option(ray)
+        environment = _environment_option(ray, origin)
         results = _build_all(ray, jobs, threads, max_retries, progress, build, environment)
         build_seconds = time.perf_counter() - start
         succeeded = [r for r in results if r["status"] != "failed"]
@@ -403,19 +427,20 @@ def run_batch(
         }
         merge_summary = None
         if merge and len(succeeded) >= 2:
-            merge_summary = _merge(ray, succeeded, failed, results, out, config, max_retries, record)
+            merge_summary = _merge(ray, succeeded, failed, results, out, config, max_retries, record, environment)
             if "error" in merge_summary and exit_code == 0:
                 exit_code = record["exit_code"] = 3
         elif merge:
             record["merge"] = {"skipped": f"{len(succeeded)} session built: nothing to merge"}
         _write_json(out / "batch.json", record)
     finally:
-        if started:
+        if origin != "caller":
             ray.shutdown()
     return BatchResult(exit_code, results, merge_summary, out)
 
 
-def _merge(ray, succeeded, failed, results, out: Path, config, max_retries: int, record: dict) -> dict:
+def _merge(ray, succeeded, failed, results, out: Path, config, max_retries: int, record: dict,
+           environment: dict) -> dict:
     """The N-session merge into ``out/merged``, skipped when it holds the merge of the same
     session keys already."""
     from pipelines.merge import SessionInput, merge_sessions
@@ -437,7 +462,7 @@ def _merge(ray, succeeded, failed, results, out: Path, config, max_retries: int,
         "failed": [{"name": r["name"], "input": r["input"], "error": r.get("error", "")} for r in failed],
     }
     try:
-        summary = merge_sessions(sessions, merged, config, force=True, verify=ray_verifier(ray, max_retries),
+        summary = merge_sessions(sessions, merged, config, force=True, verify=ray_verifier(ray, max_retries, environment),
                                  batch=notes)
     except Exception as exc:  # noqa: BLE001  the sessions stay; the merge can be rerun
         record["merge"] = {"status": "failed", "error": _one_line(exc)}

@@ -86,16 +86,39 @@ def test_inputs_expand_from_folders_globs_and_lists(bags, tmp_path: Path) -> Non
     assert expand_inputs([str(root / "s*" / "bag")]) == [bags["spring"] / "bag", bags["summer"] / "bag"]
 
 
-def test_a_local_ray_runs_tasks_with_the_drivers_environment_and_no_runtime_env(local_ray, monkeypatch) -> None:
+def test_tasks_carry_a_runtime_env_only_where_the_workers_lack_the_drivers_policy(local_ray, monkeypatch) -> None:
     from pipelines.batch import _environment_option
 
-    # The Ray of this process: its workers inherited the driver's OpenMP policy (conftest's).
-    assert _environment_option(ray) == {}
-    probe = ray.remote(lambda: os.environ.get("OMP_WAIT_POLICY")).options(num_cpus=1)
-    assert ray.get(probe.remote()) == os.environ["OMP_WAIT_POLICY"]
-    # A driver without one ships the default, as to a cluster.
+    policy = os.environ["OMP_WAIT_POLICY"]  # conftest's, set before the module's Ray started
+    probe = ray.remote(lambda: os.environ.get("OMP_WAIT_POLICY"))
+    # A Ray the caller started in this process: its workers inherited the driver's policy.
+    assert _environment_option(ray, "caller") == {}
+    assert ray.get(probe.options(num_cpus=0).remote()) == policy
+    # The driver's policy changed after that Ray started: its workers still have the old one,
+    # so the tasks ship the new one, and a task with it runs with it.
+    changed = "ACTIVE" if policy != "ACTIVE" else "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", changed)
+    option = _environment_option(ray, "caller")
+    assert option == {"runtime_env": {"env_vars": {"OMP_WAIT_POLICY": changed}}}
+    assert ray.get(probe.options(num_cpus=0).remote()) == policy
+    assert ray.get(probe.options(num_cpus=0, **option).remote()) == changed
+    # A joined cluster ships it whatever its workers have; a driver without one ships the default.
+    monkeypatch.setenv("OMP_WAIT_POLICY", policy)
+    assert _environment_option(ray, "joined") == {"runtime_env": {"env_vars": {"OMP_WAIT_POLICY": policy}}}
     monkeypatch.delenv("OMP_WAIT_POLICY")
-    assert _environment_option(ray) == {"runtime_env": {"env_vars": {"OMP_WAIT_POLICY": "PASSIVE"}}}
+    assert _environment_option(ray, "caller") == {"runtime_env": {"env_vars": {"OMP_WAIT_POLICY": "PASSIVE"}}}
+
+
+def test_map_batch_on_the_local_ray_it_starts_ships_no_runtime_env(tmp_path: Path) -> None:
+    # `map batch` without --address starts a Ray of its own (its workers forked from it, with
+    # the policy the command sets): its tasks carry none. One bag that fails at once: no build.
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(b"not a bag at all\n" * 1000)
+    out = tmp_path / "out"
+    result = run_map("batch", str(broken), "--out", str(out), "--num-cpus", "1", "--no-merge", "--quiet")
+    assert result.returncode == 2, result.stderr
+    record = json.loads((out / "batch.json").read_text())
+    assert record["failed"] == ["broken"] and record["runtime_env"] is None
 
 
 def test_a_broken_bag_is_reported_and_the_rest_go_on(first_batch, bags) -> None:
@@ -105,6 +128,7 @@ def test_a_broken_bag_is_reported_and_the_rest_go_on(first_batch, bags) -> None:
     record = json.loads((first_batch.out / "batch.json").read_text())
     assert record["failed"] == ["broken"] and record["exit_code"] == 3
     assert record["succeeded"] == ["summer", "spring", "other"]
+    assert record["runtime_env"] is None  # this process's Ray: its workers have the policy
     for name in record["succeeded"]:
         session = first_batch.out / "sessions" / name
         assert _bag(first_batch, name)["status"] == "built"

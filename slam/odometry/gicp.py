@@ -129,9 +129,22 @@ class GicpOdometry:
         result = self._align(source, initials[0])
         return share(result), result
 
-    def _deskewed_from_continuity(self, sweep: Sweep, best: tuple[float, object]) -> tuple[Sweep, tuple[float, object]]:
+    def _distances_to_map(self, source: SourceScan, result) -> np.ndarray:
+        """(N,) the squared distance of each registered source point to its nearest map mean,
+        capped at the correspondence gate (a point with nothing near counts as at the gate).
+        Unlike the registration's own cost it does not depend on the covariances, which
+        change with the deskewing it is used to judge."""
+        gate = self.config.gicp.correspondence_schedule[-1]
+        transform = result.T_target_source
+        moved = source.points @ transform[:3, :3].T + transform[:3, 3]
+        _, squared = self._nearest_target().nearest(moved)
+        return np.minimum(squared, gate**2)
+
+    def _deskewed_from_continuity(
+        self, sweep: Sweep, source: SourceScan, best: tuple[float, object],
+    ) -> tuple[Sweep, tuple[float, object]]:
         """The sweep deskewed again, with a motion estimated from the scan itself, and its
-        registration, unless that matches clearly fewer of the scan's points than ``best``.
+        registration, if the sweep then lies closer to the map than ``best``'s.
 
         A sweep starts where the last one ended (``_end_pose``): that is a second estimate
         of the pose at this stamp, besides the registration's. The motion that deskewed the
@@ -140,23 +153,24 @@ class GicpOdometry:
         lands between its stamp and its middle, and the two estimates disagree by about half
         the motion's error. The motion is corrected by that disagreement (once: iterating
         it couples consecutive sweeps through ``_end_pose`` and does not converge), the sweep
-        is deskewed with it and registered from the first result, and kept unless it matches
-        clearly fewer points than the first registration did."""
+        is deskewed with it and registered from the first result. A disagreement does not say
+        which estimate is wrong (a registration error looks the same), so the map decides:
+        a sweep deskewed with the right motion is sharper, and lies closer to the map
+        (``_distances_to_map``), than one deskewed with a wrong motion."""
         if sweep.motion is None or self._end_pose is None or self._left_out:
             return sweep, best
         correction = np.linalg.inv(self._end_pose) @ best[1].T_target_source
         refined_sweep = sweep.with_motion(correction @ sweep.motion)
-        source = self._source(refined_sweep)
-        if source.size() == 0:
+        refined_source = self._source(refined_sweep)
+        if refined_source.size() == 0:
             return sweep, best
-        refined = self._align(source, best[1].T_target_source)
-        share = refined.num_inliers / max(source.size(), 1)
-        # Kept unless it matches clearly fewer points: two standard errors of a share measured
-        # on this many points (choosing by the larger share alone flips between the two
-        # motions from scan to scan, and the flips feed the next deskew).
-        spread = 2.0 * np.sqrt(max(best[0] * (1.0 - best[0]), 1e-12) / max(source.size(), 1))
-        if share >= best[0] - spread:
-            return refined_sweep, (share, refined)
+        refined = self._align(refined_source, best[1].T_target_source)
+        # Closer on average decides. Asking for more than two standard errors of the mean
+        # difference (both sources are the means of the same raw voxels, so it pairs point by
+        # point) lost more bags on the corpus, not fewer: where the map misjudges, it does so
+        # by far (docs/odometry.md).
+        if self._distances_to_map(refined_source, refined).mean() < self._distances_to_map(source, best[1]).mean():
+            return refined_sweep, (refined.num_inliers / refined_source.size(), refined)
         return sweep, best
 
     def register(self, scan: Scan) -> OdometryStep:
@@ -202,7 +216,7 @@ class GicpOdometry:
                 wider = [self.pose @ yaw_rotation(np.radians(a)) for a in cfg.gicp.yaw_hypotheses_deg]
                 best = max(best, self._best_of(source, wider), key=lambda item: item[0])
             if cfg.gicp.deskew_from_continuity:
-                sweep, best = self._deskewed_from_continuity(sweep, best)
+                sweep, best = self._deskewed_from_continuity(sweep, source, best)
             self._recent_inliers.append(best[0])
             new_pose = best[1].T_target_source
             information = np.asarray(best[1].H)

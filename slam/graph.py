@@ -386,9 +386,9 @@ def _optimize_floor(odometry_poses, loops, config: GraphConfig, verification, od
     gone (dropping all of them at once lost them too). Nothing out of line: one solve."""
     accepted = sum(1 for edge in loops if edge.accepted)
     lm = config.model_copy(update={"robust_kernel": "none"}) if config.robust_kernel == "gnc" else config
-    rejected: list[int] = []  # rows of ``floor``, in the order dropped
+    rejected: set[int] = set()  # rows of ``floor`` dropped
     while True:
-        rows = [k for k in range(len(floor)) if k not in set(rejected)]
+        rows = [k for k in range(len(floor)) if k not in rejected]
         kept = [floor[k] for k in rows]
         graph, values = build_graph(
             odometry_poses, loops, lm, verification, odometry_shapes=odometry_shapes,
@@ -398,7 +398,7 @@ def _optimize_floor(odometry_poses, loops, config: GraphConfig, verification, od
         outliers = _floor_outliers(graph, result, kept, accepted)
         if not outliers:
             break
-        rejected.append(rows[max(outliers)[1]])
+        rejected.add(rows[max(outliers)[1]])
     with_priors = positions is not None and len(positions.priors) > 0
     return _result(result, odometry_poses, with_priors, initial_error, graph.error(result), iterations,
                    weights if weights is not None else loop_weights, sorted(rejected))

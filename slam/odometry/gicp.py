@@ -161,9 +161,7 @@ class GicpOdometry:
             return sweep, best
         correction = np.linalg.inv(self._end_pose) @ best[1].T_target_source
         refined_sweep = sweep.with_motion(correction @ sweep.motion)
-        refined_source = self._source(refined_sweep)
-        if refined_source.size() == 0:
-            return sweep, best
+        refined_source = self._source(refined_sweep)  # the same raw voxels: as many points as ``source``
         refined = self._align(refined_source, best[1].T_target_source)
         # Closer on average decides. Asking for more than two standard errors of the mean
         # difference (both sources are the means of the same raw voxels, so it pairs point by

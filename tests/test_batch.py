@@ -259,8 +259,10 @@ def test_map_batch_on_a_two_node_cluster(bags, tmp_path: Path) -> None:
         nodes.append(_start_node(["--head", "--port", str(port), "--include-dashboard", "false"], env))
         nodes.append(_start_node(["--address", f"{LOOPBACK}:{port}"], env))
         out = tmp_path / "out"
+        # What runs where is under test here, not the preset: the default one's odometry is
+        # small_gicp's native GICP, a fraction of the orchard preset's time.
         result = run_map("batch", str(bags["summer"] / "bag"), str(bags["spring"] / "bag"), "--out", str(out),
-                         "--config", "orchard", "--address", f"{LOOPBACK}:{port}", "--no-merge", "--quiet", env=env)
+                         "--config", "default", "--address", f"{LOOPBACK}:{port}", "--no-merge", "--quiet", env=env)
         assert result.returncode == 0, result.stderr
         record = json.loads((out / "batch.json").read_text())
         assert [b["status"] for b in record["bags"]] == ["built", "built"]

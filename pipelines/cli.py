@@ -271,6 +271,9 @@ def train(
     seed: int = typer.Option(0, "--seed", help="seed of the initial weights and of every sample drawn"),
     config: Optional[str] = typer.Option(None, "--config", "-c", help="preset or YAML: how places are sampled"),
     topic: Optional[str] = typer.Option(None, help="PointCloud2 topic, when the bags have several"),
+    augment: int = typer.Option(
+        1, "--augment", help="augmented copies of each place (turned, a wedge hidden, moved up to 1 m aside)"
+    ),
     force: bool = typer.Option(False, "--force", help="replace an existing model file"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
 ) -> None:
@@ -285,7 +288,7 @@ def train(
         spec = parse_recognizer_spec(name)
         record = train_recognizer(
             spec.name, list(zip(bag, poses)), out, _config(config, {}), epochs=epochs, seed=seed,
-            options=spec.options, topic=topic, force=force, progress=not quiet,
+            options=spec.options, topic=topic, force=force, progress=not quiet, augment=augment,
         )
         losses = record.get("epoch_losses", [])
         typer.echo(

@@ -40,6 +40,35 @@ def test_model_file_round_trip_and_foreign_files(tmp_path: Path) -> None:
             load_model(tmp_path / bad)
 
 
+# -- augmentation ------------------------------------------------------------------------------
+
+def test_an_augmented_place_is_the_place_turned_partly_hidden_and_seen_from_aside() -> None:
+    from pipelines.train import AUGMENT_MAX_WEDGE_RAD, AUGMENT_SHIFT_M, augmented_place
+    from slam.types import Place
+
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-20, 20, size=(4000, 3))
+    place = Place(7, 123, points, np.arange(4000, dtype=np.float32), [5])
+    for trial in range(20):
+        copy, offset = augmented_place(place, np.random.default_rng(trial))
+        assert copy.keyframe_id == 7 and copy.stamp_ns == 123 and copy.scan_indices == [5]
+        assert 0 <= np.linalg.norm(offset) <= AUGMENT_SHIFT_M and offset[2] == 0
+        # Intensity follows its points: it names which points were kept.
+        kept = points[copy.intensity.astype(int)]
+        assert len(kept) >= len(points) * (1 - AUGMENT_MAX_WEDGE_RAD / (2 * np.pi)) - 100
+        # What is left is the original seen from the offset, turned about z: a rigid motion.
+        moved = kept - offset
+        rotation, *_ = np.linalg.lstsq(moved, copy.points, rcond=None)
+        assert np.allclose(moved @ rotation, copy.points, atol=1e-9)
+        assert np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-9) and np.isclose(rotation[2, 2], 1.0)
+        # The hidden points are one wedge of azimuth seen from the original keyframe.
+        hidden = np.setdiff1d(np.arange(4000), copy.intensity.astype(int))
+        azimuth = np.sort(np.arctan2(points[hidden, 1], points[hidden, 0]))
+        if len(hidden) > 1:
+            gaps = np.diff(np.concatenate([azimuth, azimuth[:1] + 2 * np.pi]))
+            assert 2 * np.pi - gaps.max() <= AUGMENT_MAX_WEDGE_RAD + 1e-9
+
+
 # -- pairs, losses, NetVLAD ----------------------------------------------------------------------
 
 def test_pairs_follow_the_distance_rule_and_skip_consecutive_places() -> None:
@@ -105,7 +134,6 @@ def test_map_train_and_build_refuse_bad_requests(short_revisit_sim: Path, tmp_pa
         (["train", "triloc-netvlad", "--bag", bag, "--poses", poses, "--out", str(tmp_path / "m.pt")], ".safetensors"),
         (["train", "triloc-netvlad:no_such_option=1", "--bag", bag, "--poses", poses, "--out", str(tmp_path / "m.safetensors")],
          "no_such_option"),
-        (["build", bag, "--recognizer", "triloc-netvlad", "--out", str(tmp_path / "b")], "map train triloc-netvlad"),
         (["build", bag, "--recognizer", "iscat", "--model", str(tmp_path / "none.safetensors"), "--out", str(tmp_path / "b")],
          "no such model file"),
     ]
@@ -115,6 +143,16 @@ def test_map_train_and_build_refuse_bad_requests(short_revisit_sim: Path, tmp_pa
         assert message in result.stderr and "Traceback" not in result.stderr, (args, result.stderr)
         assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert not (tmp_path / "b").exists() and not (tmp_path / "m.safetensors").exists()
+
+
+def test_without_a_shipped_model_a_learned_recognizer_names_map_train(monkeypatch, tmp_path: Path) -> None:
+    import descriptors.learned.base as base
+    from descriptors import recognizer_class
+
+    monkeypatch.setattr(base, "SHIPPED_MODELS", tmp_path)  # an install whose models are missing
+    for name in LEARNED:
+        with pytest.raises(ValueError, match=f"map train {name}"):
+            recognizer_class(name)()
 
 
 def _train(name: str, sim: Path, out: Path) -> list[str]:

@@ -51,12 +51,12 @@ sys.path.insert(0, str(ROOT))
 
 HKU = ROOT.parent / "shared" / "data" / "real" / "hku_mb_livox"
 SEASONS = ("spring", "summer", "autumn")
-# Handcrafted recognizers: the learned ones need a model and are reported as such.
+# Every registered recognizer; the learned ones with the models loopmap ships
+# (benchmarks/train_shipped_models.py, trained on other seeds than these pairs').
 DEFAULT_RECOGNIZERS = (
     "scan-context", "scan-context-multi", "scan-context-effective", "mscd", "mscd-multi", "mscd-single",
-    "cylindrical-gabor",
+    "cylindrical-gabor", "triloc-netvlad", "iscat", "sci-dictionary",
 )
-LEARNED = ("triloc-netvlad", "iscat", "sci-dictionary")
 PAIR_STREAM = 24  # the pair rng's stream (issue 24), apart from the scenario's own streams
 
 
@@ -392,7 +392,6 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(markdown(rows))
     print(f"default recognizer (map build): {config.recognizer.name}")
-    print("learned recognizers (" + ", ".join(LEARNED) + "): no shipped default model, not evaluated")
     print(f"wall time {time.perf_counter() - started:.0f} s")
     save()
     return 0

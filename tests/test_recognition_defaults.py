@@ -1,6 +1,6 @@
 """Issue 24 on a small simulated cross-season pair: the recognizers' defaults find a revisit
-driven the other way in another season, cylindrical Gabor matches the opposite direction, and
-`map build` chooses MSCD's effective layers on its own session (the shared orchard build
+driven the other way in another season, cylindrical Gabor matches the opposite direction, the
+shipped learned models load and retrieve, and `map build` chooses MSCD's effective layers on its own session (the shared orchard build
 with MSCD, conftest.py) and keeps them in map.db.
 
 The pair (as in benchmarks/bench_recognition.py, smaller): an orchard block of two 16 m rows
@@ -8,7 +8,8 @@ with the sensor pitched 10 deg down, mapped twice the same way in summer; the qu
 the block once backwards 0.5 m aside, in spring and in summer. Measured when written (default
 config, 105 database places, 49 queries): levelled Scan Context and calibrated MSCD 0.98
 Recall@1 in spring, single-layer MSCD 0.65, Scan Context without levelling 0.10; cylindrical
-Gabor in summer 0.51 with opposite-direction sequences a place's length on, 0.00 without.
+Gabor in summer 0.51 with opposite-direction sequences a place's length on, 0.00 without; the
+shipped TriLoc-NetVLAD / IS-CAT / dictionary models 0.14 / 0.10 / 0.16 in spring.
 """
 
 from __future__ import annotations
@@ -33,7 +34,15 @@ RECOGNIZERS = {
     "mscd-single": "mscd-single",
     "unlevelled": "scan-context:level=false",
     "cylindrical-gabor": "cylindrical-gabor",
+    # The learned ones with no model given: the models loopmap ships (descriptors/learned/models).
+    "triloc-netvlad": "triloc-netvlad",
+    "iscat": "iscat",
+    "sci-dictionary": "sci-dictionary",
 }
+LEARNED = ("triloc-netvlad", "iscat", "sci-dictionary")
+# Recall@1 of the shipped models on this pair's reversed spring queries when they were trained
+# (docs/learned.md *Shipped models*; chance is about 0.01).
+RECALL_WHEN_SHIPPED = {"triloc-netvlad": 0.14, "iscat": 0.10, "sci-dictionary": 0.16}
 
 
 @ahead()
@@ -117,3 +126,19 @@ def test_map_build_chooses_mscd_layers_and_stores_them(mscd_orchard_build: Path)
     # The stored descriptors are the chosen layers of each place (and loops were found with them).
     assert np.shape(entry.descriptors)[1] == len(calibration["layers"])
     assert summary["accepted_loops"] >= 1
+
+
+def test_the_shipped_learned_models_load_and_retrieve(described) -> None:
+    from descriptors.learned.base import shipped_model
+    from descriptors.learned.model_file import load_model
+
+    recognizers, _, _ = described
+    recall = _recall_at_1(described, "spring")
+    for name in LEARNED:
+        shipped = load_model(shipped_model(name))
+        # The recognizer made with no model is the shipped one, trained on simulated sessions
+        # only (benchmarks/train_shipped_models.py), none of them this pair's.
+        assert recognizers[name].training == shipped.training
+        assert all(session["bag"].startswith(("pair1", "indoor1")) for session in shipped.training["sessions"])
+        # Chance is one place in 105: half of what was measured is still 5-8 times chance.
+        assert recall[name] >= 0.5 * RECALL_WHEN_SHIPPED[name], (name, recall[name])

@@ -11,7 +11,9 @@ A subclass names its method (``name``, the registry name), its default hyper-par
   ``TrainingSet`` of prepared inputs (a method may override ``retrieval_key``/``compare`` too,
   e.g. the dictionary method ranks by class votes).
 
-Construction: ``Cls(model=FILE)`` loads a `map train` output (what ``--model`` passes);
+Construction: ``Cls()`` loads the model shipped with loopmap (``shipped_model``: trained by
+``benchmarks/train_shipped_models.py`` on simulated worlds only; docs/learned.md);
+``Cls(model=FILE)`` loads a `map train` output (what ``--model`` passes);
 ``Cls(model=state["model"])`` is what a map database restores (the weights travel inside the
 state, so a database needs no model file beside it); ``Cls.untrained(**hyper)`` is the fresh
 network `map train` starts from. Any other keyword is a hyper-parameter and is only accepted
@@ -30,6 +32,15 @@ import numpy as np
 from descriptors.learned.model_file import ModelData, load_model, save_model
 from descriptors.learned.training import TrainingProgress, TrainingResult, TrainingSet, TrainingSettings
 from slam.types import Place
+
+
+# The models shipped with loopmap, one per learned method: ``<name>.safetensors`` (+ .json).
+SHIPPED_MODELS = Path(__file__).resolve().parent / "models"
+
+
+def shipped_model(name: str) -> Path:
+    """Where the shipped model of the learned method ``name`` is (it may not exist)."""
+    return SHIPPED_MODELS / f"{name}.safetensors"
 
 
 @contextmanager
@@ -56,10 +67,12 @@ class LearnedRecognizer:
         import torch
 
         if model is None:
-            raise ValueError(
-                f"{self.name} is a learned recognizer and needs trained weights: train them with "
-                f"`map train {self.name} ...` and pass the file with --model FILE"
-            )
+            model = shipped_model(self.name)
+            if not model.is_file():
+                raise ValueError(
+                    f"{self.name} is a learned recognizer and this install has no shipped model ({model}): "
+                    f"train one with `map train {self.name} ...` and pass the file with --model FILE"
+                )
         data = self._model_data(model)
         if data.method != self.name:
             raise ValueError(f"the model file holds a '{data.method}' network, not '{self.name}'")

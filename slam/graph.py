@@ -244,15 +244,38 @@ def _floor_factor(entry: FloorPlane, config: GraphConfig):
 
 def _floor_outliers(graph, result, floor: Sequence[FloorPlane], loops: int) -> list[tuple[float, int]]:
     """(chi-square, row of ``floor``) of each factor still out of line (chi-square over
-    ``FLOOR_CHI2``, in the factor's own covariance: the fit noise and drift ``slam.floor``
-    measured on this bag) at the optimized values ``result``: a plane seen wrongly, or a
-    keyframe off the landmark's plane (a step, a ramp), that the checks before the graph let
-    through. The keyframes' floor factors are the graph's last before its ``loops`` loop
-    factors."""
+    ``FLOOR_CHI2``) at the optimized values ``result``: a plane seen wrongly, or a keyframe off
+    the landmark's plane (a step, a ramp), that the checks before the graph let through. The
+    keyframes' floor factors are the graph's last before its ``loops`` loop factors.
+
+    The chi-square is the factor's *studentized* residual (``studentized_chi2``): the graph
+    bends towards every factor, the more so the looser the odometry around it, so a factor's
+    residual in its own covariance understates what it disagrees by (a 10-sigma step left a
+    chi-square of 8.5 on a straight chain: tests/test_floor.py); against the covariance the
+    residual has when the factor agrees with the rest, it is what leaving the factor out would
+    show, and keeps its chi-square distribution: the same threshold holds."""
+    import gtsam
+
     rows = _seen_floor(floor)
     first = graph.size() - loops - len(rows)
-    chi2 = [(2.0 * graph.at(first + j).error(result), k) for j, k in enumerate(rows)]
+    marginals = gtsam.Marginals(graph, result)
+    chi2 = [(studentized_chi2(graph.at(first + j), result, marginals), k) for j, k in enumerate(rows)]
     return [(value, k) for value, k in chi2 if value > FLOOR_CHI2]
+
+
+def studentized_chi2(factor, values, marginals) -> float:
+    """r^T (I - A P A^T)^-1 r for a Gaussian factor at the optimum ``values``: r its whitened
+    residual, A its whitened Jacobian, P the joint posterior covariance of its variables
+    (``marginals``, of the graph that holds it). I - A P A^T is the covariance of the residual
+    of a factor that agrees with the rest (its redundancy, 0..1 per direction: how much of an
+    error in it the rest of the graph can see); a factor that alone decides a direction (no
+    redundancy there) cannot be checked in it, and that direction is left out."""
+    import gtsam
+
+    jacobian, residual = factor.linearize(values).jacobian()
+    covariance = marginals.jointMarginalCovariance(gtsam.KeyVector(list(factor.keys()))).fullMatrix()
+    redundancy = np.eye(len(residual)) - jacobian @ covariance @ jacobian.T
+    return float(residual @ np.linalg.pinv(0.5 * (redundancy + redundancy.T), hermitian=True) @ residual)
 
 
 def _unit(vector) -> np.ndarray:

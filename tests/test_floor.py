@@ -177,6 +177,27 @@ def test_one_gross_floor_outlier_is_dropped_alone() -> None:
     assert optimize(odometry, [], config, VerificationConfig(), floor=floor).floor_rejected == []
 
 
+def test_a_small_step_the_graph_bends_to_fit_is_dropped_and_noise_is_not() -> None:
+    """A keyframe whose floor is 10 cm up (ten of its 1 cm sigmas: a kerb, a mat): the loose
+    odometry lets the graph bend that keyframe most of the way to it, and its residual in its
+    own covariance is then a chi-square of 8.5, under the threshold; studentized (against the
+    covariance its residual has when it agrees with the rest) it is 29, and it is dropped. A
+    2 cm step, within what the fits scatter by, stays."""
+    from slam.graph import FloorPlane, optimize
+
+    config = GraphConfig(floor="flat")
+    odometry = _straight_chain(30, 0.3)
+
+    def floor_with_step(step: float) -> list[FloorPlane]:
+        return [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0 + (step if i == 15 else 0.0),
+                           sigma_tilt=np.radians(0.2), sigma_height=0.01) for i in range(30)]
+
+    result = optimize(odometry, [], config, VerificationConfig(), floor=floor_with_step(0.10))
+    assert result.floor_rejected == [15]
+    assert np.abs(result.poses[:, 2, 3]).max() < 0.02
+    assert optimize(odometry, [], config, VerificationConfig(), floor=floor_with_step(0.02)).floor_rejected == []
+
+
 def test_a_wall_slice_the_agreement_let_through_is_dropped_by_the_graph(office) -> None:
     """The office's own floor factors, one of them replaced by a slice through the walls
     (12 deg off, a metre high, as the old fit took them): the graph drops that one alone and

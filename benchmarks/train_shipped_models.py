@@ -1,7 +1,7 @@
 """Train the models loopmap ships for its learned recognizers (issue 24 section 3), from
 simulated data only.
 
-    .venv/bin/python benchmarks/train_shipped_models.py --work DIR [--worlds 3] [--first-seed 100001]
+    .venv/bin/python benchmarks/train_shipped_models.py --work DIR [--worlds 6] [--first-seed 100001]
         [--seed 0] [--augment 1] [--out descriptors/learned/models] [--method NAME ...]
 
 Training worlds (simulated into ``--work``, reused when there): the first ``--worlds`` seeds from
@@ -46,7 +46,7 @@ def training_sessions(work: Path, worlds: int, first_seed: int) -> tuple[list[tu
     while len([d for d in described if d["world"] != "indoor"]) < worlds:
         if pair_scenarios(seed) is not None:
             folder, db, queries, shift = simulate_pair(seed, work)
-            for name, path in [("db", folder / "db")] + [(d, query_folder(folder, d)) for d in DIRECTIONS]:
+            for path in [folder / "db"] + [query_folder(folder, d) for d in DIRECTIONS]:
                 sessions.append((path / "bag", path / "ground_truth.tum"))
             described.append({"seed": seed, "world": db.world, "sensor": db.sensor, "seasons": [db.season, queries["same"].season],
                               "offset_m": shift})
@@ -68,7 +68,7 @@ def training_sessions(work: Path, worlds: int, first_seed: int) -> tuple[list[tu
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, required=True, help="scratch folder (simulated sessions are kept)")
-    parser.add_argument("--worlds", type=int, default=3, help="orchard/vineyard training worlds")
+    parser.add_argument("--worlds", type=int, default=6, help="orchard/vineyard training worlds")
     parser.add_argument("--first-seed", type=int, default=100001)
     parser.add_argument("--seed", type=int, default=0, help="training seed (weights, triplets, augmentation)")
     parser.add_argument("--augment", type=int, default=1)
@@ -86,8 +86,8 @@ def main() -> None:
     print(json.dumps({"worlds": worlds, "sessions": len(sessions), "simulated_s": round(time.perf_counter() - start, 1)}),
           flush=True)
     runs = [TrainingRun(name, args.out.resolve() / f"{name}.safetensors") for name in (args.method or METHODS)]
-    # The models' records name their sessions relative to --work (not this machine's paths): the
-    # same command elsewhere writes the same files.
+    # The models' records name their sessions relative to --work: what they hold does not depend
+    # on where the scratch folder was.
     work = args.work.resolve()
     os.chdir(work)
     sessions = [(bag.resolve().relative_to(work), poses.resolve().relative_to(work)) for bag, poses in sessions]

@@ -6,8 +6,8 @@ poses); each place becomes the method's network input (``prepare``), and the met
 them (``LearnedRecognizer.train``), with positives and negatives decided by the reference
 positions. Each place also gives ``--augment`` augmented copies (``augmented_place``: turned,
 partly hidden, seen from up to 1 m aside), so that a model trained on a few sessions meets the
-headings, occlusions and offsets of revisits it was not shown. Several sessions must share one frame for their places to pair up (simulated
-ground truth does, through its ``world.json``). Train on one bag/season and evaluate on
+headings, occlusions and offsets of revisits it was not shown. Several sessions must share one
+frame for their places to pair up (simulated ground truth does, through its ``world.json``). Train on one bag/season and evaluate on
 another: `map eval-recognition ... -r NAME:model=FILE`.
 """
 
@@ -18,13 +18,17 @@ from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from descriptors.learned.training import TrainingProgress
 from slam.config import LoopmapConfig
 from slam.errors import InputError
+
+if TYPE_CHECKING:
+    from descriptors.learned.training import TrainingSet
+    from slam.types import Place
 
 # Augmented copies of each training place by default (``augmented_place``), and the stream of
 # the training seed they are drawn from (apart from the weights' and the triplets').
@@ -73,7 +77,7 @@ AUGMENT_MAX_WEDGE_RAD = np.pi / 2
 AUGMENT_SHIFT_M = 1.0
 
 
-def augmented_place(place, rng: np.random.Generator):
+def augmented_place(place: Place, rng: np.random.Generator) -> tuple[Place, np.ndarray]:
     """(place, offset): ``place`` turned by a random yaw, with a random azimuth wedge removed,
     seen from a keyframe moved by ``offset`` (3,) in the place's own frame (the copy's
     reference position is the original's moved by that offset)."""
@@ -98,7 +102,7 @@ def augmented_place(place, rng: np.random.Generator):
 
 def sample_training_sets(recognizers: Mapping[str, Any], sessions: Sequence[tuple[Path, Path]],
                          config: LoopmapConfig, topic: str | None = None, progress: bool = True,
-                         augment: int = 0, seed: int = 0):
+                         augment: int = 0, seed: int = 0) -> tuple[dict[str, TrainingSet], list[dict]]:
     """({name: TrainingSet}, what sampling saw): every place of every session, sampled once
     and prepared by each recognizer, with ``augment`` augmented copies of each
     (``augmented_place``; drawn from ``seed``). A copy keeps its place's session and stamp, so
@@ -132,7 +136,8 @@ def sample_training_sets(recognizers: Mapping[str, Any], sessions: Sequence[tupl
 
 
 def sample_training_set(recognizer, sessions: Sequence[tuple[Path, Path]], config: LoopmapConfig,
-                        topic: str | None = None, progress: bool = True, augment: int = 0, seed: int = 0):
+                        topic: str | None = None, progress: bool = True, augment: int = 0,
+                        seed: int = 0) -> tuple[TrainingSet, list[dict]]:
     """``sample_training_sets`` for one recognizer: (TrainingSet, what sampling saw)."""
     sets, counts = sample_training_sets({recognizer.name: recognizer}, sessions, config, topic, progress,
                                         augment, seed)
@@ -188,13 +193,15 @@ def train_recognizers(
         prepared.append((run, out, settings, recognizer))
 
     start = time.perf_counter()
+    # Keyed by position: two runs may train one method with other options.
     sets, counts = sample_training_sets(
-        {run.name: recognizer for run, _, _, recognizer in prepared}, sessions, config, topic, progress, augment, seed,
+        {str(i): recognizer for i, (_, _, _, recognizer) in enumerate(prepared)}, sessions, config, topic, progress,
+        augment, seed,
     )
     sampling_seconds = time.perf_counter() - start
     records = []
-    for run, out, settings, recognizer in prepared:
-        data = sets[run.name]
+    for i, (run, out, settings, recognizer) in enumerate(prepared):
+        data = sets[str(i)]
         with _loss_progress(progress, f"training {run.name}") as report:
             try:
                 recognizer.train(data, settings, report)

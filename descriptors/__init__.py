@@ -23,7 +23,7 @@ _REGISTRY: dict[str, tuple[str, dict[str, Any]]] = {
     "mscd-multi": ("descriptors.mscd:MSCD", {"variant": "multi"}),
     "mscd-single": ("descriptors.mscd:MSCD", {"variant": "single"}),
     "cylindrical-gabor": ("descriptors.cylindrical_gabor:CylindricalGabor", {}),
-    # learned (torch): need weights from `map train`, passed as the `model` option
+    # learned (torch): the shipped weights (descriptors/learned/models), or `map train`'s as the `model` option
     "triloc-netvlad": ("descriptors.learned.triloc_netvlad:TriLocNetVLAD", {}),
     "iscat": ("descriptors.learned.iscat:ISCAT", {}),
     "sci-dictionary": ("descriptors.learned.sci_dictionary:SCIDictionary", {}),

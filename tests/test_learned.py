@@ -190,7 +190,8 @@ def learned_maps(folder: Path, short_revisit_sim: Path, trainings: dict[str, Pat
         ["build", str(sim / "bag"), "--config", "orchard", "--recognizer", name, "--model", str(trainings[name]),
          "--gt", str(sim / "ground_truth.tum"), "--out", str(build), "--quiet", "--no-report"]
         for name, (build, _) in outs.items()
-    ])
+    ], ["build", str(sim / "bag"), "--config", "orchard", "--recognizer", "triloc-netvlad", "--out",
+        str(folder / "shipped-build"), "--quiet", "--no-report"])
     for result in builds:
         assert result.returncode == 0, result.stderr
     relocalizations = run_maps(*[
@@ -234,6 +235,21 @@ def test_a_learned_recognizer_maps_and_relocalizes(learned_maps, name: str) -> N
     info = run_map("db", "info", str(out / "map.db"))
     assert info.returncode == 0 and name in info.stdout, info.stderr
     assert (relocalized / "summary.json").is_file()
+
+
+@pytest.mark.slow
+def test_map_build_without_a_model_uses_the_shipped_one(learned_maps) -> None:
+    from descriptors import from_state
+    from descriptors.learned.base import shipped_model
+    from descriptors.learned.model_file import load_model
+    from slam.database import open_database
+
+    out = learned_maps["triloc-netvlad"][0].parent / "shipped-build"
+    recognizer = open_database(out / "map.db").recognizers["triloc-netvlad"].recognizer(from_state)
+    shipped = load_model(shipped_model("triloc-netvlad"))
+    assert recognizer.training == shipped.training  # the map database carries the shipped weights
+    # (a BatchNorm's step count is a 0-d tensor in the network and a 1-element array in a file)
+    assert all(np.array_equal(np.ravel(value), np.ravel(shipped.weights[key])) for key, value in recognizer.weights().items())
 
 
 @pytest.mark.slow

@@ -258,8 +258,14 @@ def _floor_outliers(graph, result, floor: Sequence[FloorPlane], loops: int) -> l
 
     rows = _seen_floor(floor)
     first = graph.size() - loops - len(rows)
-    marginals = gtsam.Marginals(graph, result)
-    chi2 = [(studentized_chi2(graph.at(first + j), result, marginals), k) for j, k in enumerate(rows)]
+    try:
+        marginals = gtsam.Marginals(graph, result)
+    except RuntimeError:
+        # GTSAM found the linearized system indeterminant (a direction nothing holds): no
+        # posterior covariance to studentize with, so the factors' own covariances judge.
+        marginals = None
+    chi2 = [(2.0 * graph.at(first + j).error(result) if marginals is None
+             else studentized_chi2(graph.at(first + j), result, marginals), k) for j, k in enumerate(rows)]
     return [(value, k) for value, k in chi2 if value > FLOOR_CHI2]
 
 

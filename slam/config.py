@@ -57,7 +57,7 @@ class GicpConfig(_Section):
     deskew_from_continuity: bool = Field(
         False,
         description="deskew each sweep again with the motion that makes it start where the last one ended, "
-        "and keep that registration where the sweep then lies closer to the map (experimental: docs/odometry.md)",
+        "and keep that registration where the sweep then lies closer to the map (on in the orchard preset: docs/odometry.md)",
     )
 
 

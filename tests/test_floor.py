@@ -154,20 +154,26 @@ def _straight_chain(keyframes: int, pitch_deg: float) -> np.ndarray:
     return odometry
 
 
+def _level_floor(keyframes: int, step: float = 0.0, at: int = 15):
+    """Floor factors of ``keyframes`` keyframes on a level floor 1 m below, keyframe ``at``'s
+    ``step`` metres off it (sigmas 0.2 deg, 1 cm)."""
+    from slam.graph import FloorPlane
+
+    return [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0 + (step if i == at else 0.0),
+                       sigma_tilt=np.radians(0.2), sigma_height=0.01) for i in range(keyframes)]
+
+
 def test_one_gross_floor_outlier_is_dropped_alone() -> None:
     """A keyframe that took a raised platform 0.5 m up for the floor: the first solve bends
     its neighbours towards it, and their factors look out of line too; dropped one at a time
     (the worst first, solved again), only the platform goes and the result is the graph's
     without it."""
-    from slam.graph import FloorPlane, optimize
+    from slam.graph import optimize
 
     config = GraphConfig(floor="flat")
     odometry = _straight_chain(30, 0.3)
     assert odometry[-1][2, 3] < -1.0
-    floor = [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0, sigma_tilt=np.radians(0.2), sigma_height=0.01)
-             for i in range(30)]
-    platform = list(floor)
-    platform[15] = FloorPlane(15, np.array([0.0, 0.0, 1.0]), 1.5, sigma_tilt=np.radians(0.2), sigma_height=0.01)
+    floor, platform = _level_floor(30), _level_floor(30, step=0.5)
     result = optimize(odometry, [], config, VerificationConfig(), floor=platform)
     assert result.floor_rejected == [15]  # dropping everything out of line after one solve lost 14 and 16
     without = optimize(odometry, [], config, VerificationConfig(), floor=floor[:15] + floor[16:])
@@ -183,19 +189,14 @@ def test_a_small_step_the_graph_bends_to_fit_is_dropped_and_noise_is_not() -> No
     own covariance is then a chi-square of 8.5, under the threshold; studentized (against the
     covariance its residual has when it agrees with the rest) it is 29, and it is dropped. A
     2 cm step, within what the fits scatter by, stays."""
-    from slam.graph import FloorPlane, optimize
+    from slam.graph import optimize
 
     config = GraphConfig(floor="flat")
     odometry = _straight_chain(30, 0.3)
-
-    def floor_with_step(step: float) -> list[FloorPlane]:
-        return [FloorPlane(i, np.array([0.0, 0.0, 1.0]), 1.0 + (step if i == 15 else 0.0),
-                           sigma_tilt=np.radians(0.2), sigma_height=0.01) for i in range(30)]
-
-    result = optimize(odometry, [], config, VerificationConfig(), floor=floor_with_step(0.10))
+    result = optimize(odometry, [], config, VerificationConfig(), floor=_level_floor(30, step=0.10))
     assert result.floor_rejected == [15]
     assert np.abs(result.poses[:, 2, 3]).max() < 0.02
-    assert optimize(odometry, [], config, VerificationConfig(), floor=floor_with_step(0.02)).floor_rejected == []
+    assert optimize(odometry, [], config, VerificationConfig(), floor=_level_floor(30, step=0.02)).floor_rejected == []
 
 
 def test_a_wall_slice_the_agreement_let_through_is_dropped_by_the_graph(office) -> None:

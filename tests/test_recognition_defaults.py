@@ -1,7 +1,7 @@
 """Issue 24 on a small simulated cross-season pair: the recognizers' defaults find a revisit
 driven the other way in another season, cylindrical Gabor matches the opposite direction, the
-shipped learned models load and retrieve, and `map build` chooses MSCD's effective layers on its own session (the shared orchard build
-with MSCD, conftest.py) and keeps them in map.db.
+shipped learned models load and retrieve, and `map build` chooses MSCD's effective layers on its
+own session (the shared orchard build with MSCD, conftest.py) and keeps them in map.db.
 
 The pair (as in benchmarks/bench_recognition.py, smaller): an orchard block of two 16 m rows
 with the sensor pitched 10 deg down, mapped twice the same way in summer; the queries drive
@@ -34,15 +34,13 @@ RECOGNIZERS = {
     "mscd-single": "mscd-single",
     "unlevelled": "scan-context:level=false",
     "cylindrical-gabor": "cylindrical-gabor",
-    # The learned ones with no model given: the models loopmap ships (descriptors/learned/models).
-    "triloc-netvlad": "triloc-netvlad",
-    "iscat": "iscat",
-    "sci-dictionary": "sci-dictionary",
 }
-LEARNED = ("triloc-netvlad", "iscat", "sci-dictionary")
 # Recall@1 of the shipped models on this pair's reversed spring queries when they were trained
 # (docs/learned.md *Shipped models*; chance is about 0.01).
 RECALL_WHEN_SHIPPED = {"triloc-netvlad": 0.14, "iscat": 0.10, "sci-dictionary": 0.16}
+LEARNED = tuple(RECALL_WHEN_SHIPPED)
+# The learned ones with no model given: the models loopmap ships (descriptors/learned/models).
+RECOGNIZERS.update({name: name for name in LEARNED})
 
 
 @ahead()

@@ -277,6 +277,34 @@ def test_deskewing_from_continuity_follows_a_swaying_sensor(tmp_path: Path) -> N
     assert with_continuity < 0.87 * without  # 0.80 measured
 
 
+def test_the_local_map_holds_each_sweep_as_it_was_registered(tmp_path: Path) -> None:
+    """Where the sweep deskewed again from continuity is kept, its pose is that sweep's
+    registration, so the local map must receive that sweep, not the first deskewing: the
+    first one placed at the second one's pose blurs the map the next scans register to (on
+    lost-by-all Livox orchard 1032 it made 7.5 m of 0.24, docs/odometry.md). A voxel map fed
+    every step's own sweep at its pose, in order, is the odometry's map exactly."""
+    import small_gicp
+
+    from pipelines.simulate import run_simulate
+
+    swaying_sensor = tmp_path / "sway"
+    run_simulate("indoor", swaying_sensor, scans=60, progress=False, sensor="os1-64", swing=7.0, swing_hz=0.9)
+    config = load_config("orchard", {}).odometry
+    assert config.gicp.deskew_from_continuity
+    odometry = make_backend(config)
+    replayed = small_gicp.GaussianVoxelMap(config.gicp.map_voxel_size)
+    replayed.set_lru(horizon=config.gicp.map_horizon, clear_cycle=10)
+    deskewed_again = 0
+    for scan in open_source(swaying_sensor / "bag"):
+        prepared = odometry.prepare(scan)
+        step = odometry.register_sweep(scan.stamp_ns, prepared)
+        deskewed_again += step.sweep is not prepared
+        points = np.ascontiguousarray(step.sweep.deskewed_centroids(config.voxel_size), dtype=np.float64)
+        replayed.insert(small_gicp.PointCloud(points), step.pose)
+    assert deskewed_again > 0  # else the test would not see which sweep the map got
+    np.testing.assert_array_equal(np.asarray(replayed.voxel_points()), np.asarray(odometry.local_map.voxel_points()))
+
+
 @ahead()
 def vibrating_vineyard(folder: Path) -> Path:
     """A randomized vineyard (corpus draw 1020350: OS1-64 at 10 Hz, 0.3 m/s between rows of

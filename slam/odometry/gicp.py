@@ -142,9 +142,10 @@ class GicpOdometry:
 
     def _deskewed_from_continuity(
         self, sweep: Sweep, source: SourceScan, best: tuple[float, object],
-    ) -> tuple[Sweep, tuple[float, object]]:
-        """The sweep deskewed again, with a motion estimated from the scan itself, and its
-        registration, if the sweep then lies closer to the map than ``best``'s.
+    ) -> tuple[Sweep, SourceScan, tuple[float, object]]:
+        """The sweep deskewed again, with a motion estimated from the scan itself, its source
+        and its registration, if the sweep then lies closer to the map than ``best``'s (else
+        the three as they came).
 
         A sweep starts where the last one ended (``_end_pose``): that is a second estimate
         of the pose at this stamp, besides the registration's. The motion that deskewed the
@@ -158,7 +159,7 @@ class GicpOdometry:
         a sweep deskewed with the right motion is sharper, and lies closer to the map
         (``_distances_to_map``), than one deskewed with a wrong motion."""
         if sweep.motion is None or self._end_pose is None or self._left_out:
-            return sweep, best
+            return sweep, source, best
         correction = np.linalg.inv(self._end_pose) @ best[1].T_target_source
         refined_sweep = sweep.with_motion(correction @ sweep.motion)
         refined_source = self._source(refined_sweep)  # the same raw voxels: as many points as ``source``
@@ -168,8 +169,8 @@ class GicpOdometry:
         # point) lost more bags on the corpus, not fewer: where the map misjudges, it does so
         # by far (docs/odometry.md).
         if self._distances_to_map(refined_source, refined).mean() < self._distances_to_map(source, best[1]).mean():
-            return refined_sweep, (refined.num_inliers / refined_source.size(), refined)
-        return sweep, best
+            return refined_sweep, refined_source, (refined.num_inliers / refined_source.size(), refined)
+        return sweep, source, best
 
     def register(self, scan: Scan) -> OdometryStep:
         return self.register_sweep(scan.stamp_ns, self.prepare(scan))
@@ -214,7 +215,7 @@ class GicpOdometry:
                 wider = [self.pose @ yaw_rotation(np.radians(a)) for a in cfg.gicp.yaw_hypotheses_deg]
                 best = max(best, self._best_of(source, wider), key=lambda item: item[0])
             if cfg.gicp.deskew_from_continuity:
-                sweep, best = self._deskewed_from_continuity(sweep, source, best)
+                sweep, source, best = self._deskewed_from_continuity(sweep, source, best)
             self._recent_inliers.append(best[0])
             new_pose = best[1].T_target_source
             information = np.asarray(best[1].H)

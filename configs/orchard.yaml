@@ -14,11 +14,6 @@
 # (held by trunks and posts a few voxels wide) jittered by several centimetres scan to scan;
 # to the nearest voxel mean it does not, and canopy and grass count as scatter, not as planes
 # of arbitrary normals (docs/odometry.md, with what each costs).
-# Each sweep deskewed again from continuity with the last one's end, kept where it lies closer
-# to the map: hand-held sway and bumps change the motion within a sweep. Odometry alone on 41
-# fixed and fresh orchards: 32 better (a hand-held VLP-16 orchard found again, 11.5 -> 0.25 m),
-# 6 the same, 3 worse (a hand-held vineyard 0.058 -> 0.142 m, under KISS-ICP's 0.145), for about
-# 1.5x the odometry's time (docs/odometry.md).
 odometry:
   backend: gicp
   max_range: 60.0
@@ -27,7 +22,6 @@ odometry:
   gicp:
     map_voxel_size: 0.35
     correspondences: nearest
-    deskew_from_continuity: true
 keyframes:
   distance: 1.0
   place_length: 20.0

@@ -55,9 +55,9 @@ class GicpConfig(_Section):
         10, ge=1, description="iterations that compare the yaw hypotheses before the best is registered in full"
     )
     deskew_from_continuity: bool = Field(
-        False,
+        True,
         description="deskew each sweep again with the motion that makes it start where the last one ended, "
-        "and keep that registration where the sweep then lies closer to the map (on in the orchard preset: docs/odometry.md)",
+        "and keep that registration where the sweep then lies closer to the map (docs/odometry.md)",
     )
 
 

@@ -246,23 +246,30 @@ def test_max_threads_zero_is_all_cores_resolved_once_in_the_config() -> None:
     assert load_config("default", {"odometry": {"max_threads": 1}}).odometry.max_threads == 1
 
 
-def test_deskewing_from_continuity_follows_a_swaying_sensor(tmp_path: Path) -> None:
+@ahead()
+def swaying_sensor(folder: Path) -> Path:
+    """A hand-held OS1-64 on an office floor, swaying 7 degrees at 0.9 Hz (60 scans)."""
+    out = folder / "sway"
+    result = run_map("simulate", "indoor", "--out", str(out), "--scans", "60", "--sensor", "os1-64",
+                     "--swing", "7.0", "--swing-hz", "0.9", "--quiet")
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_deskewing_from_continuity_follows_a_swaying_sensor(swaying_sensor: Path) -> None:
     """A hand-held sway changes the motion within a few sweeps: the recent average velocity
     deskews it late, and each registered pose lands nearer the sweep's middle than its stamp.
     Deskewed again with the motion that makes each sweep start where the last one ended, and
     kept where the sweep then lies closer to the map, the scan-to-scan rotations follow the
-    truth more closely (the orchard preset's nearest-mean registration; on the indoor preset's
-    0.5 m voxel map the means are too coarse a judge: 0.94 of the default's)."""
-    from pipelines.simulate import run_simulate
+    truth more closely, on every preset (the orchard's nearest voxel means, the others' voxel
+    Gaussians)."""
     from scipy.spatial.transform import Rotation
 
-    out = tmp_path / "sway"
-    run_simulate("indoor", out, scans=60, progress=False, sensor="os1-64", swing=7.0, swing_hz=0.9)
-    scans = list(open_source(out / "bag"))
-    stamps, truth = read_tum(out / "ground_truth.tum")
+    scans = list(open_source(swaying_sensor / "bag"))
+    stamps, truth = read_tum(swaying_sensor / "ground_truth.tum")
 
-    def rotation_error(continuity: bool) -> float:
-        config = load_config("orchard", {"odometry": {"gicp": {"deskew_from_continuity": continuity}}})
+    def rotation_error(preset: str, continuity: bool) -> float:
+        config = load_config(preset, {"odometry": {"gicp": {"deskew_from_continuity": continuity}}})
         odometry = make_backend(config.odometry)
         poses = np.stack([odometry.register(scan).pose for scan in scans])
         true = truth[np.searchsorted(stamps, [scan.stamp_ns for scan in scans])]
@@ -273,11 +280,12 @@ def test_deskewing_from_continuity_follows_a_swaying_sensor(tmp_path: Path) -> N
         ]
         return float(np.sqrt(np.mean(np.square(errors))))
 
-    with_continuity, without = rotation_error(True), rotation_error(False)
-    assert with_continuity < 0.87 * without  # 0.80 measured
+    for preset, bound in (("default", 0.5), ("orchard", 0.6), ("indoor", 0.7)):  # 0.36, 0.47, 0.55 measured
+        assert load_config(preset, {}).odometry.gicp.deskew_from_continuity, preset
+        assert rotation_error(preset, True) < bound * rotation_error(preset, False), preset
 
 
-def test_the_local_map_holds_each_sweep_as_it_was_registered(tmp_path: Path) -> None:
+def test_the_local_map_holds_each_sweep_as_it_was_registered(swaying_sensor: Path) -> None:
     """Where the sweep deskewed again from continuity is kept, its pose is that sweep's
     registration, so the local map must receive that sweep, not the first deskewing: the
     first one placed at the second one's pose blurs the map the next scans register to (on
@@ -285,10 +293,6 @@ def test_the_local_map_holds_each_sweep_as_it_was_registered(tmp_path: Path) -> 
     every step's own sweep at its pose, in order, is the odometry's map exactly."""
     import small_gicp
 
-    from pipelines.simulate import run_simulate
-
-    swaying_sensor = tmp_path / "sway"
-    run_simulate("indoor", swaying_sensor, scans=60, progress=False, sensor="os1-64", swing=7.0, swing_hz=0.9)
     config = load_config("orchard", {}).odometry
     assert config.gicp.deskew_from_continuity
     odometry = make_backend(config)

@@ -4,11 +4,12 @@
 # measured in docs/benchmarks.md.
 # Each sweep is deskewed again from continuity with the last one's end and kept where it lies
 # closer to the map (every preset): hand-held sway and bumps change the motion within a sweep.
-# Odometry alone, without -> with it: 40 fixed corpus bags on this preset 32 better, 6 the same,
-# 2 worse, both lost by every system; the orchard preset's 47 fixed and fresh orchards 38 better
-# (lost-by-all Livox 1032 3.19 -> 0.24 m), 8 the same, one lost either way on a bare headland
-# turn; the indoor preset's 29 office floors 18 better, 10 the same, one lost by all worse. It
-# costs about 1.5-2x the odometry's time (docs/odometry.md).
+# Odometry alone, without -> with it: on this preset 40 fixed corpus bags 32 better, 6 the same,
+# 2 worse (both lost by every system), 40 fresh ones 26 better, 14 the same, none worse; the
+# orchard preset's 47 fixed and fresh orchards 38 better (lost-by-all Livox 1032 3.19 -> 0.24 m),
+# 8 the same, one lost either way on a bare headland turn; the indoor preset's 29 office floors
+# 18 better, 10 the same, one lost by all worse. It costs about 1.5-2x the odometry's time
+# (docs/odometry.md).
 odometry:
   backend: gicp
   max_range: 60.0

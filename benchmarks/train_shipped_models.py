@@ -9,8 +9,8 @@ Training worlds (simulated into ``--work``, reused when there): the first ``--wo
 cross-season pair ``benchmarks/bench_recognition.py`` builds (the database two cruises of two
 20 m rows; queries in another season, driven the same way and reversed, 0.3-1 m aside), and the
 first indoor world from ``--first-seed`` whose lap takes at most 600 scans and whose walls leave
-room for a lap 0.3 m aside (two laps, and one driven the other way 0.3 m aside). The seeds lie far from bench_recognition's (from 1), so its
-pairs stay held out.
+room for a lap 0.3 m aside (two laps, and one driven the other way 0.3 m aside). The seeds lie
+far from bench_recognition's (from 1), so its pairs stay held out.
 
 Every session is sampled once at its ground truth with the default config (the places `map
 build` describes), each place with ``--augment`` augmented copies (``pipelines.train``), and
@@ -48,8 +48,8 @@ def training_sessions(work: Path, worlds: int, first_seed: int) -> tuple[list[tu
             folder, db, queries, shift = simulate_pair(seed, work)
             for path in [folder / "db"] + [query_folder(folder, d) for d in DIRECTIONS]:
                 sessions.append((path / "bag", path / "ground_truth.tum"))
-            described.append({"seed": seed, "world": db.world, "sensor": db.sensor, "seasons": [db.season, queries["same"].season],
-                              "offset_m": shift})
+            described.append({"seed": seed, "world": db.world, "sensor": db.sensor,
+                              "seasons": [db.season, queries["same"].season], "offset_m": shift})
         seed += 1
     indoor_seed = first_seed - 1
     while True:  # the first indoor world whose reversed lap 0.3 m aside is clear of its walls

@@ -7,8 +7,8 @@ them (``LearnedRecognizer.train``), with positives and negatives decided by the 
 positions. Each place also gives ``--augment`` augmented copies (``augmented_place``: turned,
 partly hidden, seen from up to 1 m aside), so that a model trained on a few sessions meets the
 headings, occlusions and offsets of revisits it was not shown. Several sessions must share one
-frame for their places to pair up (simulated ground truth does, through its ``world.json``). Train on one bag/season and evaluate on
-another: `map eval-recognition ... -r NAME:model=FILE`.
+frame for their places to pair up (simulated ground truth does, through its ``world.json``).
+Train on one bag/season and evaluate on another: `map eval-recognition ... -r NAME:model=FILE`.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import numpy as np
 from descriptors.learned.training import TrainingProgress
 from slam.config import LoopmapConfig
 from slam.errors import InputError
+from slam.geometry import yaw_rotation
 
 if TYPE_CHECKING:
     from descriptors.learned.training import TrainingSet
@@ -91,8 +92,7 @@ def augmented_place(place: Place, rng: np.random.Generator) -> tuple[Place, np.n
     angle = rng.uniform(0.0, 2.0 * np.pi)
     heading = rng.uniform(0.0, 2.0 * np.pi)
     offset = np.array([np.cos(heading), np.sin(heading), 0.0]) * rng.uniform(0.0, AUGMENT_SHIFT_M)
-    cos, sin = np.cos(angle), np.sin(angle)
-    turn = np.array([[cos, -sin, 0.0], [sin, cos, 0.0], [0.0, 0.0, 1.0]])
+    turn = yaw_rotation(angle)[:3, :3]
     # Seen from the moved keyframe, then turned about it.
     moved = (points[keep] - offset) @ turn.T
     copy = Place(place.keyframe_id, place.stamp_ns, moved, None if intensity is None else intensity[keep],
@@ -133,15 +133,6 @@ def sample_training_sets(recognizers: Mapping[str, Any], sessions: Sequence[tupl
         raise InputError("the sessions gave fewer than 2 places: nothing to train on")
     where = (np.array(positions, dtype=np.float64), np.array(session_ids), np.array(stamps, dtype=np.int64))
     return {name: TrainingSet(np.stack(values), *where) for name, values in inputs.items()}, counts
-
-
-def sample_training_set(recognizer, sessions: Sequence[tuple[Path, Path]], config: LoopmapConfig,
-                        topic: str | None = None, progress: bool = True, augment: int = 0,
-                        seed: int = 0) -> tuple[TrainingSet, list[dict]]:
-    """``sample_training_sets`` for one recognizer: (TrainingSet, what sampling saw)."""
-    sets, counts = sample_training_sets({recognizer.name: recognizer}, sessions, config, topic, progress,
-                                        augment, seed)
-    return sets[recognizer.name], counts
 
 
 @dataclass

@@ -25,14 +25,14 @@ def _rotated(points: np.ndarray, yaw: float) -> np.ndarray:
 @pytest.fixture(scope="module")
 def orchard_places(orchard_sim: Path):
     """The small simulated orchard's places as TriLoc-NetVLAD inputs (default MSCD input)."""
-    from pipelines.train import sample_training_set
+    from pipelines.train import sample_training_sets
     from slam.config import load_config
 
     sim = orchard_sim
     recognizer = TriLocNetVLAD.untrained(seed=0, **TINY)
-    data, _ = sample_training_set(recognizer, [(sim / "bag", sim / "ground_truth.tum")], load_config("orchard"),
-                                  progress=False)
-    return data
+    sets, _ = sample_training_sets({"triloc": recognizer}, [(sim / "bag", sim / "ground_truth.tum")],
+                                   load_config("orchard"), progress=False)
+    return sets["triloc"]
 
 
 def test_input_is_the_mscd_effective_layers_scaled(kitti_scan: np.ndarray, tmp_path: Path) -> None:

@@ -25,6 +25,8 @@ from slam.geometry import rotation_vector
 
 # What a ground vehicle braking hard or a walker swinging a sensor reaches; a jump in
 # velocity beyond both this and the bag's own spread is not motion but a registration error.
+# A walker's sway turns the sensor faster than the angular one (``_lost_throughout``): there
+# the bag's own spread decides.
 PLAUSIBLE_ACCELERATION = 9.81  # m/s^2
 PLAUSIBLE_ANGULAR_ACCELERATION = 2 * np.pi  # rad/s^2
 # Shortest time a velocity is measured over (``_baseline``).
@@ -83,19 +85,24 @@ class OdometryHealth:
         }
 
 
-def _robust_limit(values: np.ndarray, floor: float) -> float:
+def _robust_limit(values: np.ndarray, floor: float, lost: bool) -> float:
     """median + 8 scaled MADs of ``values``, at least ``floor``: far outside the bag's own
-    motion and beyond what the platform can do. The bag's own spread is trusted only while
-    its typical value is plausible: odometry lost for the whole bag (a median jump in
-    velocity beyond what any platform sustains) has no "own motion" to compare with, and is
-    then held to ``floor`` alone."""
-    if len(values) == 0:
+    motion and beyond what the platform can do. A bag whose odometry is ``lost`` throughout
+    has no "own motion" to compare with, and is then held to ``floor`` alone."""
+    if len(values) == 0 or lost:
         return floor
     median = float(np.median(values))
-    if median > floor:
-        return floor
     mad = 1.4826 * float(np.median(np.abs(values - median)))
     return max(floor, median + 8.0 * mad)
+
+
+def _lost_throughout(accelerations: np.ndarray) -> bool:
+    """Whether the bag's *median* jump in linear velocity is beyond what any platform
+    sustains: then the odometry has lost track throughout. Only the linear jumps tell: a
+    hand-held sensor's sway turns it faster than a vehicle does (the simulator's walkers
+    reach a median of 6.4-7.6 rad/s^2 in truth, above ``PLAUSIBLE_ANGULAR_ACCELERATION``),
+    while its position sways at a few m/s^2."""
+    return len(accelerations) > 0 and float(np.median(accelerations)) > PLAUSIBLE_ACCELERATION
 
 
 def _inlier_floor(shares: np.ndarray) -> float | None:
@@ -152,8 +159,9 @@ def assess_odometry(
             acceleration[2 * k:] = np.linalg.norm(velocity[k:] - velocity[:-k], axis=1) / between
             angular[2 * k:] = np.linalg.norm(rates[k:] - rates[:-k], axis=1) / between
     measured = acceleration[acceleration > 0]
-    limit = _robust_limit(measured, PLAUSIBLE_ACCELERATION)
-    angular_limit = _robust_limit(angular[angular > 0], PLAUSIBLE_ANGULAR_ACCELERATION)
+    lost = _lost_throughout(measured)
+    limit = _robust_limit(measured, PLAUSIBLE_ACCELERATION, lost)
+    angular_limit = _robust_limit(angular[angular > 0], PLAUSIBLE_ANGULAR_ACCELERATION, lost)
     jumps = (acceleration > limit) | (angular > angular_limit)
     degenerate_flags = np.zeros(n, dtype=bool) if degenerate is None else np.asarray(degenerate, dtype=bool)
     shares = _optional(inlier_share, n)

@@ -107,6 +107,25 @@ def test_odometry_lost_for_the_whole_bag_is_flagged_throughout() -> None:
     assert [(s.first_scan, s.last_scan) for s in health.spans] == [(2, 199)]
 
 
+def test_a_walkers_sway_is_motion_and_a_turn_registered_wrong_in_it_is_a_jump() -> None:
+    """A hand-held sensor swayed 11 deg at 1.2 Hz turns with a median angular acceleration
+    above 2 pi rad/s^2 (the simulator's walkers: 6.4-7.6 in truth) while its position moves
+    smoothly: the odometry has not lost track, so the bag's own spread decides what a jump is,
+    and a scan registered 30 deg off in yaw still is one."""
+    from slam.geometry import yaw_rotation
+
+    stamps, poses = _drive(300, speed=1.0)
+    t = np.arange(300) / 10.0
+    poses[:, :3, :3] = [yaw_rotation(0.2 * np.sin(2 * np.pi * 1.2 * k))[:3, :3] for k in t]
+    health = assess_odometry(range(300), stamps, poses)
+    assert np.median(health.angular_acceleration[health.angular_acceleration > 0]) > 2 * np.pi
+    assert not health.velocity_jump.any() and health.spans == []
+    poses[150, :3, :3] = poses[150, :3, :3] @ yaw_rotation(np.radians(30.0))[:3, :3]
+    turned = assess_odometry(range(300), stamps, poses)
+    assert [(s.first_scan <= 150 <= s.last_scan) for s in turned.spans] == [True]
+    assert turned.velocity_jump.sum() <= 4
+
+
 def test_a_loop_between_places_made_on_unreliable_odometry_makes_the_map_doubtful() -> None:
     """The graph agreeing with a loop shows nothing where the odometry at both of its places
     is doubtful (a fresh corpus draw, 7674908: odometry lost from scan 1, 5 loops accepted, 4

@@ -23,10 +23,10 @@ import numpy as np
 
 from slam.geometry import rotation_vector
 
-# What a ground vehicle braking hard or a walker swinging a sensor reaches; a jump in
-# velocity beyond both this and the bag's own spread is not motion but a registration error.
-# A walker's sway turns the sensor faster than the angular one (``_lost_throughout``): there
-# the bag's own spread decides.
+# What a ground vehicle braking hard reaches; a jump in velocity beyond both this and the
+# bag's own spread is not motion but a registration error. A walker's sway can turn the
+# sensor faster than the angular limit, so only the linear one says whether the bag's own
+# spread can be trusted (``_lost_throughout``).
 PLAUSIBLE_ACCELERATION = 9.81  # m/s^2
 PLAUSIBLE_ANGULAR_ACCELERATION = 2 * np.pi  # rad/s^2
 # Shortest time a velocity is measured over (``_baseline``).

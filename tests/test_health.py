@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from slam.geometry import yaw_rotation
 from slam.health import CHI2_6DOF_99, BuildHealth, LoopResidual, assess_odometry, loop_residuals
 from slam.types import LoopEdge
 
@@ -112,8 +113,6 @@ def test_a_walkers_sway_is_motion_and_a_turn_registered_wrong_in_it_is_a_jump() 
     above 2 pi rad/s^2 (the simulator's walkers: 6.4-7.6 in truth) while its position moves
     smoothly: the odometry has not lost track, so the bag's own spread decides what a jump is,
     and a scan registered 30 deg off in yaw still is one."""
-    from slam.geometry import yaw_rotation
-
     stamps, poses = _drive(300, speed=1.0)
     t = np.arange(300) / 10.0
     poses[:, :3, :3] = [yaw_rotation(0.2 * np.sin(2 * np.pi * 1.2 * k))[:3, :3] for k in t]

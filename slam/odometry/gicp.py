@@ -40,6 +40,11 @@ class SourceScan:
         return len(self.points)
 
 
+def _inlier_share(result, source: SourceScan) -> float:
+    """The share of ``source``'s points the registration ``result`` matched to the map."""
+    return result.num_inliers / max(source.size(), 1)
+
+
 class GicpOdometry:
     def __init__(self, config: OdometryConfig) -> None:
         import small_gicp
@@ -120,14 +125,11 @@ class GicpOdometry:
         """(inlier share, result) of the initial guess that registers best. Several guesses
         are compared after a few iterations each and only the best is registered in full:
         the ones that fail would otherwise run to the iteration limit."""
-        def share(result) -> float:
-            return result.num_inliers / max(source.size(), 1)
-
         if len(initials) > 1:
             screened = [self._align(source, initial, self.config.gicp.screening_iterations) for initial in initials]
-            initials = [max(screened, key=share).T_target_source]
+            initials = [max(screened, key=lambda result: _inlier_share(result, source)).T_target_source]
         result = self._align(source, initials[0])
-        return share(result), result
+        return _inlier_share(result, source), result
 
     def _distances_to_map(self, source: SourceScan, result) -> np.ndarray:
         """(N,) the squared distance of each registered source point to its nearest map mean,
@@ -169,7 +171,7 @@ class GicpOdometry:
         # point) lost more bags on the corpus, not fewer: where the map misjudges, it does so
         # by far (docs/odometry.md).
         if self._distances_to_map(refined_source, refined).mean() < self._distances_to_map(source, best[1]).mean():
-            return refined_sweep, refined_source, (refined.num_inliers / refined_source.size(), refined)
+            return refined_sweep, refined_source, (_inlier_share(refined, refined_source), refined)
         return sweep, source, best
 
     def register(self, scan: Scan) -> OdometryStep:

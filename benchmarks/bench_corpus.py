@@ -132,9 +132,17 @@ def prepare(bag: peers.Bag, map_cli: Path) -> None:
 
 # --- evaluation -----------------------------------------------------------------------------
 
-def accepted_loops(out: Path) -> list[dict]:
+# loops.csv's reason for a verified loop left out by the self-diagnosis (slam.health.reject_unsound_loops).
+UNSOUND_REASON = "place made on unreliable odometry"
+# A scan's odometry is *wrong* when its relative pose over the last WINDOW_S seconds misses
+# the truth's by more than the metres given (the self-diagnosis is judged against both).
+DIAGNOSIS_WINDOWS = ((1.0, 0.1), (5.0, 0.2))
+
+
+def accepted_loops(out: Path, left_out: bool = False) -> list[dict]:
     """loopmap's accepted loops with their measured relative pose (loops.csv row for row with
-    loops_detail.json; keyframe stamps from keyframes.tum, one row per keyframe id)."""
+    loops_detail.json; keyframe stamps from keyframes.tum, one row per keyframe id); with
+    ``left_out``, instead the verified loops the self-diagnosis left out (``UNSOUND_REASON``)."""
     from slam.trajectory import read_tum, tum_rows_to_poses
 
     stamps, _ = read_tum(out / "keyframes.tum")
@@ -143,7 +151,8 @@ def accepted_loops(out: Path) -> list[dict]:
         rows = list(csv.DictReader(f))
     loops = []
     for row, detail in zip(rows, details, strict=True):
-        if row["accepted"] != "1":
+        wanted = row["reason"].startswith(UNSOUND_REASON) if left_out else row["accepted"] == "1"
+        if not wanted or detail["measured"] is None:
             continue
         query, match = int(row["query_id"]), int(row["match_id"])
         measured = tum_rows_to_poses(np.array([[0.0, *detail["measured"]]]))[0]
@@ -176,18 +185,50 @@ def odometry_agreement(loop: dict, keyframe_poses: np.ndarray) -> dict:
             "from_odometry_deg": round(float(np.degrees(rotation_angle(deviation))), 2)}
 
 
-def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
-    """Odometry against optimized, and every accepted loop against the truth."""
-    from slam.evaluation import evaluate_trajectory, loop_errors
+def diagnosis_against_truth(out: Path, truth) -> dict:
+    """Per scan, whether the odometry is wrong (``DIAGNOSIS_WINDOWS``) and whether the build's
+    self-diagnosis (summary.json ``health.odometry``) put it in an unreliable or a weakly
+    constrained span: counts, pooled over the corpus by ``diagnosis_table``."""
+    from slam.geometry import interpolate_poses
     from slam.trajectory import read_tum
 
-    out = Path(result["cwd"]) / "out"
-    truth = read_tum(bag.truth)
-    odometry = evaluate_trajectory(read_tum(out / "odometry.tum"), truth).as_dict()
-    loops = accepted_loops(out)
-    _, keyframe_poses = read_tum(out / "keyframes.tum")
+    stamps, poses = read_tum(out / "odometry.tum")
+    with open(out / "health.csv", newline="") as f:
+        scans = np.array([int(row["scan_index"]) for row in csv.DictReader(f)])
+    odometry = json.loads((out / "summary.json").read_text())["health"]["odometry"]
+
+    def within(spans: list[dict]) -> np.ndarray:
+        inside = np.zeros(len(scans), dtype=bool)
+        for span in spans:
+            inside |= (scans >= span["first_scan"]) & (scans <= span["last_scan"])
+        return inside
+
+    unreliable, weak = within(odometry["unreliable"]), within(odometry.get("weakly_constrained", []))
+    true_stamps, true_poses = truth
+    origin = int(true_stamps[0])
+    true = interpolate_poses((true_stamps - origin) * 1e-9, true_poses, (np.asarray(stamps) - origin) * 1e-9)
+    period = float(np.median(np.diff(stamps))) * 1e-9
+    counts = {"scans": len(scans), "unreliable": int(unreliable.sum()), "weak": int(weak.sum())}
+    for seconds, metres in DIAGNOSIS_WINDOWS:
+        k = max(1, int(round(seconds / period)))
+        wrong = np.zeros(len(scans), dtype=bool)
+        for i in range(k, len(scans)):
+            ours = np.linalg.inv(poses[i - k]) @ poses[i]
+            theirs = np.linalg.inv(true[i - k]) @ true[i]
+            wrong[i] = np.linalg.norm((np.linalg.inv(theirs) @ ours)[:3, 3]) > metres
+        key = f"{seconds:g}s"
+        counts |= {f"wrong_{key}": int(wrong.sum()), f"caught_{key}": int((wrong & unreliable).sum()),
+                   f"weak_caught_{key}": int((wrong & weak).sum()),
+                   f"either_caught_{key}": int((wrong & (unreliable | weak)).sum())}
+    return counts
+
+
+def checked_loops(loops: list[dict], truth, keyframe_poses: np.ndarray) -> list[dict]:
+    """Each loop against the truth (``slam.evaluation.loop_errors``) and the odometry."""
+    from slam.evaluation import loop_errors
+
     errors = loop_errors([(loop["query_stamp_ns"], loop["match_stamp_ns"], loop["measured"]) for loop in loops], truth)
-    checked = [
+    return [
         {k: v for k, v in loop.items() if k != "measured"} | {
             "separation_m": round(e.separation_m, 3), "error_m": round(e.translation_error_m, 3),
             "error_deg": round(e.rotation_error_deg, 2), "wrong": e.wrong(), "false": e.separation_m > FALSE_LOOP_M,
@@ -195,10 +236,25 @@ def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
         }
         for loop, e in zip(loops, errors)
     ]
+
+
+def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
+    """Odometry against optimized, every accepted loop (and every one the self-diagnosis left
+    out) against the truth, and the self-diagnosis against the truth."""
+    from slam.evaluation import evaluate_trajectory
+    from slam.trajectory import read_tum
+
+    out = Path(result["cwd"]) / "out"
+    truth = read_tum(bag.truth)
+    odometry = evaluate_trajectory(read_tum(out / "odometry.tum"), truth).as_dict()
+    _, keyframe_poses = read_tum(out / "keyframes.tum")
+    checked = checked_loops(accepted_loops(out), truth, keyframe_poses)
     summary = json.loads((out / "summary.json").read_text())
     return {
         "odometry_evaluation": odometry,
         "loop_checks": checked,
+        "left_out_loops": checked_loops(accepted_loops(out, left_out=True), truth, keyframe_poses),
+        "diagnosis": diagnosis_against_truth(out, truth),
         "wrong_loops": [c for c in checked if c["wrong"]],
         "false_loops_apart": sum(c["false"] for c in checked),
         "max_loop_error_m": max((c["error_m"] for c in checked), default=None),
@@ -329,6 +385,41 @@ def diagnostics_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def diagnosis_table(rows: list[dict]) -> str:
+    """The self-diagnosis against the truth, pooled over the bags: how many of the scans it
+    calls unreliable (or weakly constrained) are wrong, and how many wrong scans it names."""
+    counts = [r["runs"]["loopmap"]["diagnosis"] for r in rows if "diagnosis" in r["runs"].get("loopmap", {})]
+    if not counts:
+        return "No build to judge."
+
+    def total(key: str) -> int:
+        return sum(c[key] for c in counts)
+
+    def share(part: int, whole: int) -> str:
+        return f"{part / whole:.2f}" if whole else "–"
+
+    keys = [f"{seconds:g}s" for seconds, _ in DIAGNOSIS_WINDOWS]
+    windows = " / ".join(f"{seconds:g} s > {metres:g} m" for seconds, metres in DIAGNOSIS_WINDOWS)
+    lines = [f"| spans | scans in them | precision ({windows}) | recall ({windows}) | bags with ≥ 90 % of their scans in them |",
+             "|---|---|---|---|---|"]
+    for label, flagged, caught in (("unreliable", "unreliable", "caught"), ("weakly constrained", "weak", "weak_caught")):
+        most = [r["bag"] for r in rows if "diagnosis" in r["runs"].get("loopmap", {})
+                and r["runs"]["loopmap"]["diagnosis"][flagged] >= 0.9 * r["runs"]["loopmap"]["diagnosis"]["scans"]]
+        lines.append(
+            f"| {label} | {total(flagged)} of {total('scans')} | "
+            f"{' / '.join(share(total(f'{caught}_{k}'), total(flagged)) for k in keys)} | "
+            f"{' / '.join(share(total(f'{caught}_{k}'), total(f'wrong_{k}')) for k in keys)} | "
+            f"{len(most)}{': ' + ', '.join(most) if most and len(most) <= 8 else ''} |"
+        )
+    lines.append(f"| either | – | – | {' / '.join(share(total(f'either_caught_{k}'), total(f'wrong_{k}')) for k in keys)} | – |")
+    left_out = [c for r in rows for c in r["runs"].get("loopmap", {}).get("left_out_loops", [])]
+    lines += ["", f"Verified loops left out because a place of theirs was made on unreliable odometry: "
+              f"{len(left_out)}, {sum(c['wrong'] for c in left_out)} of them wrong against the truth"
+              + (" (" + ", ".join(sorted({r['bag'] for r in rows for _ in r['runs'].get('loopmap', {}).get('left_out_loops', [])})) + ")"
+                 if left_out else "") + "."]
+    return "\n".join(lines)
+
+
 def target_table(checks: list[dict]) -> str:
     lines = ["| target | value | pass |", "|---|---|---|"]
     for c in checks:
@@ -429,6 +520,15 @@ def details_page(rows: list[dict], header: dict) -> str:
         "the odometry (and its error) rather than contradict it.",
         "",
         wrong_loop_table(rows),
+        "",
+        "## Self-diagnosis against the truth",
+        "",
+        "Per scan, the odometry is *wrong* when its relative pose over the last second (or 5 s) misses the "
+        "truth's by more than 0.1 m (0.2 m); the build's spans (summary.json `health.odometry`) are judged "
+        "against it: precision, the share of the scans in them that are wrong; recall, the share of the "
+        "wrong scans in them (docs/loops.md).",
+        "",
+        diagnosis_table(rows),
         "",
     ])
 

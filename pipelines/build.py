@@ -136,6 +136,7 @@ class BuildPipeline:
             self.place_files = CloudFiles(staging / ".places")
             self._track()
             release_free_memory()  # the tracking's clouds, odometry and loop detector
+            self._assess_odometry()
             self._optimize()
             self._correct_trajectory()
             self._diagnose()
@@ -291,13 +292,30 @@ class BuildPipeline:
                 self.keyframe_odometry, self.graph.poses,
             )
 
+    def _assess_odometry(self) -> None:
+        """Where the odometry is doubtful (``slam.health.assess_odometry``), judged before the
+        graph: loops both of whose places were made in an unreliable span are rejected
+        (``reject_unsound_loops``), since nothing can check them."""
+        from slam.health import assess_odometry, reject_unsound_loops
+
+        degenerate = [c is not None and c.degenerate for c in self.scan_constraints]
+        self.odometry_health = assess_odometry(
+            self.scan_indices, self.scan_stamps, self.scan_poses, degenerate,
+            inlier_share=[share for share, _ in self.scan_fits],
+            guess_deviation=[deviation for _, deviation in self.scan_fits],
+            resolution=self.config.mapping.voxel_size,
+        )
+        self.unsound_loops = reject_unsound_loops(
+            self.loops, self.odometry_health, [keyframe.scan_index for keyframe in self.tracker.keyframes]
+        )
+
     def _diagnose(self) -> None:
-        """Where this build may be wrong (``slam.health``): spans of doubtful odometry and
-        accepted loops the optimized graph still contradicts, told on stderr now and kept for
-        summary.json, health.csv and the report."""
+        """Where this build may be wrong (``slam.health``): spans of doubtful odometry, loops
+        left out for them, and accepted loops the optimized graph still contradicts, told on
+        stderr now and kept for summary.json, health.csv and the report."""
         import sys
 
-        from slam.health import diagnose_build
+        from slam.health import BuildHealth, loop_residuals
         from slam.registration import Alignment, measurement_information
 
         verification = self.config.loops.verification
@@ -305,13 +323,10 @@ class BuildPipeline:
             measurement_information(Alignment(e.transform, e.fitness, e.rmse, 0, e.information), verification)
             for e in self.loops if e.accepted
         ]
-        degenerate = [c is not None and c.degenerate for c in self.scan_constraints]
-        self.health = diagnose_build(
-            self.scan_indices, self.scan_stamps, self.odometry_poses, degenerate, self.graph.poses,
-            self.loops, informations, self.graph.loop_weights,
-            inlier_share=[share for share, _ in self.scan_fits],
-            guess_deviation=[deviation for _, deviation in self.scan_fits],
-            keyframe_scans=[keyframe.scan_index for keyframe in self.tracker.keyframes],
+        self.health = BuildHealth(
+            self.odometry_health,
+            loop_residuals(self.graph.poses, self.loops, informations, self.graph.loop_weights),
+            [(edge.query_id, edge.match_id) for edge in self.unsound_loops],
         )
         for line in self.health.warnings():
             print(f"warning: {line}", file=sys.stderr)

@@ -511,8 +511,7 @@ def page_context(build: BuildOutput, facts: ReportFacts, images: dict[str, str],
 HEADLINES = {
     "corrected": ("good", "Map corrected: every accepted loop agrees with the optimized graph."),
     "odometry only": ("warn", "Odometry only: no loop was accepted, so drift was not corrected."),
-    "doubtful": ("bad", "Correction doubtful: accepted loops disagree with the optimized graph or join places "
-                 "made on unreliable odometry."),
+    "doubtful": ("bad", "Correction doubtful: accepted loops disagree with the optimized graph."),
 }
 
 
@@ -524,7 +523,8 @@ def _health_banner(health: dict | None) -> dict | None:
         return None
     tone, headline = HEADLINES.get(health.get("map_status"), ("warn", f"Map status: {health.get('map_status')}"))
     lines = [str(line) for line in health.get("warnings", [])]
-    if (health.get("odometry") or {}).get("unreliable") and tone == "good":
+    odometry = health.get("odometry") or {}
+    if (odometry.get("unreliable") or odometry.get("weakly_constrained")) and tone == "good":
         tone, headline = "warn", headline + " Parts of the odometry are doubtful:"
     return {"tone": tone, "headline": headline, "lines": lines}
 

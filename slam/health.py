@@ -6,8 +6,12 @@ estimates rather than from tuned world constants:
 
 - **odometry**: per scan, the speed and the jump in velocity against the bag's own motion
   (a robust z-score of the acceleration, never below what a ground vehicle or a walker can
-  do), and the registration's degeneracy where the backend measured it. Flagged scans close
-  together form the spans reported as "odometry unreliable between scans i and j".
+  do), and the registration's fit and degeneracy where the backend measured them. Scans
+  that show an error (a jump, a run of poorly matched scans) close together form the spans
+  reported as "odometry unreliable between scans i and j"; runs of degenerate scans, a risk
+  rather than an error (a vineyard row is degenerate by the information's ratio and tracks
+  well), are reported apart as weakly constrained. Loops with a place made in an unreliable
+  span are rejected before the graph (``reject_unsound_loops``).
 - **graph**: after optimization every accepted loop's residual, as a squared Mahalanobis
   distance in its own measurement information, against the chi-square quantile of 6 degrees
   of freedom; and the robust optimizer's weight (GNC: near 0 = overruled). Loops that the
@@ -24,9 +28,9 @@ import numpy as np
 from slam.geometry import rotation_vector
 
 # What a ground vehicle braking hard reaches; a jump in velocity beyond both this and the
-# bag's own spread is not motion but a registration error. A walker's sway can turn the
-# sensor faster than the angular limit, so only the linear one says whether the bag's own
-# spread can be trusted (``_lost_throughout``).
+# bag's own spread is not motion but a registration error. (A walker's sway turns the sensor
+# faster than the angular limit: the bag's own spread then decides, unless the odometry is
+# lost throughout, ``_lost_throughout``.)
 PLAUSIBLE_ACCELERATION = 9.81  # m/s^2
 PLAUSIBLE_ANGULAR_ACCELERATION = 2 * np.pi  # rad/s^2
 # Shortest time a velocity is measured over (``_baseline``).
@@ -44,6 +48,19 @@ class UnreliableSpan:
     def describe(self) -> str:
         return f"odometry unreliable between scans {self.first_scan} and {self.last_scan} ({', '.join(self.reasons)})"
 
+    def contains(self, scan: int) -> bool:
+        return self.first_scan <= scan <= self.last_scan
+
+
+@dataclass
+class WeakSpan(UnreliableSpan):
+    """A run of degenerate registrations: no error seen, but drift along the weak direction
+    (a corridor's or a row's axis) would not show in any of the checks."""
+
+    def describe(self) -> str:
+        return (f"registration weakly constrained between scans {self.first_scan} and {self.last_scan} "
+                f"({', '.join(self.reasons)}): drift along its weak direction would go unseen")
+
 
 @dataclass
 class OdometryHealth:
@@ -58,7 +75,14 @@ class OdometryHealth:
     guess_deviation: np.ndarray | None = None  # (N,) m, registration against the prediction (NaN: none)
     poor_fit: np.ndarray | None = None  # (N,) bool: inlier share far below the bag's own
     inlier_share_floor: float | None = None
+    position_noise: float = 0.0  # m, ``position_noise`` of the poses
+    resolution: float = 0.0  # m, the map voxel the noise is compared with (``_lost_throughout``)
     spans: list[UnreliableSpan] = field(default_factory=list)
+    weak_spans: list[WeakSpan] = field(default_factory=list)
+
+    def unreliable_at(self, scan: int) -> UnreliableSpan | None:
+        """The unreliable span holding input scan ``scan``, if any."""
+        return next((span for span in self.spans if span.contains(scan)), None)
 
     def summary(self) -> dict:
         def quantiles(values: np.ndarray | None) -> dict | None:
@@ -79,8 +103,13 @@ class OdometryHealth:
             "inlier_share": quantiles(self.inlier_share),
             "inlier_share_floor": None if self.inlier_share_floor is None else round(self.inlier_share_floor, 4),
             "guess_deviation_m": quantiles(self.guess_deviation),
+            "position_noise_m": round(self.position_noise, 4),
+            "map_voxel_m": round(self.resolution, 4),
             "unreliable": [
                 {"first_scan": s.first_scan, "last_scan": s.last_scan, "reasons": s.reasons} for s in self.spans
+            ],
+            "weakly_constrained": [
+                {"first_scan": s.first_scan, "last_scan": s.last_scan, "reasons": s.reasons} for s in self.weak_spans
             ],
         }
 
@@ -96,13 +125,27 @@ def _robust_limit(values: np.ndarray, floor: float, lost: bool) -> float:
     return max(floor, median + 8.0 * mad)
 
 
-def _lost_throughout(accelerations: np.ndarray) -> bool:
-    """Whether the bag's *median* jump in linear velocity is beyond what any platform
-    sustains: then the odometry has lost track throughout. Only the linear jumps tell: a
-    hand-held sensor's sway turns it faster than a vehicle does (the simulator's walkers
-    reach a median of 6.4-7.6 rad/s^2 in truth, above ``PLAUSIBLE_ANGULAR_ACCELERATION``),
-    while its position sways at a few m/s^2."""
-    return len(accelerations) > 0 and float(np.median(accelerations)) > PLAUSIBLE_ACCELERATION
+def position_noise(poses: np.ndarray) -> float:
+    """(m) The odometry's scan-to-scan position noise: from the second differences of the
+    positions at the scan period, per axis 1.4826 MAD / sqrt(6) (a second difference of
+    independent noise has 6 times its variance), the three axes' root sum of squares. Robust
+    to the few scans that jump; real motion adds its acceleration times the period squared
+    (the simulator's walkers and vehicles: at most 0.017 m in truth)."""
+    positions = np.asarray(poses)[:, :3, 3]
+    if len(positions) < 3:
+        return 0.0
+    second = positions[2:] - 2.0 * positions[1:-1] + positions[:-2]
+    mad = 1.4826 * np.median(np.abs(second - np.median(second, axis=0)), axis=0)
+    return float(np.sqrt(np.sum((mad / np.sqrt(6.0)) ** 2)))
+
+
+def _lost_throughout(noise: float, resolution: float) -> bool:
+    """Whether the odometry places the median scan worse than the map's resolution: then the
+    bag's own spread of jumps is its registration noise, not its motion, and cannot tell a
+    jump from the rest (the bag is held to the platform limits alone). Odometry that jitters
+    by less than a map voxel scan to scan (a few centimetres, registration along a row) makes
+    a sound map, and its jumps are judged against that jitter."""
+    return noise > resolution
 
 
 def _inlier_floor(shares: np.ndarray) -> float | None:
@@ -131,13 +174,17 @@ def assess_odometry(
     scan_indices: Sequence[int], stamps_ns: Sequence[int], poses: np.ndarray,
     degenerate: Sequence[bool] | None = None, gap_scans: int = 10,
     inlier_share: Sequence[float | None] | None = None, guess_deviation: Sequence[float | None] | None = None,
+    *, resolution: float,
 ) -> OdometryHealth:
-    """The odometry's health per scan; flagged scans within ``gap_scans`` of each other (and
-    degenerate runs) are merged into spans, each named by the input's scan indices.
+    """The odometry's health per scan; flagged scans within ``gap_scans`` of each other are
+    merged into spans, each named by the input's scan indices (degenerate runs into weak
+    spans, the same way).
 
     A jump in velocity at scan i compares the velocity over the ``_baseline`` k scans up to it
-    with that over the k scans before those; ``inlier_share`` and ``guess_deviation`` (None entries: not measured) are
-    the backend's per-scan fit and its disagreement with the constant-velocity prediction."""
+    with that over the k scans before those; ``inlier_share`` and ``guess_deviation`` (None
+    entries: not measured) are the backend's per-scan fit and its disagreement with the
+    constant-velocity prediction; ``resolution`` is the map voxel (m), the scale at which
+    the odometry's scan-to-scan noise makes it lost throughout (``_lost_throughout``)."""
     poses = np.asarray(poses)
     n = len(poses)
     stamps = np.asarray(stamps_ns, dtype=np.int64)
@@ -159,7 +206,8 @@ def assess_odometry(
             acceleration[2 * k:] = np.linalg.norm(velocity[k:] - velocity[:-k], axis=1) / between
             angular[2 * k:] = np.linalg.norm(rates[k:] - rates[:-k], axis=1) / between
     measured = acceleration[acceleration > 0]
-    lost = _lost_throughout(measured)
+    noise = position_noise(poses)
+    lost = _lost_throughout(noise, resolution)
     limit = _robust_limit(measured, PLAUSIBLE_ACCELERATION, lost)
     angular_limit = _robust_limit(angular[angular > 0], PLAUSIBLE_ANGULAR_ACCELERATION, lost)
     jumps = (acceleration > limit) | (angular > angular_limit)
@@ -169,8 +217,14 @@ def assess_odometry(
     floor = _inlier_floor(shares) if shares is not None else None
     poor = (shares < floor) if floor is not None else np.zeros(n, dtype=bool)
     health = OdometryHealth(speed, acceleration, angular, jumps, degenerate_flags, limit, angular_limit,
-                            shares, deviations, poor, floor)
-    health.spans = _spans(np.asarray(scan_indices), jumps, degenerate_flags, poor, gap_scans)
+                            shares, deviations, poor, floor, noise, float(resolution))
+    indices = np.asarray(scan_indices)
+    health.spans = _spans(indices, {"velocity jump": jumps, "few points matched": _runs(poor, gap_scans)}, gap_scans)
+    if lost:
+        for span in health.spans:
+            span.reasons.append(f"scan-to-scan noise {noise:.3f} m > map voxel {resolution:.3f} m")
+    health.weak_spans = [WeakSpan(s.first_scan, s.last_scan, s.reasons) for s in
+                         _spans(indices, {"degenerate registration": _runs(degenerate_flags, gap_scans)}, gap_scans)]
     return health
 
 
@@ -183,31 +237,32 @@ def _optional(values: Sequence[float | None] | None, n: int) -> np.ndarray | Non
     return array
 
 
-def _spans(indices: np.ndarray, jumps: np.ndarray, degenerate: np.ndarray, poor: np.ndarray,
-           gap: int) -> list[UnreliableSpan]:
-    # A lone weak scan (degenerate, or matched poorly) is common and harmless: the local map
-    # carries it. A run of them as long as the merging gap is a stretch the odometry guessed
-    # through.
-    flagged = jumps.copy()
-    weak = degenerate | poor
+def _runs(weak: np.ndarray, gap: int) -> np.ndarray:
+    """``weak`` kept only in runs of at least ``gap`` consecutive scans. A lone weak scan
+    (degenerate, or matched poorly) is common and harmless: the local map carries it. A run
+    as long as the merging gap is a stretch the odometry guessed through."""
+    kept = np.zeros(len(weak), dtype=bool)
     run_start = None
     for k, w in enumerate(np.append(weak, False)):
         if w and run_start is None:
             run_start = k
         elif not w and run_start is not None:
             if k - run_start >= gap:
-                flagged[run_start:k] = True
+                kept[run_start:k] = True
             run_start = None
+    return kept
+
+
+def _spans(indices: np.ndarray, flags: dict[str, np.ndarray], gap: int) -> list[UnreliableSpan]:
+    """Scans flagged for any of ``flags`` (reason -> per-scan bool) within ``gap`` scans of
+    each other, merged into spans named by ``indices``."""
+    flagged = np.zeros(len(indices), dtype=bool)
+    for values in flags.values():
+        flagged |= values
     spans: list[UnreliableSpan] = []
     last = None
     for k in np.flatnonzero(flagged):
-        reasons = []
-        if jumps[k]:
-            reasons.append("velocity jump")
-        if degenerate[k]:
-            reasons.append("degenerate registration")
-        if poor[k]:
-            reasons.append("few points matched")
+        reasons = [reason for reason, values in flags.items() if values[k]]
         if last is not None and k - last <= gap:
             span = spans[-1]
             span.last_scan = int(indices[k])
@@ -252,59 +307,65 @@ def _loop_names(loops: Sequence[LoopResidual]) -> str:
     return names + (f" and {len(loops) - 5} more" if len(loops) > 5 else "")
 
 
+def reject_unsound_loops(loops: Sequence, odometry: OdometryHealth, keyframe_scans: Sequence[int]) -> list:
+    """Reject (``accepted = False``, with the reason) every accepted ``slam.types.LoopEdge``
+    with a keyframe in an unreliable odometry span, and return them. A place is the scans of
+    its last metres laid out by the odometry, and a loop is verified by registering two
+    places and by its agreement with the odometry between them: a place laid out by odometry
+    in error is smeared, and ICP onto it measures the error (corpus seed 1005: four loops
+    between places both in error slide back to the odometry's relative pose when started from
+    the truth's, 0.3-0.8 m and 3-7 deg off it; fresh seed 7674908: a loop from its lost
+    stretch to a sound place, 8.3 m off). Loop closure corrects what lies *between* two sound
+    places, so an unreliable stretch is still corrected by loops around it. Loops in runs of
+    degenerate scans (``WeakSpan``: a risk, not an error seen) are kept."""
+    rejected = []
+    for edge in loops:
+        if not edge.accepted:
+            continue
+        ends = [odometry.unreliable_at(int(keyframe_scans[k])) for k in (edge.query_id, edge.match_id)]
+        spans = sorted({(span.first_scan, span.last_scan) for span in ends if span is not None})
+        if spans:
+            edge.accepted = False
+            edge.reason = "place made on unreliable odometry (scans " + ", ".join(f"{a}-{b}" for a, b in spans) + ")"
+            rejected.append(edge)
+    return rejected
+
+
 @dataclass
 class BuildHealth:
     """What a build knows about its own reliability."""
 
     odometry: OdometryHealth
     loops: list[LoopResidual]
-    # The scan of each keyframe (by keyframe id): where a loop's places were made.
-    keyframe_scans: Sequence[int] = ()
+    # (query_id, match_id) of the loops ``reject_unsound_loops`` took out before the graph.
+    unsound_loops: Sequence[tuple[int, int]] = ()
 
     @property
     def inconsistent_loops(self) -> list[LoopResidual]:
         return [loop for loop in self.loops if not loop.consistent]
 
     @property
-    def loops_on_unreliable_odometry(self) -> list[LoopResidual]:
-        """Accepted loops both of whose keyframes lie in an unreliable odometry span. A place
-        is the scans of its last metres laid out by the odometry, and a loop is verified by
-        registering two places and by its agreement with the odometry between them: where the
-        odometry at both ends is doubtful, the places are smeared and the agreement holds the
-        loop to a trajectory that is itself wrong, so the graph agreeing with the loop shows
-        nothing (a loop from a doubtful stretch to a sound one is what closing loops is for)."""
-        if not self.keyframe_scans:
-            return []
-
-        def doubtful(keyframe_id: int) -> bool:
-            scan = self.keyframe_scans[keyframe_id]
-            return any(span.first_scan <= scan <= span.last_scan for span in self.odometry.spans)
-
-        return [loop for loop in self.loops if doubtful(loop.query_id) and doubtful(loop.match_id)]
-
-    @property
     def map_status(self) -> str:
         """``corrected``, ``odometry only`` (no loop accepted) or ``doubtful`` (accepted loops
-        the optimized graph still contradicts, or loops between places made on unreliable
-        odometry: the correction itself is in doubt)."""
+        the optimized graph still contradicts: the correction itself is in doubt)."""
         if not self.loops:
             return "odometry only"
-        return "doubtful" if self.inconsistent_loops or self.loops_on_unreliable_odometry else "corrected"
+        return "doubtful" if self.inconsistent_loops else "corrected"
 
     def warnings(self) -> list[str]:
         lines = [span.describe() for span in self.odometry.spans]
+        lines += [span.describe() for span in self.odometry.weak_spans]
         bad = self.inconsistent_loops
         if bad:
             lines.append(
                 f"{len(bad)} of {len(self.loops)} accepted loops still disagree with the optimized graph "
                 f"({_loop_names(bad)}): the map is not reliably corrected"
             )
-        unsound = self.loops_on_unreliable_odometry
-        if unsound:
+        if self.unsound_loops:
+            names = [LoopResidual(q, m, 0.0, 1.0) for q, m in self.unsound_loops]
             lines.append(
-                f"{len(unsound)} of {len(self.loops)} accepted loops join places made where the odometry is "
-                f"unreliable ({_loop_names(unsound)}): their checks against the odometry show nothing, "
-                "the map is not reliably corrected"
+                f"{len(names)} verified loops left out because a place of theirs was made where the odometry "
+                f"is unreliable ({_loop_names(names)}): no check can tell them from the odometry's own error"
             )
         return lines
 
@@ -319,27 +380,10 @@ class BuildHealth:
                      "weight": round(loop.weight, 4)}
                     for loop in self.inconsistent_loops
                 ],
-                "on_unreliable_odometry": [
-                    {"query_id": loop.query_id, "match_id": loop.match_id} for loop in self.loops_on_unreliable_odometry
+                "rejected_on_unreliable_odometry": [
+                    {"query_id": int(q), "match_id": int(m)} for q, m in self.unsound_loops
                 ],
                 "chi2_limit": CHI2_6DOF_99,
             },
             "warnings": self.warnings(),
         }
-
-
-def diagnose_build(
-    scan_indices: Sequence[int], stamps_ns: Sequence[int], odometry_poses: np.ndarray,
-    degenerate: Sequence[bool], keyframe_poses: np.ndarray, loops: Sequence,
-    loop_informations: Sequence[np.ndarray], loop_weights: Sequence[float],
-    inlier_share: Sequence[float | None] | None = None, guess_deviation: Sequence[float | None] | None = None,
-    keyframe_scans: Sequence[int] = (),
-) -> BuildHealth:
-    """``assess_odometry`` of the scans and ``loop_residuals`` of the optimized keyframes
-    (``keyframe_scans``: each keyframe's scan index, by keyframe id)."""
-    return BuildHealth(
-        assess_odometry(scan_indices, stamps_ns, odometry_poses, degenerate,
-                        inlier_share=inlier_share, guess_deviation=guess_deviation),
-        loop_residuals(keyframe_poses, loops, loop_informations, loop_weights),
-        keyframe_scans,
-    )

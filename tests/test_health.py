@@ -6,8 +6,12 @@ import numpy as np
 import pytest
 
 from slam.geometry import yaw_rotation
-from slam.health import CHI2_6DOF_99, BuildHealth, LoopResidual, assess_odometry, loop_residuals
+from slam.health import (
+    CHI2_6DOF_99, BuildHealth, LoopResidual, assess_odometry, loop_residuals, reject_unsound_loops,
+)
 from slam.types import LoopEdge
+
+VOXEL = 0.125  # m, the map voxel the odometry's noise is compared with (the orchard preset's)
 
 
 def _drive(n: int, speed: float = 1.5, rate: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
@@ -21,7 +25,7 @@ def _drive(n: int, speed: float = 1.5, rate: float = 10.0) -> tuple[np.ndarray, 
 
 def test_smooth_motion_is_healthy() -> None:
     stamps, poses = _drive(300)
-    health = assess_odometry(range(300), stamps, poses)
+    health = assess_odometry(range(300), stamps, poses, resolution=VOXEL)
     assert not health.velocity_jump.any()
     assert health.spans == []
     assert abs(health.speed[100] - 1.5) < 0.05
@@ -30,7 +34,7 @@ def test_smooth_motion_is_healthy() -> None:
 def test_a_registration_jump_is_named_by_its_scans() -> None:
     stamps, poses = _drive(300)
     poses[150:, 0, 3] += 0.8  # one scan registered 0.8 m ahead: 8 m/s in 0.1 s
-    health = assess_odometry(range(1000, 1300), stamps, poses)
+    health = assess_odometry(range(1000, 1300), stamps, poses, resolution=VOXEL)
     assert health.velocity_jump[150] and health.velocity_jump[151]
     assert health.velocity_jump.sum() <= 3
     assert len(health.spans) == 1
@@ -39,14 +43,21 @@ def test_a_registration_jump_is_named_by_its_scans() -> None:
     assert "velocity jump" in span.describe() and "1150" in span.describe()
 
 
-def test_a_long_degenerate_stretch_is_a_span_and_a_lone_degenerate_scan_is_not() -> None:
+def test_a_long_degenerate_stretch_is_a_weak_span_and_a_lone_degenerate_scan_is_not() -> None:
+    """Degeneracy is a risk, not an error seen: a run of it is reported as weakly constrained
+    and the odometry there is not called unreliable."""
     stamps, poses = _drive(300)
     degenerate = np.zeros(300, dtype=bool)
     degenerate[40] = True
     degenerate[200:260] = True
-    health = assess_odometry(range(300), stamps, poses, degenerate)
-    assert [(s.first_scan, s.last_scan) for s in health.spans] == [(200, 259)]
-    assert health.spans[0].reasons == ["degenerate registration"]
+    health = assess_odometry(range(300), stamps, poses, degenerate, resolution=VOXEL)
+    assert health.spans == []
+    assert [(s.first_scan, s.last_scan) for s in health.weak_spans] == [(200, 259)]
+    assert health.weak_spans[0].reasons == ["degenerate registration"]
+    assert "weakly constrained between scans 200 and 259" in health.weak_spans[0].describe()
+    assert health.summary()["weakly_constrained"] == [
+        {"first_scan": 200, "last_scan": 259, "reasons": ["degenerate registration"]}
+    ]
 
 
 def test_loop_residuals_tell_a_loop_the_graph_contradicts() -> None:
@@ -73,10 +84,10 @@ def test_pose_noise_at_20_hz_is_not_a_jump_but_a_jump_is() -> None:
     velocity of ~10 m/s^2 between consecutive scans) is not flagged, a 0.5 m slip is."""
     stamps, poses = _drive(600, rate=20.0)
     poses[:, :3, 3] += np.random.default_rng(4).normal(0.0, 0.01, (600, 3))
-    health = assess_odometry(range(600), stamps, poses)
+    health = assess_odometry(range(600), stamps, poses, resolution=VOXEL)
     assert health.spans == []
     poses[300:, 1, 3] += 0.5
-    slipped = assess_odometry(range(600), stamps, poses)
+    slipped = assess_odometry(range(600), stamps, poses, resolution=VOXEL)
     assert [(s.first_scan <= 300 <= s.last_scan) for s in slipped.spans] == [True]
 
 
@@ -89,7 +100,7 @@ def test_a_run_of_poorly_matched_scans_is_a_span() -> None:
     shares[120:140] = 0.15
     deviations = [None] + [0.01] * 299
     health = assess_odometry(range(300), stamps, poses, inlier_share=[None, *shares[1:]],
-                             guess_deviation=deviations)
+                             guess_deviation=deviations, resolution=VOXEL)
     assert health.poor_fit[50] and health.poor_fit[120:140].all()
     assert [(s.first_scan, s.last_scan) for s in health.spans] == [(120, 139)]
     assert health.spans[0].reasons == ["few points matched"]
@@ -102,10 +113,31 @@ def test_odometry_lost_for_the_whole_bag_is_flagged_throughout() -> None:
     has no plausible motion of its own to compare with: it is held to what a platform can do."""
     stamps, poses = _drive(200, speed=1.0)
     poses[:, 1, 3] += np.where(np.arange(200) % 2 == 0, 0.35, -0.35)
-    health = assess_odometry(range(200), stamps, poses)
+    health = assess_odometry(range(200), stamps, poses, resolution=VOXEL)
+    assert health.position_noise > VOXEL
     assert health.acceleration_limit == pytest.approx(9.81)
     assert health.velocity_jump[2:].mean() > 0.9
     assert [(s.first_scan, s.last_scan) for s in health.spans] == [(2, 199)]
+    assert health.spans[0].reasons[-1].startswith("scan-to-scan noise")
+
+
+def test_jitter_below_the_map_voxel_is_not_lost_and_a_slide_in_it_is_found() -> None:
+    """Odometry that jitters by 5 cm scan to scan (registration along a row: its median jump
+    in velocity over 0.1 s is beyond 1 g) still makes a sound map at a 0.125 m voxel; the bag
+    is judged against its own jitter, and a 2 m slide in it (a fresh corpus draw, 7674908,
+    lost on a headland turn at scan 389) is named, not the whole bag. Held to a map voxel
+    finer than the jitter, the same odometry is unreliable throughout."""
+    stamps, poses = _drive(400, speed=1.0)
+    poses[:, :3, 3] += np.random.default_rng(6).normal(0.0, 0.05, (400, 3))
+    health = assess_odometry(range(400), stamps, poses, resolution=VOXEL)
+    assert np.median(health.acceleration[health.acceleration > 0]) > 9.81
+    assert 0.03 < health.position_noise < VOXEL
+    assert health.spans == []
+    poses[300:, 0, 3] += 2.0
+    slid = assess_odometry(range(400), stamps, poses, resolution=VOXEL)
+    assert len(slid.spans) == 1 and slid.spans[0].contains(300) and slid.spans[0].last_scan < 320
+    fine = assess_odometry(range(400), stamps, poses, resolution=0.02)
+    assert [(s.first_scan, s.last_scan) for s in fine.spans] == [(2, 399)]
 
 
 def test_a_walkers_sway_is_motion_and_a_turn_registered_wrong_in_it_is_a_jump() -> None:
@@ -116,34 +148,48 @@ def test_a_walkers_sway_is_motion_and_a_turn_registered_wrong_in_it_is_a_jump() 
     stamps, poses = _drive(300, speed=1.0)
     t = np.arange(300) / 10.0
     poses[:, :3, :3] = [yaw_rotation(0.2 * np.sin(2 * np.pi * 1.2 * k))[:3, :3] for k in t]
-    health = assess_odometry(range(300), stamps, poses)
+    health = assess_odometry(range(300), stamps, poses, resolution=VOXEL)
     assert np.median(health.angular_acceleration[health.angular_acceleration > 0]) > 2 * np.pi
     assert not health.velocity_jump.any() and health.spans == []
     poses[150, :3, :3] = poses[150, :3, :3] @ yaw_rotation(np.radians(30.0))[:3, :3]
-    turned = assess_odometry(range(300), stamps, poses)
+    turned = assess_odometry(range(300), stamps, poses, resolution=VOXEL)
     assert [(s.first_scan <= 150 <= s.last_scan) for s in turned.spans] == [True]
     assert turned.velocity_jump.sum() <= 4
 
 
-def test_a_loop_between_places_made_on_unreliable_odometry_makes_the_map_doubtful() -> None:
-    """The graph agreeing with a loop shows nothing where the odometry at both of its places
-    is doubtful (a fresh corpus draw, 7674908: odometry lost from scan 1, 5 loops accepted, 4
-    of them between places metres apart, and the map was reported as corrected); a loop from a
-    doubtful stretch to a sound one is what loop closure is for, and leaves it corrected."""
-    stamps, poses = _drive(300)
-    degenerate = np.zeros(300, dtype=bool)
-    degenerate[100:200] = True
-    odometry = assess_odometry(range(300), stamps, poses, degenerate)
-    assert [(s.first_scan, s.last_scan) for s in odometry.spans] == [(100, 199)]
-    keyframe_scans = [0, 50, 120, 150, 180, 250]
-    bridging = LoopResidual(query_id=3, match_id=1, chi2=0.5, weight=1.0)
-    inside = LoopResidual(query_id=4, match_id=2, chi2=0.5, weight=1.0)
+def _loop(query_id: int, match_id: int) -> LoopEdge:
+    return LoopEdge(query_id=query_id, match_id=match_id, query_stamp_ns=query_id, match_stamp_ns=match_id,
+                    distance=0.1, yaw=0.0, accepted=True, reason="accepted")
 
-    sound = BuildHealth(odometry, [bridging], keyframe_scans)
-    assert sound.map_status == "corrected" and sound.loops_on_unreliable_odometry == []
-    doubtful = BuildHealth(odometry, [bridging, inside], keyframe_scans)
-    assert doubtful.map_status == "doubtful"
-    assert doubtful.loops_on_unreliable_odometry == [inside]
-    assert any("1 of 2 accepted loops join places made where the odometry is unreliable (4-2)" in line
-               for line in doubtful.warnings())
-    assert doubtful.summary()["loops"]["on_unreliable_odometry"] == [{"query_id": 4, "match_id": 2}]
+
+def test_a_loop_with_a_place_made_on_unreliable_odometry_is_rejected() -> None:
+    """A place laid out by odometry in error is smeared and ICP onto it measures that error
+    (corpus seed 1005: four loops 0.3-0.8 m and 3-7 deg off the truth, within 0.05 m and 0.1
+    deg of the odometry; fresh seed 7674908: a loop from its lost stretch to a sound place,
+    8.3 m off): no check can tell it, so it is left out, whichever end. Loops between sound
+    places, and loops in a weakly constrained (degenerate) stretch, are kept: no error was
+    seen there."""
+    stamps, poses = _drive(300)
+    shares = np.full(300, 0.8)
+    shares[100:200] = 0.1
+    degenerate = np.zeros(300, dtype=bool)
+    degenerate[220:280] = True
+    odometry = assess_odometry(range(300), stamps, poses, degenerate, inlier_share=list(shares), resolution=VOXEL)
+    assert [(s.first_scan, s.last_scan) for s in odometry.spans] == [(100, 199)]
+    assert [(s.first_scan, s.last_scan) for s in odometry.weak_spans] == [(220, 279)]
+    keyframe_scans = [0, 50, 120, 150, 180, 230, 260, 290]
+    sound, bridging, inside, weak = _loop(7, 1), _loop(3, 1), _loop(4, 2), _loop(6, 5)
+    rejected = reject_unsound_loops([sound, bridging, inside, weak], odometry, keyframe_scans)
+    assert rejected == [bridging, inside]
+    assert not inside.accepted and inside.reason == "place made on unreliable odometry (scans 100-199)"
+    assert sound.accepted and weak.accepted and sound.reason == "accepted"
+
+    residuals = [LoopResidual(7, 1, chi2=0.5, weight=1.0), LoopResidual(6, 5, chi2=0.5, weight=1.0)]
+    health = BuildHealth(odometry, residuals, [(3, 1), (4, 2)])
+    assert health.map_status == "corrected"
+    assert any("2 verified loops left out because a place of theirs was made where the odometry is "
+               "unreliable (3-1, 4-2)" in line for line in health.warnings())
+    assert health.summary()["loops"]["rejected_on_unreliable_odometry"] == [
+        {"query_id": 3, "match_id": 1}, {"query_id": 4, "match_id": 2}
+    ]
+    assert BuildHealth(odometry, [LoopResidual(7, 1, chi2=100.0, weight=1.0)]).map_status == "doubtful"

@@ -488,6 +488,13 @@ def docs_section(rows: list[dict], checks: list[dict], header: dict, plot: Path 
         "",
         bag_table(rows),
         "",
+        "Self-diagnosis against the truth ([loops.md](loops.md#self-diagnosis-slamhealthpy)): per scan, the "
+        "odometry is *wrong* when its relative pose over the last second (or 5 s) misses the truth's by more "
+        "than 0.1 m (0.2 m); precision is the share of the scans in a kind of span that are wrong, recall the "
+        "share of the wrong scans in it.",
+        "",
+        diagnosis_table(rows),
+        "",
         "Per bag: loop candidates, rejections and odometry health, and every wrong loop, in "
         "[corpus.md](corpus.md) (written by the same command).",
     ]
@@ -520,15 +527,6 @@ def details_page(rows: list[dict], header: dict) -> str:
         "the odometry (and its error) rather than contradict it.",
         "",
         wrong_loop_table(rows),
-        "",
-        "## Self-diagnosis against the truth",
-        "",
-        "Per scan, the odometry is *wrong* when its relative pose over the last second (or 5 s) misses the "
-        "truth's by more than 0.1 m (0.2 m); the build's spans (summary.json `health.odometry`) are judged "
-        "against it: precision, the share of the scans in them that are wrong; recall, the share of the "
-        "wrong scans in them (docs/loops.md).",
-        "",
-        diagnosis_table(rows),
         "",
     ])
 

@@ -191,10 +191,10 @@ def assess_odometry(
     speed = np.zeros(n)
     acceleration = np.zeros(n)
     angular = np.zeros(n)
+    k = _baseline(stamps)
     if n >= 2:
         dt = np.maximum(np.diff(stamps) * 1e-9, 1e-6)
         speed[1:] = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1) / dt
-        k = _baseline(stamps)
         if n >= 2 * k + 1:
             span = np.maximum((stamps[k:] - stamps[:-k]) * 1e-9, 1e-6)
             velocity = (poses[k:, :3, 3] - poses[:-k, :3, 3]) / span[:, None]  # over [i-k, i], at i
@@ -219,7 +219,14 @@ def assess_odometry(
     health = OdometryHealth(speed, acceleration, angular, jumps, degenerate_flags, limit, angular_limit,
                             shares, deviations, poor, floor, noise, float(resolution))
     indices = np.asarray(scan_indices)
-    health.spans = _spans(indices, {"velocity jump": jumps, "few points matched": _runs(poor, gap_scans)}, gap_scans)
+    # A jump at scan i is between the velocity over [i-2k, i-k] and that over [i-k, i]: the
+    # pose in error may be any of the last k before i too (one scan registered 10 deg off
+    # jumps most at the scan after it), so those are in the span with it.
+    implicated = jumps.copy()
+    for back in range(1, k + 1):
+        implicated[:-back] |= jumps[back:]
+    health.spans = _spans(indices, {"velocity jump": implicated, "few points matched": _runs(poor, gap_scans)},
+                          gap_scans)
     if lost:
         for span in health.spans:
             span.reasons.append(f"scan-to-scan noise {noise:.3f} m > map voxel {resolution:.3f} m")
@@ -317,7 +324,9 @@ def reject_unsound_loops(loops: Sequence, odometry: OdometryHealth, keyframe_sca
     the truth's, 0.3-0.8 m and 3-7 deg off it; fresh seed 7674908: a loop from its lost
     stretch to a sound place, 8.3 m off). Loop closure corrects what lies *between* two sound
     places, so an unreliable stretch is still corrected by loops around it. Loops in runs of
-    degenerate scans (``WeakSpan``: a risk, not an error seen) are kept."""
+    degenerate scans (``WeakSpan``: a risk, not an error seen) are kept. (The spans are the
+    whole bag's, known once it is tracked; candidates the loop detector skipped as next to a
+    loop left out here are not tried again.)"""
     rejected = []
     for edge in loops:
         if not edge.accepted:

@@ -39,8 +39,20 @@ def test_a_registration_jump_is_named_by_its_scans() -> None:
     assert health.velocity_jump.sum() <= 3
     assert len(health.spans) == 1
     span = health.spans[0]
-    assert span.first_scan == 1150 and span.last_scan in (1151, 1152)
-    assert "velocity jump" in span.describe() and "1150" in span.describe()
+    # The jump at 1150 is between the velocities over 1148-1149 and 1149-1150: 1149 is in it.
+    assert span.first_scan == 1149 and span.last_scan in (1151, 1152)
+    assert "velocity jump" in span.describe() and "1149" in span.describe()
+
+
+def test_one_scan_registered_off_is_in_its_span() -> None:
+    """A single scan turned 8 deg off its neighbours (corpus seed 1002, scan 307, a keyframe
+    whose loop missed the truth by 11.7 deg) jumps in angular velocity most at the scans
+    after it, and the span must still hold it."""
+    stamps, poses = _drive(300)
+    poses[150, :3, :3] = yaw_rotation(np.radians(8.0))[:3, :3]
+    health = assess_odometry(range(300), stamps, poses, resolution=VOXEL)
+    assert not health.velocity_jump[150] and health.velocity_jump[151]
+    assert [(s.first_scan, s.last_scan) for s in health.spans] == [(150, 151)]
 
 
 def test_a_long_degenerate_stretch_is_a_weak_span_and_a_lone_degenerate_scan_is_not() -> None:
@@ -117,7 +129,7 @@ def test_odometry_lost_for_the_whole_bag_is_flagged_throughout() -> None:
     assert health.position_noise > VOXEL
     assert health.acceleration_limit == pytest.approx(9.81)
     assert health.velocity_jump[2:].mean() > 0.9
-    assert [(s.first_scan, s.last_scan) for s in health.spans] == [(2, 199)]
+    assert [(s.first_scan, s.last_scan) for s in health.spans] == [(1, 199)]
     assert health.spans[0].reasons[-1].startswith("scan-to-scan noise")
 
 
@@ -137,7 +149,7 @@ def test_jitter_below_the_map_voxel_is_not_lost_and_a_slide_in_it_is_found() -> 
     slid = assess_odometry(range(400), stamps, poses, resolution=VOXEL)
     assert len(slid.spans) == 1 and slid.spans[0].contains(300) and slid.spans[0].last_scan < 320
     fine = assess_odometry(range(400), stamps, poses, resolution=0.02)
-    assert [(s.first_scan, s.last_scan) for s in fine.spans] == [(2, 399)]
+    assert [(s.first_scan, s.last_scan) for s in fine.spans] == [(1, 399)]
 
 
 def test_a_walkers_sway_is_motion_and_a_turn_registered_wrong_in_it_is_a_jump() -> None:

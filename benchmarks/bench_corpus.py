@@ -174,12 +174,13 @@ def rejection_reasons(out: Path, top: int = 3) -> list[tuple[str, int]]:
     return reasons.most_common(top)
 
 
-def odometry_agreement(loop: dict, keyframe_poses: np.ndarray) -> dict:
-    """How far a loop's measured relative pose is from the odometry's own: a loop that
-    repeats the odometry carries its error, whatever the truth says of either."""
+def odometry_agreement(loop: dict, keyframe_odometry: np.ndarray) -> dict:
+    """How far a loop's measured relative pose is from the odometry's own (``keyframe_odometry``:
+    the odometry poses of the keyframes, by id): a loop that repeats the odometry carries its
+    error, whatever the truth says of either."""
     from slam.geometry import rotation_angle
 
-    odometry = np.linalg.inv(keyframe_poses[loop["match_id"]]) @ keyframe_poses[loop["query_id"]]
+    odometry = np.linalg.inv(keyframe_odometry[loop["match_id"]]) @ keyframe_odometry[loop["query_id"]]
     deviation = np.linalg.inv(odometry) @ loop["measured"]
     return {"from_odometry_m": round(float(np.linalg.norm(deviation[:3, 3])), 3),
             "from_odometry_deg": round(float(np.degrees(rotation_angle(deviation))), 2)}
@@ -223,6 +224,17 @@ def diagnosis_against_truth(out: Path, truth) -> dict:
     return counts
 
 
+def keyframe_odometry(out: Path) -> np.ndarray:
+    """(K,4,4) the odometry poses of a build's keyframes (keyframes.tum holds the optimized
+    ones): odometry.tum's rows at the keyframes' stamps."""
+    from slam.trajectory import read_tum
+
+    stamps, _ = read_tum(out / "keyframes.tum")
+    scan_stamps, poses = read_tum(out / "odometry.tum")
+    rows = {int(stamp): row for row, stamp in enumerate(scan_stamps)}
+    return np.stack([poses[rows[int(stamp)]] for stamp in stamps])
+
+
 def checked_loops(loops: list[dict], truth, keyframe_poses: np.ndarray) -> list[dict]:
     """Each loop against the truth (``slam.evaluation.loop_errors``) and the odometry."""
     from slam.evaluation import loop_errors
@@ -247,7 +259,7 @@ def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
     out = Path(result["cwd"]) / "out"
     truth = read_tum(bag.truth)
     odometry = evaluate_trajectory(read_tum(out / "odometry.tum"), truth).as_dict()
-    _, keyframe_poses = read_tum(out / "keyframes.tum")
+    keyframe_poses = keyframe_odometry(out)
     checked = checked_loops(accepted_loops(out), truth, keyframe_poses)
     summary = json.loads((out / "summary.json").read_text())
     return {

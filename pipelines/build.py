@@ -294,9 +294,10 @@ class BuildPipeline:
 
     def _assess_odometry(self) -> None:
         """Where the odometry is doubtful (``slam.health.assess_odometry``), judged before the
-        graph: loops both of whose places were made in an unreliable span are rejected
+        graph: loops with a place made (in part) in an unreliable span are rejected
         (``reject_unsound_loops``), since nothing can check them."""
         from slam.health import assess_odometry, reject_unsound_loops
+        from slam.keyframes import place_scan_windows
 
         degenerate = [c is not None and c.degenerate for c in self.scan_constraints]
         self.odometry_health = assess_odometry(
@@ -306,7 +307,8 @@ class BuildPipeline:
             resolution=self.config.mapping.voxel_size,
         )
         self.unsound_loops = reject_unsound_loops(
-            self.loops, self.odometry_health, [keyframe.scan_index for keyframe in self.tracker.keyframes]
+            self.loops, self.odometry_health,
+            place_scan_windows(self.tracker.keyframes, self.config.keyframes.place_length),
         )
 
     def _diagnose(self) -> None:

@@ -48,8 +48,6 @@ class UnreliableSpan:
     def describe(self) -> str:
         return f"odometry unreliable between scans {self.first_scan} and {self.last_scan} ({', '.join(self.reasons)})"
 
-    def contains(self, scan: int) -> bool:
-        return self.first_scan <= scan <= self.last_scan
 
 
 @dataclass
@@ -80,9 +78,9 @@ class OdometryHealth:
     spans: list[UnreliableSpan] = field(default_factory=list)
     weak_spans: list[WeakSpan] = field(default_factory=list)
 
-    def unreliable_at(self, scan: int) -> UnreliableSpan | None:
-        """The unreliable span holding input scan ``scan``, if any."""
-        return next((span for span in self.spans if span.contains(scan)), None)
+    def unreliable_within(self, first_scan: int, last_scan: int) -> list[UnreliableSpan]:
+        """The unreliable spans with a scan from ``first_scan`` to ``last_scan`` (input indices)."""
+        return [span for span in self.spans if span.first_scan <= last_scan and span.last_scan >= first_scan]
 
     def summary(self) -> dict:
         def quantiles(values: np.ndarray | None) -> dict | None:
@@ -314,25 +312,29 @@ def _loop_names(loops: Sequence[LoopResidual]) -> str:
     return names + (f" and {len(loops) - 5} more" if len(loops) > 5 else "")
 
 
-def reject_unsound_loops(loops: Sequence, odometry: OdometryHealth, keyframe_scans: Sequence[int]) -> list:
+def reject_unsound_loops(loops: Sequence, odometry: OdometryHealth, place_windows: Sequence[tuple[int, int]]) -> list:
     """Reject (``accepted = False``, with the reason) every accepted ``slam.types.LoopEdge``
-    with a keyframe in an unreliable odometry span, and return them. A place is the scans of
-    its last metres laid out by the odometry, and a loop is verified by registering two
-    places and by its agreement with the odometry between them: a place laid out by odometry
-    in error is smeared, and ICP onto it measures the error (corpus seed 1005: four loops
-    between places both in error slide back to the odometry's relative pose when started from
-    the truth's, 0.3-0.8 m and 3-7 deg off it; fresh seed 7674908: a loop from its lost
-    stretch to a sound place, 8.3 m off). Loop closure corrects what lies *between* two sound
-    places, so an unreliable stretch is still corrected by loops around it. Loops in runs of
-    degenerate scans (``WeakSpan``: a risk, not an error seen) are kept. (The spans are the
-    whole bag's, known once it is tracked; candidates the loop detector skipped as next to a
-    loop left out here are not tried again.)"""
+    one of whose places holds scans of an unreliable odometry span, and return them.
+    ``place_windows``: per keyframe id, the first and last input scan its place is made of
+    (``slam.keyframes.place_scan_windows``).
+
+    A place is the scans of its last metres laid out by the odometry, and a loop is verified
+    by registering two places and by its agreement with the odometry between them: a place
+    laid out in part by odometry in error is smeared, and ICP onto it measures the error. On
+    the corpus: seed 1005's four loops between places made on its noisy odometry slide back
+    to the odometry's relative pose when started from the truth's (0.3-0.8 m, 3-7 deg off
+    it); fresh seed 5171539's loop from a keyframe just past a 21 deg slip, whose place holds
+    the slip, is 21 deg off. Loop closure corrects what lies *between* two sound places, so
+    an unreliable stretch is still corrected by loops around it. Runs of degenerate scans
+    (``WeakSpan``: a risk, not an error seen) do not reject. (The spans are the whole bag's,
+    known once it is tracked; candidates the loop detector skipped as next to a loop left out
+    here are not tried again.)"""
     rejected = []
     for edge in loops:
         if not edge.accepted:
             continue
-        ends = [odometry.unreliable_at(int(keyframe_scans[k])) for k in (edge.query_id, edge.match_id)]
-        spans = sorted({(span.first_scan, span.last_scan) for span in ends if span is not None})
+        spans = sorted({(span.first_scan, span.last_scan) for keyframe in (edge.query_id, edge.match_id)
+                        for span in odometry.unreliable_within(*place_windows[keyframe])})
         if spans:
             edge.accepted = False
             edge.reason = "place made on unreliable odometry (scans " + ", ".join(f"{a}-{b}" for a, b in spans) + ")"

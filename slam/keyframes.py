@@ -11,7 +11,7 @@ ready, one point per place voxel in the map frame, by ``RecentPlacePoints``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -66,6 +66,16 @@ class RecentPlacePoints:
         """(points, intensity) of the voxels seen within ``length`` metres before ``travel``."""
         keep = np.flatnonzero(self._travel >= travel - self.length)
         return self._points.take(keep, axis=0), None if self._intensity is None else self._intensity[keep]
+
+
+def place_scan_windows(keyframes: Sequence[Keyframe], place_length: float) -> list[tuple[int, int]]:
+    """(first, last) input scan indices of the scans each keyframe's place is made of: its
+    own scan and the segments of the keyframes at most ``place_length`` metres of travel
+    before it (``KeyframeTracker._place``), each segment its keyframe's scan up to the next
+    keyframe's. Keyframes in order of travel, as the tracker makes them."""
+    travel = np.array([keyframe.travel for keyframe in keyframes])
+    first = np.searchsorted(travel, travel - place_length, side="left")
+    return [(int(keyframes[int(j)].scan_index), int(keyframe.scan_index)) for j, keyframe in zip(first, keyframes)]
 
 
 def _merge(parts: list[tuple[np.ndarray, np.ndarray | None]], voxel: float):

@@ -320,6 +320,28 @@ def test_recent_place_points_are_the_union_of_the_recent_segments_one_per_voxel(
     assert recent.within(10.0)[1] is None
 
 
+def test_place_scan_windows_name_the_scans_each_place_is_made_of() -> None:
+    """Each scan sees one point of its own (0.25 m apart in the map frame), so a place's points
+    say which scans made it: from the window's first scan to the keyframe's own."""
+    from slam.config import KeyframeConfig
+    from slam.keyframes import KeyframeTracker, place_scan_windows
+
+    config = KeyframeConfig(distance=1.0, place_length=3.0, place_voxel_size=0.1, place_max_range=1000.0)
+    tracker = KeyframeTracker(config, map_voxel_size=0.05)
+    stepped = np.cumsum(0.25 * (1.0 + 0.6 * np.sin(np.arange(80))))  # uneven steps, always forward
+    for scan, x in enumerate(stepped):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        tracker.add_scan(scan, scan * 100_000_000, pose, np.array([[0.0, 10.0, 0.0]]), None)
+    tracker.finish()
+    windows = place_scan_windows(tracker.keyframes, config.place_length)
+    assert len(tracker.keyframes) > 10
+    for keyframe, (first, last) in zip(tracker.keyframes, windows):
+        seen = transform_points(keyframe.pose, keyframe.place.points)[:, 0]
+        scans = {int(np.argmin(np.abs(stepped - x))) for x in seen}
+        assert (min(scans), max(scans)) == (first, last) == (min(scans), keyframe.scan_index)
+
+
 def test_assemble_map_in_chunks_keeps_one_point_per_voxel_of_the_whole() -> None:
     from slam.keyframes import Segment
     from slam.mapping import assemble_map

@@ -147,7 +147,7 @@ def test_jitter_below_the_map_voxel_is_not_lost_and_a_slide_in_it_is_found() -> 
     assert health.spans == []
     poses[300:, 0, 3] += 2.0
     slid = assess_odometry(range(400), stamps, poses, resolution=VOXEL)
-    assert len(slid.spans) == 1 and slid.spans[0].contains(300) and slid.spans[0].last_scan < 320
+    assert len(slid.spans) == 1 and slid.spans[0].first_scan <= 300 <= slid.spans[0].last_scan < 320
     fine = assess_odometry(range(400), stamps, poses, resolution=0.02)
     assert [(s.first_scan, s.last_scan) for s in fine.spans] == [(1, 399)]
 
@@ -175,12 +175,12 @@ def _loop(query_id: int, match_id: int) -> LoopEdge:
 
 
 def test_a_loop_with_a_place_made_on_unreliable_odometry_is_rejected() -> None:
-    """A place laid out by odometry in error is smeared and ICP onto it measures that error
-    (corpus seed 1005: four loops 0.3-0.8 m and 3-7 deg off the truth, within 0.05 m and 0.1
-    deg of the odometry; fresh seed 7674908: a loop from its lost stretch to a sound place,
-    8.3 m off): no check can tell it, so it is left out, whichever end. Loops between sound
-    places, and loops in a weakly constrained (degenerate) stretch, are kept: no error was
-    seen there."""
+    """A place laid out in part by odometry in error is smeared and ICP onto it measures that
+    error (corpus seed 1005: four loops 0.3-0.8 m and 3-7 deg off the truth, within 0.05 m
+    and 0.1 deg of the odometry; fresh seed 5171539: a keyframe just past a 21 deg slip,
+    whose place holds the slip, closed a loop 21 deg off): no check can tell it, so such a
+    loop is left out, whichever end. Loops between places of sound odometry, and loops in a
+    weakly constrained (degenerate) stretch, are kept: no error was seen there."""
     stamps, poses = _drive(300)
     shares = np.full(300, 0.8)
     shares[100:200] = 0.1
@@ -189,10 +189,11 @@ def test_a_loop_with_a_place_made_on_unreliable_odometry_is_rejected() -> None:
     odometry = assess_odometry(range(300), stamps, poses, degenerate, inlier_share=list(shares), resolution=VOXEL)
     assert [(s.first_scan, s.last_scan) for s in odometry.spans] == [(100, 199)]
     assert [(s.first_scan, s.last_scan) for s in odometry.weak_spans] == [(220, 279)]
-    keyframe_scans = [0, 50, 120, 150, 180, 230, 260, 290]
-    sound, bridging, inside, weak = _loop(7, 1), _loop(3, 1), _loop(4, 2), _loop(6, 5)
-    rejected = reject_unsound_loops([sound, bridging, inside, weak], odometry, keyframe_scans)
-    assert rejected == [bridging, inside]
+    # Per keyframe, the scans its place is made of (slam.keyframes.place_scan_windows).
+    windows = [(0, 0), (20, 50), (90, 120), (130, 150), (160, 180), (205, 230), (240, 260), (270, 290), (190, 215)]
+    sound, bridging, inside, weak, past_the_slip = _loop(7, 1), _loop(3, 1), _loop(4, 2), _loop(6, 5), _loop(8, 0)
+    rejected = reject_unsound_loops([sound, bridging, inside, weak, past_the_slip], odometry, windows)
+    assert rejected == [bridging, inside, past_the_slip]
     assert not inside.accepted and inside.reason == "place made on unreliable odometry (scans 100-199)"
     assert sound.accepted and weak.accepted and sound.reason == "accepted"
 

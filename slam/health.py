@@ -307,9 +307,10 @@ def loop_residuals(poses: np.ndarray, loops: Sequence, informations: Sequence[np
     return residuals
 
 
-def _loop_names(loops: Sequence[LoopResidual]) -> str:
-    names = ", ".join(f"{loop.query_id}-{loop.match_id}" for loop in loops[:5])
-    return names + (f" and {len(loops) - 5} more" if len(loops) > 5 else "")
+def _loop_names(pairs: Sequence[tuple[int, int]]) -> str:
+    """``query-match`` of the first five (query_id, match_id) pairs, and how many more."""
+    names = ", ".join(f"{query}-{match}" for query, match in pairs[:5])
+    return names + (f" and {len(pairs) - 5} more" if len(pairs) > 5 else "")
 
 
 def reject_unsound_loops(loops: Sequence, odometry: OdometryHealth, place_windows: Sequence[tuple[int, int]]) -> list:
@@ -370,13 +371,13 @@ class BuildHealth:
         if bad:
             lines.append(
                 f"{len(bad)} of {len(self.loops)} accepted loops still disagree with the optimized graph "
-                f"({_loop_names(bad)}): the map is not reliably corrected"
+                f"({_loop_names([(loop.query_id, loop.match_id) for loop in bad])}): the map is not reliably corrected"
             )
         if self.unsound_loops:
-            names = [LoopResidual(q, m, 0.0, 1.0) for q, m in self.unsound_loops]
             lines.append(
-                f"{len(names)} verified loops left out because a place of theirs was made where the odometry "
-                f"is unreliable ({_loop_names(names)}): no check can tell them from the odometry's own error"
+                f"{len(self.unsound_loops)} verified loops left out because a place of theirs was made where the "
+                f"odometry is unreliable ({_loop_names(list(self.unsound_loops))}): no check can tell them from the "
+                "odometry's own error"
             )
         return lines
 

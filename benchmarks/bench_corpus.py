@@ -439,11 +439,13 @@ def target_table(checks: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def wrong_loop_table(rows: list[dict]) -> str:
+def wrong_loop_table(rows: list[dict], key: str = "wrong_loops") -> str:
+    """The loops of each row's ``runs.loopmap[key]`` (the wrong accepted ones, or the
+    ``left_out_loops``) against the truth and the odometry."""
     lines = ["| bag | query → match keyframe | places apart in truth m | error m | error deg | from odometry m / deg | fitness | graph weight |",
              "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        for c in r["runs"].get("loopmap", {}).get("wrong_loops", []):
+        for c in r["runs"].get("loopmap", {}).get(key, []):
             lines.append(f"| {r['bag']} | {c['query_id']} → {c['match_id']} | {c['separation_m']:.2f} | {c['error_m']:.2f} | "
                          f"{c['error_deg']:.1f} | {c.get('from_odometry_m', float('nan')):.3f} / "
                          f"{c.get('from_odometry_deg', float('nan')):.2f} | {c['fitness']:.3f} | {_f(c['graph_weight'], 3)} |")
@@ -521,6 +523,7 @@ def details_page(rows: list[dict], header: dict) -> str:
     """docs/corpus.md: what docs/benchmarks.md's corpus table leaves out, per bag."""
     wrong = [c for r in rows for c in r["runs"].get("loopmap", {}).get("wrong_loops", [])]
     repeating = sum(1 for c in wrong if c.get("from_odometry_m", 1e9) < 0.15 and c.get("from_odometry_deg", 1e9) < 2.0)
+    left_out = [c for r in rows for c in r["runs"].get("loopmap", {}).get("left_out_loops", [])]
     return "\n".join([
         "# Randomized corpus: per-bag details",
         "",
@@ -535,10 +538,19 @@ def details_page(rows: list[dict], header: dict) -> str:
         "",
         "Accepted loops whose measured relative pose misses the truth's by more than 0.5 m or 2°. "
         "*From odometry*: how far the measurement is from the odometry's own relative pose of the "
-        f"two keyframes; {repeating} of {len(wrong)} are within 0.15 m and 2° of it, i.e. they repeat "
-        "the odometry (and its error) rather than contradict it.",
+        "two keyframes"
+        + (f"; {repeating} of {len(wrong)} are within 0.15 m and 2° of it, i.e. they repeat the odometry "
+           "(and its error) rather than contradict it." if wrong else "."),
         "",
         wrong_loop_table(rows),
+        "",
+        "## Loops left out by the self-diagnosis",
+        "",
+        "Verified loops a place of which holds scans of an unreliable odometry span "
+        f"(`slam.health.reject_unsound_loops`, docs/loops.md): {len(left_out)}, "
+        f"{sum(c['wrong'] for c in left_out)} of them wrong against the truth.",
+        "",
+        wrong_loop_table(rows, "left_out_loops"),
         "",
     ])
 

@@ -306,10 +306,10 @@ class BuildPipeline:
             guess_deviation=[deviation for _, deviation in self.scan_fits],
             resolution=self.config.mapping.voxel_size,
         )
-        self.unsound_loops = reject_unsound_loops(
-            self.loops, self.odometry_health,
-            place_scan_windows(self.tracker.keyframes, self.config.keyframes.place_length),
-        )
+        windows = place_scan_windows(self.tracker.keyframes, self.config.keyframes.place_length)
+        self.unsound_loops = reject_unsound_loops(self.loops, self.odometry_health, windows)
+        # Kept in map.db, so that `map merge` closes no loop on those places either.
+        self.unsound_places = [bool(self.odometry_health.unreliable_within(*window)) for window in windows]
 
     def _diagnose(self) -> None:
         """Where this build may be wrong (``slam.health``): spans of doubtful odometry, loops
@@ -402,7 +402,7 @@ class BuildPipeline:
 
         database = database_from_keyframes(
             self.tracker.keyframes, self.graph.poses, self.loops, self.config, self.source.info,
-            self.database_recognizers, scans=len(self.scan_poses),
+            self.database_recognizers, scans=len(self.scan_poses), unsound_places=self.unsound_places,
         )
         write_database(path, database)
 

@@ -10,8 +10,10 @@
    within a session. A candidate across sessions has no odometry between its two places: its
    prior is the descriptor's yaw at the match place, and the odometry-agreement gate then
    allows what the separation gate allows (``max_separation``), the farthest apart the two
-   places of any loop may be. Jobs of candidates are independent: ``map batch`` runs them as
-   Ray tasks, ``map merge`` one after another (``verify_locally``).
+   places of any loop may be. A candidate on a place its session's build made on unreliable
+   odometry (map.db's ``unsound_places``) is not verified, as within that session
+   (``slam.health.reject_unsound_loops``). Jobs of candidates are independent: ``map batch``
+   runs them as Ray tasks, ``map merge`` one after another (``verify_locally``).
 4. **Consensus** takes over the odometry agreement: two verified loops of one session pair
    agree when the session-to-session transform of one, carried along both sessions' keyframe
    chains to the other, lands the other's query within ``max_odometry_disagreement +
@@ -175,6 +177,10 @@ def _gate(reason: str) -> str:
     return " ".join(words) or reason
 
 
+# The gate of a candidate whose place (either) its session's build made on unreliable odometry.
+UNSOUND_GATE = "place made on unreliable odometry"
+
+
 def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
     """A job's candidates (step 2) and their ``slam.loops.LoopDetector.verify`` (step 3); per
     query row the first accepted candidate is its loop, as within a session."""
@@ -204,6 +210,11 @@ def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
     rejected: Counter = Counter()
     for query_row, ranked in candidates:
         for match_row, distance, yaw in ranked:
+            if query_db.unsound(query_row) or match_db.unsound(match_row):
+                # The sessions' own gate (slam.health.reject_unsound_loops): a place laid out by
+                # odometry in error is smeared, and no check can tell a loop on it from that error.
+                rejected[UNSOUND_GATE] += 1
+                continue
             match = keyframe(match_db, match_row, match_row, match_db.poses[match_row])
             prior = match.pose @ yaw_rotation(yaw if yaw is not None else 0.0)
             query = keyframe(query_db, query_row, offset + query_row, prior)
@@ -457,6 +468,10 @@ def merge_databases(databases: Sequence, poses: Sequence[np.ndarray], inter: Seq
     intensity = None
     if all(d.place_intensity is not None for d in databases):
         intensity = np.concatenate([d.place_intensity for d in databases])
+    unsound = None
+    if any(d.unsound_places is not None for d in databases):
+        unsound = np.concatenate([np.zeros(len(d), bool) if d.unsound_places is None else d.unsound_places
+                                  for d in databases])
     first = databases[0]
     recognizers = {}
     for name, entry in first.recognizers.items():
@@ -485,6 +500,7 @@ def merge_databases(databases: Sequence, poses: Sequence[np.ndarray], inter: Seq
         loop_information=np.concatenate([*(d.loop_information for d in databases),
                                          np.array([e.information for _, _, e in inter]).reshape(-1, 6, 6)]),
         loop_rmse=np.concatenate([*(d.loop_rmse for d in databases), np.array([e.rmse for _, _, e in inter])]),
+        unsound_places=unsound,
     )
 
 

@@ -105,12 +105,20 @@ class MapDatabase:
     loop_transforms: np.ndarray = field(default_factory=lambda: np.empty((0, 4, 4)))  # query -> match
     loop_information: np.ndarray = field(default_factory=lambda: np.empty((0, 6, 6)))
     loop_rmse: np.ndarray = field(default_factory=lambda: np.empty(0))
+    # (K,) bool: the keyframe's place holds scans of an unreliable odometry span
+    # (``slam.health.reject_unsound_loops``): no loop may be closed on it. None: none known
+    # (databases written before the flag existed).
+    unsound_places: np.ndarray | None = None
     software_version: str = field(default_factory=_software_version)
     created_utc: str = ""
     digest: str = ""  # SHA-256 of the file it was read from (empty before writing)
 
     def __len__(self) -> int:
         return len(self.stamps_ns)
+
+    def unsound(self, row: int) -> bool:
+        """Whether keyframe ``row``'s place was made on unreliable odometry (``unsound_places``)."""
+        return self.unsound_places is not None and bool(self.unsound_places[row])
 
     def place(self, row: int) -> np.ndarray:
         """(M,3) float64 place cloud of keyframe ``row`` in its own frame."""
@@ -254,6 +262,7 @@ def database_from_keyframes(
     source_info,
     recognizers: Sequence[tuple[str, Recognizer]],
     scans: int,
+    unsound_places: Sequence[bool] | None = None,
 ) -> MapDatabase:
     """A one-session database from a mapping run's keyframes (``slam.types.Keyframe``).
 
@@ -296,6 +305,7 @@ def database_from_keyframes(
         loop_transforms=np.array([e.transform for e in accepted], dtype=np.float64).reshape(-1, 4, 4),
         loop_information=np.array([e.information for e in accepted], dtype=np.float64).reshape(-1, 6, 6),
         loop_rmse=np.array([e.rmse for e in accepted], dtype=np.float64),
+        unsound_places=None if unsound_places is None else np.asarray(unsound_places, dtype=bool),
     )
 
 
@@ -389,6 +399,8 @@ def write_database(path: str | Path, database: MapDatabase) -> str:
         "loops/information.npy": database.loop_information.astype(np.float64),
         "loops/rmse.npy": database.loop_rmse.astype(np.float64),
     }
+    if database.unsound_places is not None:
+        arrays["keyframes/unsound_places.npy"] = np.asarray(database.unsound_places, dtype=bool)
     if database.place_intensity is not None:
         arrays["places/intensity.npy"] = _as_dtype(database.place_intensity, np.float16)
     recognizers = []
@@ -693,6 +705,8 @@ def check_consistency(manifest: dict[str, Any], arrays: dict[str, np.ndarray]) -
         raise InputError("the database's place offsets do not index its place points")
     if "places/intensity.npy" in arrays:
         expect("places/intensity.npy", len(points), (), "f")
+    if "keyframes/unsound_places.npy" in arrays:
+        expect("keyframes/unsound_places.npy", keyframes, (), "b")
     loops = len(arrays.get("loops/pairs.npy", ()))
     for name, (tail, kind) in _LOOP_SHAPES.items():
         expect(name, loops, tail, kind)
@@ -741,6 +755,7 @@ def _from_arrays(manifest: dict[str, Any], arrays: dict[str, np.ndarray], digest
         loop_transforms=arrays["loops/transforms.npy"],
         loop_information=arrays["loops/information.npy"],
         loop_rmse=arrays["loops/rmse.npy"],
+        unsound_places=arrays.get("keyframes/unsound_places.npy"),
         software_version=manifest["software_version"],
         created_utc=manifest["created_utc"],
         digest=digest,

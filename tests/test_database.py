@@ -92,6 +92,33 @@ def test_round_trip_keeps_poses_descriptors_places_and_parameters(
     assert np.array_equal(reread.recognizers["mscd"].descriptors, mscd.descriptors)
 
 
+def test_places_made_on_unreliable_odometry_are_kept_and_merge_closes_no_loop_on_them(
+    database_file: Path, tmp_path: Path
+) -> None:
+    """map.db keeps which places the build made on unreliable odometry, and `map merge`
+    verifies no candidate on them, as the session's own build did not; a database written
+    before the flag has none."""
+    from pipelines.merge import UNSOUND_GATE, find_inter_session_loops, merge_databases
+
+    sound = open_database(database_file)
+    assert sound.unsound_places is None and not sound.unsound(0)
+    flagged = open_database(database_file)
+    flagged.unsound_places = np.array([False, True, True, True])
+    flagged_file = tmp_path / "flagged.db"
+    write_database(flagged_file, flagged)
+    assert open_database(flagged_file).unsound_places.tolist() == [False, True, True, True]
+
+    config = sound.loop_config().loops
+    (as_is,) = find_inter_session_loops([sound, sound], "scan-context", config, [database_file, database_file])
+    assert as_is.verified >= 3 and as_is.accepted >= 3  # the same places: each finds itself
+    (kept_out,) = find_inter_session_loops([sound, open_database(flagged_file)], "scan-context", config,
+                                           [database_file, flagged_file])
+    assert kept_out.rejected.get(UNSOUND_GATE, 0) >= 3
+    assert all(edge.query_id == 0 for edge in kept_out.loops)
+    merged = merge_databases([sound, open_database(flagged_file)], [sound.poses, sound.poses], [])
+    assert merged.unsound_places.tolist() == [False] * 4 + [False, True, True, True]
+
+
 def test_places_written_a_place_at_a_time_are_the_bytes_of_the_whole(
     keyframes: list[Keyframe], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -258,3 +285,7 @@ def test_map_build_writes_the_database(orchard_build: tuple[Path, Path]) -> None
     assert database.default_recognizer == database.loop_config().recognizer.name
     assert database.loop_config().digest() == summary["config_digest"]
     assert "database" in summary["stage_seconds"]
+    # Which places were made on unreliable odometry (none without an unreliable span).
+    assert database.unsound_places is not None and len(database.unsound_places) == len(database)
+    if not summary["health"]["odometry"]["unreliable"]:
+        assert not database.unsound_places.any()

@@ -306,10 +306,12 @@ class BuildPipeline:
             guess_deviation=[deviation for _, deviation in self.scan_fits],
             resolution=self.config.mapping.voxel_size,
         )
-        windows = place_scan_windows(self.tracker.keyframes, self.config.keyframes.place_length)
-        self.unsound_loops = reject_unsound_loops(self.loops, self.odometry_health, windows)
+        spans = self.odometry_health.place_spans(
+            place_scan_windows(self.tracker.keyframes, self.config.keyframes.place_length)
+        )
+        self.unsound_loops = reject_unsound_loops(self.loops, spans)
         # Kept in map.db, so that `map merge` closes no loop on those places either.
-        self.unsound_places = [bool(self.odometry_health.unreliable_within(*window)) for window in windows]
+        self.unsound_places = [bool(held) for held in spans]
 
     def _diagnose(self) -> None:
         """Where this build may be wrong (``slam.health``): spans of doubtful odometry, loops

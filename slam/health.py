@@ -82,6 +82,12 @@ class OdometryHealth:
         """The unreliable spans with a scan from ``first_scan`` to ``last_scan`` (input indices)."""
         return [span for span in self.spans if span.first_scan <= last_scan and span.last_scan >= first_scan]
 
+    def place_spans(self, place_windows: Sequence[tuple[int, int]]) -> list[list[UnreliableSpan]]:
+        """Per keyframe, the unreliable spans its place holds scans of; ``place_windows``: its
+        first and last scan (``slam.keyframes.place_scan_windows``). A place with any is
+        *unsound*: ``reject_unsound_loops``, and map.db's ``unsound_places``."""
+        return [self.unreliable_within(first, last) for first, last in place_windows]
+
     def summary(self) -> dict:
         def quantiles(values: np.ndarray | None) -> dict | None:
             if values is None or not np.isfinite(values).any():
@@ -313,11 +319,11 @@ def _loop_names(pairs: Sequence[tuple[int, int]]) -> str:
     return names + (f" and {len(pairs) - 5} more" if len(pairs) > 5 else "")
 
 
-def reject_unsound_loops(loops: Sequence, odometry: OdometryHealth, place_windows: Sequence[tuple[int, int]]) -> list:
+def reject_unsound_loops(loops: Sequence, place_spans: Sequence[Sequence[UnreliableSpan]]) -> list:
     """Reject (``accepted = False``, with the reason) every accepted ``slam.types.LoopEdge``
     one of whose places holds scans of an unreliable odometry span, and return them.
-    ``place_windows``: per keyframe id, the first and last input scan its place is made of
-    (``slam.keyframes.place_scan_windows``).
+    ``place_spans``: per keyframe id, the spans its place holds scans of
+    (``OdometryHealth.place_spans``).
 
     A place is the scans of its last metres laid out by the odometry, and a loop is verified
     by registering two places and by its agreement with the odometry between them: a place
@@ -335,7 +341,7 @@ def reject_unsound_loops(loops: Sequence, odometry: OdometryHealth, place_window
         if not edge.accepted:
             continue
         spans = sorted({(span.first_scan, span.last_scan) for keyframe in (edge.query_id, edge.match_id)
-                        for span in odometry.unreliable_within(*place_windows[keyframe])})
+                        for span in place_spans[keyframe]})
         if spans:
             edge.accepted = False
             edge.reason = "place made on unreliable odometry (scans " + ", ".join(f"{a}-{b}" for a, b in spans) + ")"

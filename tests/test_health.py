@@ -192,7 +192,9 @@ def test_a_loop_with_a_place_made_on_unreliable_odometry_is_rejected() -> None:
     # Per keyframe, the scans its place is made of (slam.keyframes.place_scan_windows).
     windows = [(0, 0), (20, 50), (90, 120), (130, 150), (160, 180), (205, 230), (240, 260), (270, 290), (190, 215)]
     sound, bridging, inside, weak, past_the_slip = _loop(7, 1), _loop(3, 1), _loop(4, 2), _loop(6, 5), _loop(8, 0)
-    rejected = reject_unsound_loops([sound, bridging, inside, weak, past_the_slip], odometry, windows)
+    spans = odometry.place_spans(windows)
+    assert [bool(held) for held in spans] == [False, False, True, True, True, False, False, False, True]
+    rejected = reject_unsound_loops([sound, bridging, inside, weak, past_the_slip], spans)
     assert rejected == [bridging, inside, past_the_slip]
     assert not inside.accepted and inside.reason == "place made on unreliable odometry (scans 100-199)"
     assert sound.accepted and weak.accepted and sound.reason == "accepted"

@@ -50,7 +50,7 @@ def two_maps(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
     database = open_database(first)
     doubled = open_database(first)
-    for name in ("stamps_ns", "poses", "odometry_poses", "travel", "sessions", "scan_indices"):
+    for name in ("stamps_ns", "poses", "odometry_poses", "travel", "sessions", "scan_indices", "unsound_places"):
         setattr(doubled, name, np.concatenate([getattr(database, name)] * 2))
     doubled.stamps_ns = doubled.stamps_ns + np.repeat([0, 10**12], len(database))
     points = database.place_points

@@ -132,17 +132,27 @@ def prepare(bag: peers.Bag, map_cli: Path) -> None:
 
 # --- evaluation -----------------------------------------------------------------------------
 
-# loops.csv's reason for a verified loop left out by the self-diagnosis (slam.health.reject_unsound_loops).
-UNSOUND_REASON = "place made on unreliable odometry"
 # A scan's odometry is *wrong* when its relative pose over the last WINDOW_S seconds misses
 # the truth's by more than the metres given (the self-diagnosis is judged against both).
 DIAGNOSIS_WINDOWS = ((1.0, 0.1), (5.0, 0.2))
 
 
-def accepted_loops(out: Path, left_out: bool = False) -> list[dict]:
-    """loopmap's accepted loops with their measured relative pose (loops.csv row for row with
-    loops_detail.json; keyframe stamps from keyframes.tum, one row per keyframe id); with
-    ``left_out``, instead the verified loops the self-diagnosis left out (``UNSOUND_REASON``)."""
+def accepted_loops(out: Path) -> list[dict]:
+    """loopmap's accepted loops with their measured relative pose."""
+    return _measured_loops(out, lambda row: row["accepted"] == "1")
+
+
+def left_out_loops(out: Path) -> list[dict]:
+    """The verified loops the self-diagnosis left out (``slam.health.reject_unsound_loops``)."""
+    from slam.health import UNSOUND_REASON
+
+    return _measured_loops(out, lambda row: row["reason"].startswith(UNSOUND_REASON))
+
+
+def _measured_loops(out: Path, wanted) -> list[dict]:
+    """The loops.csv rows ``wanted`` keeps that were measured, with their relative pose
+    (loops.csv row for row with loops_detail.json; keyframe stamps from keyframes.tum, one row
+    per keyframe id)."""
     from slam.trajectory import read_tum, tum_rows_to_poses
 
     stamps, _ = read_tum(out / "keyframes.tum")
@@ -151,8 +161,7 @@ def accepted_loops(out: Path, left_out: bool = False) -> list[dict]:
         rows = list(csv.DictReader(f))
     loops = []
     for row, detail in zip(rows, details, strict=True):
-        wanted = row["reason"].startswith(UNSOUND_REASON) if left_out else row["accepted"] == "1"
-        if not wanted or detail["measured"] is None:
+        if not wanted(row) or detail["measured"] is None:
             continue
         query, match = int(row["query_id"]), int(row["match_id"])
         measured = tum_rows_to_poses(np.array([[0.0, *detail["measured"]]]))[0]
@@ -213,10 +222,9 @@ def diagnosis_against_truth(out: Path, truth) -> dict:
     for seconds, metres in DIAGNOSIS_WINDOWS:
         k = max(1, int(round(seconds / period)))
         wrong = np.zeros(len(scans), dtype=bool)
-        for i in range(k, len(scans)):
-            ours = np.linalg.inv(poses[i - k]) @ poses[i]
-            theirs = np.linalg.inv(true[i - k]) @ true[i]
-            wrong[i] = np.linalg.norm((np.linalg.inv(theirs) @ ours)[:3, 3]) > metres
+        ours = np.linalg.inv(poses[:-k]) @ poses[k:]  # relative pose over the last k scans, at each scan
+        theirs = np.linalg.inv(true[:-k]) @ true[k:]
+        wrong[k:] = np.linalg.norm((np.linalg.inv(theirs) @ ours)[:, :3, 3], axis=1) > metres
         key = f"{seconds:g}s"
         counts |= {f"wrong_{key}": int(wrong.sum()), f"caught_{key}": int((wrong & unreliable).sum()),
                    f"weak_caught_{key}": int((wrong & weak).sum()),
@@ -265,7 +273,7 @@ def loopmap_diagnostics(result: dict, bag: peers.Bag) -> dict:
     return {
         "odometry_evaluation": odometry,
         "loop_checks": checked,
-        "left_out_loops": checked_loops(accepted_loops(out, left_out=True), truth, keyframe_poses),
+        "left_out_loops": checked_loops(left_out_loops(out), truth, keyframe_poses),
         "diagnosis": diagnosis_against_truth(out, truth),
         "wrong_loops": [c for c in checked if c["wrong"]],
         "false_loops_apart": sum(c["false"] for c in checked),

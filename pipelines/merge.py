@@ -51,6 +51,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from slam.errors import InputError
+from slam.health import UNSOUND_REASON
 
 
 @dataclass
@@ -177,10 +178,6 @@ def _gate(reason: str) -> str:
     return " ".join(words) or reason
 
 
-# The gate of a candidate whose place (either) its session's build made on unreliable odometry.
-UNSOUND_GATE = "place made on unreliable odometry"
-
-
 def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
     """A job's candidates (step 2) and their ``slam.loops.LoopDetector.verify`` (step 3); per
     query row the first accepted candidate is its loop, as within a session."""
@@ -213,7 +210,7 @@ def verify_candidates(job: VerifyJob, loops_config: dict) -> VerifyResult:
             if query_db.unsound(query_row) or match_db.unsound(match_row):
                 # The sessions' own gate (slam.health.reject_unsound_loops): a place laid out by
                 # odometry in error is smeared, and no check can tell a loop on it from that error.
-                rejected[UNSOUND_GATE] += 1
+                rejected[UNSOUND_REASON] += 1
                 continue
             match = keyframe(match_db, match_row, match_row, match_db.poses[match_row])
             prior = match.pose @ yaw_rotation(yaw if yaw is not None else 0.0)

@@ -37,6 +37,8 @@ PLAUSIBLE_ANGULAR_ACCELERATION = 2 * np.pi  # rad/s^2
 VELOCITY_BASELINE = 0.1  # s
 # 99 % of the chi-square distribution with 6 degrees of freedom.
 CHI2_6DOF_99 = 16.81
+# The reason (loops.csv) and the gate (map merge) of a loop left out by ``reject_unsound_loops``.
+UNSOUND_REASON = "place made on unreliable odometry"
 
 
 @dataclass
@@ -234,8 +236,8 @@ def assess_odometry(
     if lost:
         for span in health.spans:
             span.reasons.append(f"scan-to-scan noise {noise:.3f} m > map voxel {resolution:.3f} m")
-    health.weak_spans = [WeakSpan(s.first_scan, s.last_scan, s.reasons) for s in
-                         _spans(indices, {"degenerate registration": _runs(degenerate_flags, gap_scans)}, gap_scans)]
+    health.weak_spans = _spans(indices, {"degenerate registration": _runs(degenerate_flags, gap_scans)}, gap_scans,
+                               WeakSpan)
     return health
 
 
@@ -264,9 +266,10 @@ def _runs(weak: np.ndarray, gap: int) -> np.ndarray:
     return kept
 
 
-def _spans(indices: np.ndarray, flags: dict[str, np.ndarray], gap: int) -> list[UnreliableSpan]:
+def _spans(indices: np.ndarray, flags: dict[str, np.ndarray], gap: int,
+           kind: type[UnreliableSpan] = UnreliableSpan) -> list[UnreliableSpan]:
     """Scans flagged for any of ``flags`` (reason -> per-scan bool) within ``gap`` scans of
-    each other, merged into spans named by ``indices``."""
+    each other, merged into spans (of ``kind``) named by ``indices``."""
     flagged = np.zeros(len(indices), dtype=bool)
     for values in flags.values():
         flagged |= values
@@ -279,7 +282,7 @@ def _spans(indices: np.ndarray, flags: dict[str, np.ndarray], gap: int) -> list[
             span.last_scan = int(indices[k])
             span.reasons = sorted(set(span.reasons) | set(reasons))
         else:
-            spans.append(UnreliableSpan(int(indices[k]), int(indices[k]), reasons))
+            spans.append(kind(int(indices[k]), int(indices[k]), reasons))
         last = k
     return spans
 
@@ -344,7 +347,7 @@ def reject_unsound_loops(loops: Sequence, place_spans: Sequence[Sequence[Unrelia
                         for span in place_spans[keyframe]})
         if spans:
             edge.accepted = False
-            edge.reason = "place made on unreliable odometry (scans " + ", ".join(f"{a}-{b}" for a, b in spans) + ")"
+            edge.reason = f"{UNSOUND_REASON} (scans " + ", ".join(f"{a}-{b}" for a, b in spans) + ")"
             rejected.append(edge)
     return rejected
 

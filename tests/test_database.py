@@ -98,7 +98,8 @@ def test_places_made_on_unreliable_odometry_are_kept_and_merge_closes_no_loop_on
     """map.db keeps which places the build made on unreliable odometry, and `map merge`
     verifies no candidate on them, as the session's own build did not; a database written
     before the flag has none."""
-    from pipelines.merge import UNSOUND_GATE, find_inter_session_loops, merge_databases
+    from pipelines.merge import find_inter_session_loops, merge_databases
+    from slam.health import UNSOUND_REASON
 
     sound = open_database(database_file)
     assert sound.unsound_places is None and not sound.unsound(0)
@@ -113,7 +114,7 @@ def test_places_made_on_unreliable_odometry_are_kept_and_merge_closes_no_loop_on
     assert as_is.verified >= 3 and as_is.accepted >= 3  # the same places: each finds itself
     (kept_out,) = find_inter_session_loops([sound, open_database(flagged_file)], "scan-context", config,
                                            [database_file, flagged_file])
-    assert kept_out.rejected.get(UNSOUND_GATE, 0) >= 3
+    assert kept_out.rejected.get(UNSOUND_REASON, 0) >= 3
     assert all(edge.query_id == 0 for edge in kept_out.loops)
     merged = merge_databases([sound, open_database(flagged_file)], [sound.poses, sound.poses], [])
     assert merged.unsound_places.tolist() == [False] * 4 + [False, True, True, True]
